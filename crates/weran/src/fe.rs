@@ -196,6 +196,169 @@ impl BandMatrix {
         true
     }
 
+    /// Entry (i, j) of an unfactorised matrix; zero outside the band.
+    pub fn get(&self, i: usize, j: usize) -> Complex64 {
+        if j + self.kl < i || j > i + self.ku {
+            Complex64::new(0.0, 0.0)
+        } else {
+            self.data[self.slot(i, j)]
+        }
+    }
+
+    /// Solves `A X = B` for right-hand sides that are zero outside the rows `window`
+    /// and returns only the window rows of `X` (row-major, `nrhs` per row), on an
+    /// *unfactorised* `A`, by condensing the two outer chains onto the window:
+    /// `S = A_WW − A_WL A_LL⁻¹ A_LW − A_WR A_RR⁻¹ A_RW`, then `S X_W = B_W`.
+    ///
+    /// `A_LL` (rows above the window) is factorised top-down and `A_RR` (rows below it)
+    /// in reversed order, so that the rows coupled to the window are the *last* rows of
+    /// each chain: their solves touch only those rows, and the cost is one factorisation
+    /// of the matrix instead of `nrhs` full-length solves. `A` is left unchanged.
+    /// Returns `None` if a block is singular.
+    pub fn solve_window(
+        &self,
+        window: std::ops::Range<usize>,
+        b_window: &[Complex64],
+        nrhs: usize,
+    ) -> Option<Vec<Complex64>> {
+        let (n, kl, ku) = (self.n, self.kl, self.ku);
+        let (w0, w1) = (window.start, window.end);
+        let nw = w1 - w0;
+        debug_assert_eq!(b_window.len(), nw * nrhs);
+        let mut s = BandMatrix::zeros(nw, kl, ku);
+        for i in w0..w1 {
+            for j in i.saturating_sub(kl).max(w0)..=(i + ku).min(w1 - 1) {
+                s.add(i - w0, j - w0, self.get(i, j));
+            }
+        }
+        // Left chain rows 0..w0; coupling columns w0..w0+ku (rows w0−ku..w0 of the chain).
+        if w0 > 0 {
+            let nl = w0;
+            let mut a = BandMatrix::zeros(nl, kl, ku);
+            for i in 0..nl {
+                for j in i.saturating_sub(kl)..=(i + ku).min(nl - 1) {
+                    a.add(i, j, self.get(i, j));
+                }
+            }
+            if !a.factorize() {
+                return None;
+            }
+            let nc = ku.min(nw);
+            let mut x = vec![Complex64::new(0.0, 0.0); nl * nc];
+            for c in 0..nc {
+                for i in nl.saturating_sub(ku)..nl {
+                    x[i * nc + c] = self.get(i, w0 + c);
+                }
+            }
+            let first = nl.saturating_sub(ku.max(kl));
+            a.solve_many(&mut x, nc, first, first);
+            for i in w0..(w0 + kl).min(w1) {
+                for c in 0..nc {
+                    let mut acc = Complex64::new(0.0, 0.0);
+                    for l in first..nl {
+                        acc += self.get(i, l) * x[l * nc + c];
+                    }
+                    s.add(i - w0, c, -acc);
+                }
+            }
+        }
+        // Right chain rows w1..n, reversed: r = n − 1 − i; the reversed band has the
+        // sub- and super-diagonal counts swapped.
+        if w1 < n {
+            let nr = n - w1;
+            let mut a = BandMatrix::zeros(nr, ku, kl);
+            for r in 0..nr {
+                for q in r.saturating_sub(ku)..=(r + kl).min(nr - 1) {
+                    a.add(r, q, self.get(n - 1 - r, n - 1 - q));
+                }
+            }
+            if !a.factorize() {
+                return None;
+            }
+            let nc = kl.min(nw);
+            // Column c couples to window column w1 − 1 − c.
+            let mut y = vec![Complex64::new(0.0, 0.0); nr * nc];
+            for c in 0..nc {
+                for r in nr.saturating_sub(kl)..nr {
+                    y[r * nc + c] = self.get(n - 1 - r, w1 - 1 - c);
+                }
+            }
+            let first = nr.saturating_sub(ku.max(kl));
+            a.solve_many(&mut y, nc, first, first);
+            for i in w1.saturating_sub(ku).max(w0)..w1 {
+                for c in 0..nc {
+                    let mut acc = Complex64::new(0.0, 0.0);
+                    for r in first..nr {
+                        acc += self.get(i, n - 1 - r) * y[r * nc + c];
+                    }
+                    s.add(i - w0, w1 - 1 - c - w0, -acc);
+                }
+            }
+        }
+        if !s.factorize() {
+            return None;
+        }
+        let mut x = b_window.to_vec();
+        s.solve_many(&mut x, nrhs, 0, 0);
+        Some(x)
+    }
+
+    /// Solves `A X = B` in place for `nrhs` right-hand sides after
+    /// [`BandMatrix::factorize`], `B` stored row by row (`b[i·nrhs + j]` = row `i` of
+    /// column `j`), computing only the rows `keep_from..n` of `X`.
+    ///
+    /// Every column of `B` must be zero above row `first_nonzero`: the forward sweep starts
+    /// `kl` rows above it (a pivot swap reaches `kl` rows down), the backward sweep stops at
+    /// `keep_from` (rows below `keep_from` in `X` need only the rows below them). Rows of
+    /// the result above `keep_from` are left undefined. The columns are swept together so
+    /// that each factor entry is loaded once for all of them.
+    pub fn solve_many(
+        &self,
+        b: &mut [Complex64],
+        nrhs: usize,
+        first_nonzero: usize,
+        keep_from: usize,
+    ) {
+        let n = self.n;
+        debug_assert_eq!(b.len(), n * nrhs);
+        for k in first_nonzero.saturating_sub(self.kl)..n {
+            let p = self.pivots[k];
+            if p != k {
+                let (lo, hi) = b.split_at_mut(p * nrhs);
+                lo[k * nrhs..(k + 1) * nrhs].swap_with_slice(&mut hi[..nrhs]);
+            }
+            let last = (k + self.kl).min(n - 1);
+            let (head, tail) = b.split_at_mut((k + 1) * nrhs);
+            let bk = &head[k * nrhs..];
+            for r in k + 1..=last {
+                let l = self.data[self.slot(r, k)];
+                if l.norm_sqr() == 0.0 {
+                    continue;
+                }
+                let row = &mut tail[(r - k - 1) * nrhs..(r - k) * nrhs];
+                for (x, &y) in row.iter_mut().zip(bk) {
+                    *x -= l * y;
+                }
+            }
+        }
+        for k in (keep_from..n).rev() {
+            let jmax = (k + self.ku + self.kl).min(n - 1);
+            let (head, tail) = b.split_at_mut((k + 1) * nrhs);
+            let bk = &mut head[k * nrhs..];
+            for j in k + 1..=jmax {
+                let u = self.data[self.slot(k, j)];
+                let row = &tail[(j - k - 1) * nrhs..(j - k) * nrhs];
+                for (x, &y) in bk.iter_mut().zip(row) {
+                    *x -= u * y;
+                }
+            }
+            let inv = 1.0 / self.data[self.slot(k, k)];
+            for x in bk.iter_mut() {
+                *x *= inv;
+            }
+        }
+    }
+
     /// Solves `A x = b` in place after [`BandMatrix::factorize`].
     pub fn solve(&self, b: &mut [Complex64]) {
         let n = self.n;
@@ -300,6 +463,55 @@ mod tests {
         for i in 0..n {
             let r: Complex64 = (0..n).map(|j| dense[i][j] * x[j]).sum::<Complex64>() - b[i];
             assert!(r.norm() < 1e-9, "row {i} residual {}", r.norm());
+        }
+    }
+
+    /// Truth: the full-length band solve (checked against its residual above) — the
+    /// condensed window solve and the multi-column solve give the same window rows, on a
+    /// seeded random non-symmetric band matrix with `kl ≠ ku` that needs pivoting.
+    #[test]
+    fn window_and_many_rhs_solves_match_full_solve() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let (n, kl, ku, nrhs) = (60, 3, 2, 3);
+        let mut a = BandMatrix::zeros(n, kl, ku);
+        for i in 0..n {
+            for j in i.saturating_sub(kl)..=(i + ku).min(n - 1) {
+                let mut v =
+                    Complex64::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+                if i == j {
+                    v *= 1e-3;
+                }
+                a.add(i, j, v);
+            }
+        }
+        let window = 25..37;
+        let nw = window.len();
+        let bw: Vec<Complex64> = (0..nw * nrhs)
+            .map(|_| Complex64::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)))
+            .collect();
+        let xw = a.solve_window(window.clone(), &bw, nrhs).expect("regular");
+        let mut lu = a.clone();
+        assert!(lu.factorize());
+        let mut many = vec![Complex64::new(0.0, 0.0); n * nrhs];
+        many[window.start * nrhs..window.end * nrhs].copy_from_slice(&bw);
+        lu.solve_many(&mut many, nrhs, window.start, window.start);
+        for c in 0..nrhs {
+            let mut x = vec![Complex64::new(0.0, 0.0); n];
+            for r in 0..nw {
+                x[window.start + r] = bw[r * nrhs + c];
+            }
+            lu.solve(&mut x);
+            let scale = x.iter().fold(0.0f64, |m, v| m.max(v.norm()));
+            for r in 0..nw {
+                let full = x[window.start + r];
+                let e1 = (xw[r * nrhs + c] - full).norm();
+                let e2 = (many[(window.start + r) * nrhs + c] - full).norm();
+                assert!(
+                    e1 < 1e-9 * scale && e2 < 1e-9 * scale,
+                    "row {r} rhs {c}: {e1} {e2}"
+                );
+            }
         }
     }
 }

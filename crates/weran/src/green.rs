@@ -12,20 +12,35 @@
 //!   `ξ`, at least 10 phases per bay) and every rail node ahead, inverse-transformed node
 //!   by node and then read at the moving contact point `x_ξ + v·m·dt` through the element
 //!   shape functions (the moving Green's function). `T(f)` is a raised-cosine taper from
-//!   `0.7·f_max` to `f_max`, the top of the FE band; the discrete FE mesh is not a model of
-//!   the rail above it. The excitation point is held at `x_ξ` over the support of one hat
-//!   (an O(v·dt) approximation, 0.2 mm at the defaults, symmetric so first-order accurate).
-//!   Kernels between phases are interpolated linearly.
+//!   `0.7·f_max` to `f_max`, the top of the FE band (default 50 kHz, the Nyquist frequency
+//!   of the default 10 µs step). The excitation point is held at `x_ξ` over the support of
+//!   one hat (an O(v·dt) approximation, 0.2 mm at the defaults, symmetric so first-order
+//!   accurate). Kernels between phases are interpolated linearly.
 //! * **Wheel**: exact recursive modal filters under the same piecewise-linear force
 //!   ([`crate::wheelset::ModalFilter`]): no truncation at all.
 //!
-//! The FE band limit would smear the rail's near-instantaneous response (at high frequency
-//! the point receptance of a Timoshenko rail tends to that of a dashpot, `1/(iω·2√(κGA·ρA))`,
-//! a step at `t = 0` in the time domain) into negative time, where a causal convolution
-//! must drop it. So a causal spring–damper reference `1/(k_s + iωc)` (static stiffness,
-//! damping fitted to the FE point receptance at 0.85·f_max) is split off: its band-limited
-//! part is subtracted and its exact kernel ([`spring_damper_kernel`]) added back. What is
-//! band-limited is only the smooth residual.
+//! The band limit smears whatever the kernel does at `t = 0` into negative time, where a
+//! causal convolution must drop it, and the dropped part is an error at every frequency
+//! (a band-limited step loses half its Gibbs ringing). So a causal reference `α_ref`
+//! with an exact kernel is split off: its band-limited part is subtracted and its exact
+//! first-order-hold kernel ([`sdof_kernel`]) added back; only the residual `α − α_ref` is
+//! band-limited, and what leaks is the residual's content in the taper band. The
+//! reference is the static stiffness with either a damper (`1/(k_s + iωc)`: above the
+//! shear cut-off near 5 kHz the rail tends to the dashpot `2√(κGA·ρA)` of its shear
+//! waves) or a damper and a mass (`1/(k_s + iωc − ω²m)`: above the highest wave of the
+//! 0.05 m mesh, about 22 kHz, the FE rail is mass-like), fitted through the FE point
+//! receptance at `0.85·f_max`; the one that leaves less residual in the taper band is
+//! used (`fit_reference`). Why the band reaches 50 kHz: between 5 and 22 kHz the FE
+//! receptance carries the sleeper reflections (±35 % about any smooth reference), so a
+//! taper there leaks 3 % at 7 kHz (f_max = 10 kHz, the former default) to 5 % (20 kHz);
+//! above 22 kHz the residual of the mass reference is smooth and small, and the kernel
+//! reproduces the receptance within 0.07 % up to 9.5 kHz (over a sleeper; test
+//! `track_green_function_reproduces_receptance_and_is_causal`).
+//!
+//! Every load and every response the kernels need lies in a window of the rail around the
+//! bay; the rest of the track is condensed onto it per frequency
+//! ([`crate::fe::BandMatrix::solve_window`]), so a frequency costs about one band
+//! factorisation whatever the number of phases.
 //!
 //! `h_0 > 0` (the hat of the current sample extends back one step), so the contact
 //! equation at each step is implicit in the current force; it is solved by a safeguarded
@@ -72,7 +87,7 @@ impl Default for GreenSettings {
     fn default() -> Self {
         Self {
             positions_per_bay: 24,
-            max_frequency_hz: 10_000.0,
+            max_frequency_hz: 50_000.0,
             track_duration_s: 0.025,
             fft_period_s: 0.100,
         }
@@ -475,23 +490,27 @@ pub fn track_kernels(
             || {
                 (
                     model.band_matrix(),
-                    vec![Complex64::new(0.0, 0.0); model.dof_count()],
+                    vec![Complex64::new(0.0, 0.0); nw * n_pos],
                 )
             },
             |(d, b), k| {
                 let omega = 2.0 * std::f64::consts::PI * k as f64 * df;
                 model.assemble(omega, d);
-                if !d.factorize() {
-                    return None;
-                }
-                let mut out = Vec::with_capacity(n_pos * nw);
-                for &x in &x0 {
-                    b.fill(Complex64::new(0.0, 0.0));
+                // All phases at once (row-major: b[(dof − w0)·n_pos + j]); every load and
+                // every response needed lies in the window, so the rest of the track is
+                // condensed onto it.
+                b.fill(Complex64::new(0.0, 0.0));
+                for (j, &x) in x0.iter().enumerate() {
                     for (dof, w) in model.point_weights(x) {
-                        b[dof] += w;
+                        b[(dof - w0) * n_pos + j] += w;
                     }
-                    d.solve(b);
-                    out.extend_from_slice(&b[w0..w0 + nw]);
+                }
+                let x = d.solve_window(w0..w0 + nw, b, n_pos)?;
+                let mut out = vec![Complex64::new(0.0, 0.0); n_pos * nw];
+                for r in 0..nw {
+                    for j in 0..n_pos {
+                        out[j * nw + r] = x[r * n_pos + j];
+                    }
                 }
                 Some(out)
             },
@@ -544,24 +563,22 @@ pub fn track_kernels(
                         .map(|&(dof, w)| w * spectra[k][j * nw + dof - w0])
                         .sum()
                 };
-                // Causal reference: a spring–damper 1/(k_s + iωc) with the static stiffness and
-                // the damping that matches the FE point receptance at 0.85·f_max (there the
-                // rail acts nearly as the dashpot 2√(κGA·ρA) of its shear waves). Its
-                // band-limited part is replaced below by its exact causal kernel, which
-                // removes the step at t = 0 that the band limit would smear into negative
-                // time; only the residual is band-limited.
+                // Causal reference (module docs): its band-limited part is replaced below
+                // by its exact kernel; only the residual is band-limited.
                 let stat = point(0).re;
                 let k_ref = 1.0 / stat;
-                let w_fit = 2.0 * std::f64::consts::PI * k_fit as f64 * df;
-                let c_fit = -1.0 / (w_fit * point(k_fit).im);
-                let c_ref = if c_fit.is_finite() && c_fit > 0.0 {
-                    c_fit
-                } else {
-                    c_shear
-                };
+                let (c_ref, m_ref) = fit_reference(
+                    &point,
+                    k_ref,
+                    k_fit,
+                    n_freq,
+                    df,
+                    settings.max_frequency_hz,
+                    c_shear,
+                );
                 let reference = |k: usize| {
                     let w = 2.0 * std::f64::consts::PI * k as f64 * df;
-                    1.0 / Complex64::new(k_ref, w * c_ref)
+                    1.0 / Complex64::new(k_ref - w * w * m_ref, w * c_ref)
                 };
                 let mut ifft_real = |spec: &dyn Fn(usize) -> Complex64, out: &mut [f64]| {
                     buf.fill(Complex64::new(0.0, 0.0));
@@ -588,7 +605,7 @@ pub fn track_kernels(
                 }
                 let mut ref_bl = vec![0.0; len];
                 ifft_real(&reference, &mut ref_bl);
-                let ref_exact = spring_damper_kernel(k_ref, c_ref, dt, len);
+                let ref_exact = sdof_kernel(k_ref, c_ref, m_ref, dt, len);
                 let kernel: Vec<f64> = (0..len)
                     .map(|m| {
                         let x = x0[j] + speed * dt * m as f64;
@@ -644,4 +661,97 @@ pub fn spring_damper_kernel(k: f64, c: f64, dt: f64, len: usize) -> Vec<f64> {
             }
         })
         .collect()
+}
+
+/// First-order-hold kernel of `1/(k + iωc − ω²m)`: for `m > 0` the exact discretisation
+/// of one mode with `ω₀² = k/m`, `2ζω₀ = c/m`, shape `1/√m` ([`ModalFilter`], any
+/// damping ratio); `m = 0` is [`spring_damper_kernel`].
+pub fn sdof_kernel(k: f64, c: f64, m: f64, dt: f64, len: usize) -> Vec<f64> {
+    if m <= 0.0 {
+        return spring_damper_kernel(k, c, dt, len);
+    }
+    let mode = Mode {
+        omega: (k / m).sqrt(),
+        two_zeta_omega: c / m,
+        shape_contact: 1.0 / m.sqrt(),
+        shape_axle_box: 0.0,
+    };
+    Wheelset { modes: vec![mode] }
+        .discretise(dt)
+        .contact_kernel(len)
+}
+
+/// Chooses the causal reference split off the FE point receptance `α` before band-limiting
+/// (see the module docs): the spring–damper `1/(k + iωc)`, `c = −1/(ω Im α)` at the fit
+/// frequency, or the spring–damper–mass `1/(k + iωc − ω²m)` through the complex `α` at the
+/// fit frequency (`k + iωc − ω²m = 1/α`, used only if `m, c > 0`), whichever leaves the
+/// smaller residual energy `Σ |α − α_ref|²` in the taper band `[0.7 f_max, f_max]` —
+/// the residual there is what the band limit smears into negative time.
+fn fit_reference(
+    point: &dyn Fn(usize) -> Complex64,
+    k_ref: f64,
+    k_fit: usize,
+    n_freq: usize,
+    df: f64,
+    f_max: f64,
+    c_fallback: f64,
+) -> (f64, f64) {
+    let w_fit = 2.0 * std::f64::consts::PI * k_fit as f64 * df;
+    let a_fit = point(k_fit);
+    let c_sd = -1.0 / (w_fit * a_fit.im);
+    let c_sd = if c_sd.is_finite() && c_sd > 0.0 {
+        c_sd
+    } else {
+        c_fallback
+    };
+    let z = 1.0 / a_fit;
+    let (c_m, m) = (z.im / w_fit, (k_ref - z.re) / (w_fit * w_fit));
+    let candidates = [(c_sd, 0.0), (c_m, m)];
+    let k0 = ((0.7 * f_max / df).ceil() as usize).min(n_freq - 1);
+    let residual = |(c, m): (f64, f64)| -> f64 {
+        (k0..n_freq)
+            .map(|k| {
+                let w = 2.0 * std::f64::consts::PI * k as f64 * df;
+                (point(k) - 1.0 / Complex64::new(k_ref - w * w * m, w * c)).norm_sqr()
+            })
+            .sum()
+    };
+    candidates
+        .into_iter()
+        .filter(|&(c, m)| c.is_finite() && c > 0.0 && m.is_finite() && m >= 0.0)
+        .map(|cm| (residual(cm), cm))
+        .fold(
+            (f64::INFINITY, (c_sd, 0.0)),
+            |b, e| if e.0 < b.0 { e } else { b },
+        )
+        .1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Truth: the receptance `1/(k + iωc − ω²m)` (closed form) against the transform of the
+    /// kernel divided by the hat spectrum `sinc²(π f dt)`, for the heavily overdamped
+    /// spring–damper–mass the track reference takes (ζ ≈ 60), and for `m = 0`; within
+    /// 0.1 % from 20 Hz to 9.5 kHz (the aliases of the 100 kHz sampling are below 2e-4).
+    #[test]
+    fn reference_kernels_match_their_receptance() {
+        let dt = 1e-5;
+        for (k, c, m) in [(2.44e8, 2.5e6, 1.5), (2.44e8, 3.3e5, 0.0)] {
+            let h = sdof_kernel(k, c, m, dt, 200_000);
+            for f in [20.0, 300.0, 1000.0, 4000.0, 9500.0] {
+                let w = 2.0 * std::f64::consts::PI * f;
+                let exact = 1.0 / Complex64::new(k - w * w * m, w * c);
+                let s: Complex64 = h
+                    .iter()
+                    .enumerate()
+                    .map(|(n, &v)| v * Complex64::from_polar(1.0, -w * dt * n as f64))
+                    .sum();
+                let got = s / sinc(std::f64::consts::PI * f * dt).powi(2);
+                let e = (got - exact).norm() / exact.norm();
+                assert!(e < 1e-3, "k {k} c {c} m {m}, {f} Hz: {:.3} %", e * 100.0);
+            }
+        }
+    }
 }

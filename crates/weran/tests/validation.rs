@@ -225,26 +225,30 @@ fn dtft(h: &[f64], f: f64, dt: f64) -> Complex64 {
     s / (x.sin() / x).powi(2)
 }
 
-/// Truth: the FE point receptance (direct frequency-domain solve, independent of the
-/// FFT grid) against the transform of the fixed-point track kernel (v = 0) at frequencies
-/// off the FFT grid: within 1 % from 20 Hz to 4 kHz (the band of the squat responses, whose
-/// ABA and force spectra lie mostly below 2 kHz), within 3 % from 4 to 7 kHz (the bottom of
-/// the band-edge taper, where the band-limited residual loses its acausal part), for a
-/// kernel kept long enough (160 ms) that the lightly damped pinned-pinned ringing has
-/// decayed; the 25 ms kernel used in the passages is reported (its effect on the peak
+/// Truth: the FE point receptance (direct frequency-domain solve of the whole track,
+/// independent of the FFT grid and of the window condensation the kernels use) against
+/// the transform of the fixed-point track kernel (v = 0) over a sleeper, at frequencies off
+/// the FFT grid: within 1 % (spec) from 20 Hz to 9.5 kHz. That is the band used: the ABA
+/// is recorded at 20 kHz behind an anti-alias filter at 0.45·fs = 9 kHz, its spectrum and
+/// spectrogram (the detector's) reach 10 kHz, and the wheelset table has modes up to
+/// 9.8 kHz. The kernel is kept for 160 ms so that the lightly damped pinned-pinned ringing
+/// has decayed over the sleeper (the mode's node). At mid-span, the antinode, the FE rail
+/// (no material damping) rings far longer than any kept kernel near its pinned-pinned
+/// frequencies; that error is one of truncation, not of the transform, and is reported
+/// only. The 25 ms kernel used in the passages is reported too (its effect on the peak
 /// force is bounded by `truncation_tail_and_run_in_change_peak_force_little`). Causality:
-/// the kernel used is causal by construction (samples at t < 0 are not kept); what the band
-/// limit would have put before the impulse — the last 10 % of the FFT period, i.e. t < 0 —
-/// holds less than 0.1 % of the kernel's energy (its largest sample is reported).
+/// the kernel used is causal by construction (samples at t < 0 are not kept); what the
+/// band limit would have put before the impulse — the last 10 % of the FFT period, i.e.
+/// t < 0 — holds less than 0.1 % of the kernel's energy (its largest sample is reported).
 #[test]
 fn track_green_function_reproduces_receptance_and_is_causal() {
     let p = TrackParams::default();
     let tm = TrackModel::new(&p);
     let dt = 1e-5;
-    let x = tm.x_of_phase(0.0);
-    let worst = |st: &GreenSettings, freqs: &[f64]| {
+    let worst = |st: &GreenSettings, xi: f64, freqs: &[f64]| {
         let k = track_kernels(&tm, st, dt, 0.0).expect("kernels");
-        let h = k.kernel(0);
+        let x = tm.x_of_phase(xi);
+        let h = k.kernel((xi * st.positions_per_bay as f64).round() as usize);
         freqs
             .iter()
             .map(|&f| {
@@ -259,35 +263,28 @@ fn track_green_function_reproduces_receptance_and_is_causal() {
         fft_period_s: 0.64,
         ..GreenSettings::default()
     };
-    let low = [
-        20.0, 63.0, 150.0, 401.0, 603.0, 1003.0, 1067.0, 1501.0, 2503.0, 4001.0,
-    ];
-    let high = [4501.0, 5503.0, 6007.0, 7001.0];
-    let (e_low, f_low) = worst(&long, &low);
-    let (e_high, f_high) = worst(&long, &high);
-    let (e_used, f_used) = worst(
-        &GreenSettings {
-            positions_per_bay: 10,
-            ..GreenSettings::default()
-        },
-        &low,
-    );
-    println!(
-        "track Green's function vs receptance (160 ms kernel): worst {:.3} % at {f_low} Hz below 4 kHz, {:.3} % at {f_high} Hz in 4-7 kHz; 25 ms kernel: {:.3} % at {f_used} Hz",
-        e_low * 100.0,
-        e_high * 100.0,
-        e_used * 100.0
-    );
-    assert!(e_low < 0.01);
-    assert!(e_high < 0.03);
-    // Causality: the full FFT period; the last 10 % is t < 0.
-    let st = GreenSettings {
+    let used = GreenSettings {
         positions_per_bay: 10,
         ..GreenSettings::default()
     };
+    let band = [
+        20.0, 63.0, 150.0, 401.0, 603.0, 1003.0, 1067.0, 1501.0, 2503.0, 4001.0, 4501.0, 5503.0,
+        6007.0, 7001.0, 8003.0, 9001.0, 9501.0,
+    ];
+    let (e_band, f_band) = worst(&long, 0.0, &band);
+    let (e_mid, f_mid) = worst(&long, 0.5, &band);
+    let (e_used, f_used) = worst(&used, 0.0, &band);
+    println!(
+        "track Green's function vs receptance, 20 Hz - 9.5 kHz, 160 ms kernel: over a sleeper worst {:.3} % at {f_band} Hz, mid-span {:.3} % at {f_mid} Hz; 25 ms kernel over a sleeper: {:.3} % at {f_used} Hz",
+        e_band * 100.0,
+        e_mid * 100.0,
+        e_used * 100.0
+    );
+    assert!(e_band < 0.01);
+    // Causality: the full FFT period; the last 10 % is t < 0.
     let full = GreenSettings {
-        track_duration_s: st.fft_period_s,
-        ..st
+        track_duration_s: used.fft_period_s,
+        ..used
     };
     let kf = track_kernels(&tm, &full, dt, 0.0).expect("kernels");
     let hf = kf.kernel(0);
