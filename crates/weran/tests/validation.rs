@@ -463,23 +463,52 @@ struct AbaFeatures {
     first_peak: f64,
     /// Its width at half height, ms.
     first_width_ms: f64,
+    /// Duration of the positive lobe that holds the first peak (the impact response, from
+    /// the upward to the downward zero crossing, interpolated between samples), ms.
+    lobe_ms: f64,
+    /// Largest ABA within that lobe, m/s².
+    lobe_max: f64,
 }
 
-fn aba_features(s: &Simulation) -> AbaFeatures {
-    let r = &s.recorded;
-    let a = &r.aba_m_per_s2;
+/// [`AbaFeatures`] of an ABA series sampled at `rate_hz`.
+fn peak_features(a: &[f64], rate_hz: f64) -> AbaFeatures {
+    let ms = |samples: f64| samples / rate_hz * 1e3;
     let i = argmax(a);
     let peak = a[i];
     let dip = argmin(&a[..i]);
     let first = (dip + 1..a.len() - 1)
         .find(|&k| a[k] > 0.25 * peak && a[k] >= a[k - 1] && a[k] >= a[k + 1])
         .unwrap_or(i);
+    let (mut lo, mut hi) = (first, first);
+    while lo > 0 && a[lo - 1] > 0.0 {
+        lo -= 1;
+    }
+    while hi + 1 < a.len() && a[hi + 1] > 0.0 {
+        hi += 1;
+    }
+    let left = if lo > 0 {
+        lo as f64 - a[lo] / (a[lo] - a[lo - 1])
+    } else {
+        0.0
+    };
+    let right = if hi + 1 < a.len() {
+        hi as f64 + a[hi] / (a[hi] - a[hi + 1])
+    } else {
+        hi as f64
+    };
     AbaFeatures {
         peak,
-        width_ms: width_at_half(a, i) / r.sample_rate_hz * 1e3,
+        width_ms: ms(width_at_half(a, i)),
         first_peak: a[first],
-        first_width_ms: width_at_half(a, first) / r.sample_rate_hz * 1e3,
+        first_width_ms: ms(width_at_half(a, first)),
+        lobe_ms: ms(right - left),
+        lobe_max: a[lo..=hi].iter().fold(f64::MIN, |m, &v| m.max(v)),
     }
+}
+
+/// [`AbaFeatures`] of the recorded (20 kHz) ABA.
+fn aba_features(s: &Simulation) -> AbaFeatures {
+    peak_features(&s.recorded.aba_m_per_s2, s.recorded.sample_rate_hz)
 }
 
 /// Frequencies (Hz) of the `n` largest local maxima of the ABA spectrum in 100 Hz … 5 kHz.
@@ -547,49 +576,107 @@ fn squat_diameter_grows_peak_and_width_not_frequency() {
     }
 }
 
-/// Truth: the seed paper §4.3 (Fig. 4b) — softer pads give a higher first ABA peak
-/// (55 → 135 → 400 MN/m, squat 0.5 mm × 50 mm); "narrower" is checked on the first peak of
-/// the contact force, which drives the ABA. The ABA first-peak widths are reported: in this
-/// model they stay within one 20 kHz sample of each other, their shape being set by the
-/// (assumed) wheelset mode table. 800 MN/m is reported.
+/// Truth: the seed paper §4.3 (Fig. 4b) — "the softer the pads, the higher and narrower
+/// the first peak in the ABA time series" (55 → 135 → 400 MN/m, squat 0.5 mm × 50 mm;
+/// 800 MN/m reported). The first peak is the impact response after the unloading dip
+/// (§4.2): the first local maximum of the ABA after the dip.
+///
+/// Checked: the first ABA peak is higher for softer pads, at 50 mm and, for robustness,
+/// at 40 and 60 mm; the contact force, which drives the ABA, has a higher and narrower
+/// peak (width at half height). NOT reproduced, and therefore not asserted: a narrower
+/// first ABA peak. Evidence (measured when this test was written; the run prints them):
+/// * at 50 mm the width at half height of the first ABA peak is 0.271 / 0.258 / 0.241 ms
+///   (55 / 135 / 400; 800: 0.365) at 20 kHz and 0.268 / 0.253 / 0.236 ms at the 100 kHz
+///   simulation rate — not a sampling effect: the peak is one lobe of the wheelset's
+///   flexible-mode response (≈ 0.25 ms whatever the pads; 40 mm: 0.249 / 0.236 / 0.193,
+///   60 mm: 0.289 / 0.279 / 0.297);
+/// * the impact lobe (zero crossing to zero crossing, the "first major positive lobe")
+///   lasts 1.115 / 1.122 / 1.208 ms (800: 1.248) at 50 mm, narrower for softer pads, but
+///   it holds a second, larger maximum ~0.6 ms after the impact (190 / 181 / 194 m/s²,
+///   800: 231) and the measure is not robust: at 40 mm the dip between the two maxima
+///   crosses zero for the soft pads only (0.566 / 0.539 / 1.118 ms), at 60 mm
+///   1.134 / 1.136 / 1.192 ms;
+/// * low-passing the ABA (0.5 or 1 kHz) makes the first peak *lower* for 135 than for
+///   400 MN/m (1 kHz: 112 / 100 / 120 m/s²);
+/// * raising the damping of every axle-coupled mode of the table to ζ ≥ 0.01 (≥ 0.02)
+///   gives first-peak widths of 0.275 / 0.262 / 0.247 ms (0.282 / 0.268 / 0.254 ms):
+///   still narrowest for the stiffest pads;
+/// * with the rigid wheelset (ABA = (F − Q)/m) both trends hold: first peak 113 / 92 /
+///   59 m/s², impact lobe 0.965 / 1.086 / 1.996 ms; with the table but only the rigid
+///   body and the modes below 1 kHz coupled to the axle box, too: 136 / 115 / 86 m/s²,
+///   width 0.826 / 0.909 / 1.272 ms (800: 157 m/s², 1.022 ms); keeping the 1.2 kHz mode's
+///   coupling brings the width back to 0.321 / 0.310 / 0.315 ms, a lobe of that mode.
+///
+/// So the width of the first ABA peak is set by the flexible modes of the default table,
+/// above all the 1.2 kHz axle-bending mode, whose shapes and damping are assumed (only
+/// the 244 Hz and ≈ 1.2 kHz frequencies come from the seed; the BA093 FE modes are not
+/// published). The table's `Σ φ_c φ_ab` is 2.06·10⁻³ 1/kg, 1.86 × the rigid body's 1/m:
+/// the axle box answers a tread impact at the same instant with that acceleration, which
+/// a real wheelset, with the wheel (0.47 m radius) and part of the axle between the two
+/// points, does not (waves take time to cross it; a complete modal set sums to ≈ 0 there).
+/// The first peak then follows the force at the instant of impact (higher for softer
+/// pads) and lasts as long as the modal sum takes to dephase (≈ 0.25 ms). At 800 MN/m
+/// the trends end: the first ABA peak and the force peak rise again (50 mm: 120.6 vs
+/// 114.1 m/s², 126.0 vs 113.1 kN) while the force peak narrows (1.35 vs 1.93 ms).
 #[test]
 fn softer_pads_give_higher_narrower_first_peak() {
-    let runs: Vec<(f64, Simulation)> = [55.0, 135.0, 400.0, 800.0]
-        .iter()
-        .map(|&k| (k, run(&squat_scenario(0.5, 50.0, k))))
-        .collect();
-    let feats: Vec<(f64, AbaFeatures, f64, f64)> = runs
-        .iter()
-        .map(|(k, s)| {
-            let i = argmax(&s.force_n);
-            let w = width_at_half(&s.force_n, i) * s.dt_s * 1e3;
-            (*k, aba_features(s), s.force_n[i], w)
-        })
-        .collect();
-    for (k, f, fp, fw) in &feats {
-        println!(
-            "pads {k} MN/m: first ABA peak {:.1} m/s², width {:.2} ms (largest ABA {:.1} m/s²); force peak {:.1} kN, width {:.2} ms",
-            f.first_peak,
-            f.first_width_ms,
-            f.peak,
-            fp / 1e3,
-            fw
-        );
-    }
-    for pair in feats[..3].windows(2) {
-        let (soft, stiff) = (&pair[0], &pair[1]);
-        assert!(
-            soft.1.first_peak > stiff.1.first_peak,
-            "softer pads must give a higher first ABA peak"
-        );
-        assert!(
-            soft.2 > stiff.2,
-            "softer pads must give a higher force peak"
-        );
-        assert!(
-            soft.3 < stiff.3,
-            "softer pads must give a narrower force peak"
-        );
+    let table = ModeTable::smw_like();
+    let instantaneous = 1.0 / table.unsprung_mass_per_wheel_kg
+        + table
+            .modes
+            .iter()
+            .map(|m| m.shape_contact_per_sqrt_kg * m.shape_axle_box_per_sqrt_kg)
+            .sum::<f64>();
+    println!(
+        "default table: instantaneous transfer contact force → axle-box acceleration Σ φ_c φ_ab = {instantaneous:.3e} 1/kg = {:.2} × the rigid body's 1/m",
+        instantaneous * table.unsprung_mass_per_wheel_kg
+    );
+    let pads = [55.0, 135.0, 400.0, 800.0];
+    // The force checks at the seed's 50 mm (the first diameter) only.
+    for (n, d) in [50.0, 40.0, 60.0].into_iter().enumerate() {
+        let runs: Vec<(f64, Simulation)> = pads
+            .iter()
+            .map(|&k| (k, run(&squat_scenario(0.5, d, k))))
+            .collect();
+        let feats: Vec<(f64, AbaFeatures, f64, f64)> = runs
+            .iter()
+            .map(|(k, s)| {
+                let i = argmax(&s.force_n);
+                let w = width_at_half(&s.force_n, i) * s.dt_s * 1e3;
+                (*k, aba_features(s), s.force_n[i], w)
+            })
+            .collect();
+        for ((k, f, fp, fw), (_, s)) in feats.iter().zip(&runs) {
+            let full = peak_features(&s.aba_m_per_s2, 1.0 / s.dt_s);
+            println!(
+                "{d} mm, pads {k} MN/m: first ABA peak {:.1} m/s², width {:.3} ms ({:.3} ms at the simulation rate); impact lobe {:.3} ms, its largest ABA {:.1} m/s²; largest ABA {:.1} m/s²; force peak {:.1} kN, width {:.2} ms",
+                f.first_peak,
+                f.first_width_ms,
+                full.first_width_ms,
+                f.lobe_ms,
+                f.lobe_max,
+                f.peak,
+                fp / 1e3,
+                fw
+            );
+        }
+        for pair in feats[..3].windows(2) {
+            let (soft, stiff) = (&pair[0], &pair[1]);
+            assert!(
+                soft.1.first_peak > stiff.1.first_peak,
+                "{d} mm: softer pads must give a higher first ABA peak"
+            );
+            if n == 0 {
+                assert!(
+                    soft.2 > stiff.2,
+                    "softer pads must give a higher force peak"
+                );
+                assert!(
+                    soft.3 < stiff.3,
+                    "softer pads must give a narrower force peak"
+                );
+            }
+        }
     }
 }
 
