@@ -198,6 +198,28 @@ pub fn wav_bytes(
     rate: u32,
     data: &[f64],
 ) -> Vec<u8> {
+    let n_frames = data.len() / usize::from(channels.max(1));
+    let mut out = Vec::with_capacity(data.len() * format.bytes() + 80);
+    let c = usize::from(channels);
+    write_wav(&mut out, format, extensible, channels, rate, n_frames, |f, ch| {
+        data[f * c + ch]
+    })
+    .unwrap_or_default();
+    out
+}
+
+/// Streams a RIFF/WAVE file of `n_frames` frames to `w`; `sample(frame, channel)` gives
+/// each value in WAV units (PCM full scale = 1; PCM values are rounded and clipped).
+#[allow(clippy::cast_possible_truncation)]
+pub fn write_wav<W: std::io::Write>(
+    w: &mut W,
+    format: SampleFormat,
+    extensible: bool,
+    channels: u16,
+    rate: u32,
+    n_frames: usize,
+    mut sample: impl FnMut(usize, usize) -> f64,
+) -> std::io::Result<()> {
     let bps = format.bytes() as u16;
     let align = channels * bps;
     let (code, bits) = match format {
@@ -218,40 +240,51 @@ pub fn wav_bytes(
         fmt.extend_from_slice(&code.to_le_bytes());
         fmt.extend_from_slice(&[0, 0, 0, 0, 0x10, 0, 0x80, 0, 0, 0xAA, 0, 0x38, 0x9B, 0x71]);
     }
-    let mut body = Vec::new();
-    for &v in data {
-        match format {
-            SampleFormat::Float32 => body.extend_from_slice(&(v as f32).to_le_bytes()),
-            SampleFormat::Pcm16 => body.extend_from_slice(
-                &((v * 32_768.0).round().clamp(-32_768.0, 32_767.0) as i16).to_le_bytes(),
-            ),
-            SampleFormat::Pcm24 => {
-                let q = (v * 8_388_608.0).round().clamp(-8_388_608.0, 8_388_607.0) as i32;
-                body.extend_from_slice(&q.to_le_bytes()[..3]);
+    let body_len = n_frames as u64 * u64::from(align);
+    let body_len = u32::try_from(body_len).map_err(|_| {
+        std::io::Error::new(std::io::ErrorKind::InvalidInput, "WAV data beyond 4 GiB")
+    })?;
+    let mut head = Vec::with_capacity(80);
+    head.extend_from_slice(b"RIFF");
+    head.extend_from_slice(&((4 + 8 + fmt.len() + 8 + 4 + 8) as u32 + body_len).to_le_bytes());
+    head.extend_from_slice(b"WAVE");
+    head.extend_from_slice(b"fmt ");
+    head.extend_from_slice(&(fmt.len() as u32).to_le_bytes());
+    head.extend_from_slice(&fmt);
+    // An unknown chunk before the data, which readers must skip.
+    head.extend_from_slice(b"LIST");
+    head.extend_from_slice(&4u32.to_le_bytes());
+    head.extend_from_slice(b"INFO");
+    head.extend_from_slice(b"data");
+    head.extend_from_slice(&body_len.to_le_bytes());
+    w.write_all(&head)?;
+    let mut body = Vec::with_capacity(64 * 1024);
+    for f in 0..n_frames {
+        for ch in 0..usize::from(channels) {
+            let v = sample(f, ch);
+            match format {
+                SampleFormat::Float32 => body.extend_from_slice(&(v as f32).to_le_bytes()),
+                SampleFormat::Pcm16 => body.extend_from_slice(
+                    &((v * 32_768.0).round().clamp(-32_768.0, 32_767.0) as i16).to_le_bytes(),
+                ),
+                SampleFormat::Pcm24 => {
+                    let q = (v * 8_388_608.0).round().clamp(-8_388_608.0, 8_388_607.0) as i32;
+                    body.extend_from_slice(&q.to_le_bytes()[..3]);
+                }
+                SampleFormat::Pcm32 => body.extend_from_slice(
+                    &((v * 2_147_483_648.0)
+                        .round()
+                        .clamp(-2_147_483_648.0, 2_147_483_647.0) as i32)
+                        .to_le_bytes(),
+                ),
             }
-            SampleFormat::Pcm32 => body.extend_from_slice(
-                &((v * 2_147_483_648.0)
-                    .round()
-                    .clamp(-2_147_483_648.0, 2_147_483_647.0) as i32)
-                    .to_le_bytes(),
-            ),
+        }
+        if body.len() >= 60 * 1024 {
+            w.write_all(&body)?;
+            body.clear();
         }
     }
-    let mut out = Vec::with_capacity(body.len() + 80);
-    out.extend_from_slice(b"RIFF");
-    out.extend_from_slice(&((4 + 8 + fmt.len() + 8 + 8 + 8 + body.len()) as u32).to_le_bytes());
-    out.extend_from_slice(b"WAVE");
-    out.extend_from_slice(b"fmt ");
-    out.extend_from_slice(&(fmt.len() as u32).to_le_bytes());
-    out.extend_from_slice(&fmt);
-    // An unknown chunk before the data, which readers must skip.
-    out.extend_from_slice(b"LIST");
-    out.extend_from_slice(&4u32.to_le_bytes());
-    out.extend_from_slice(b"INFO");
-    out.extend_from_slice(b"data");
-    out.extend_from_slice(&(body.len() as u32).to_le_bytes());
-    out.extend_from_slice(&body);
-    out
+    w.write_all(&body)
 }
 
 /// A tar entry for [`ustar`]: path, type flag (`b'0'` file, `b'5'` dir,

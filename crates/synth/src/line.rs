@@ -1,0 +1,346 @@
+//! The simulated line section: track sections, the sleeper layout, both rails' roughness
+//! and the defects, in the section coordinate `s` (m from the section start, increasing
+//! with km). Built once per campaign; every run drives over the same line.
+
+use bundle::Rail;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use weran::surface::ISO3095_LIMIT;
+use weran::track::TrackParams;
+
+use crate::campaign::Campaign;
+use crate::roughness::{LevelEnvelope, PROFILE_DX_M, RoughnessProfile, synthesize};
+use crate::{SynthError, stream_seed};
+
+/// Margin of the line model beyond the farthest axle position, m.
+const MARGIN_M: f64 = 10.0;
+
+/// One track section, SI.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Section {
+    /// Start, m.
+    pub start_m: f64,
+    /// Track parameters (pad stiffness and mean sleeper spacing from the campaign, the
+    /// rest the seed paper's defaults).
+    pub track: TrackParams,
+}
+
+/// A defect's geometry, SI.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Shape {
+    /// Squat (seed Eq. 1).
+    Squat {
+        /// Depth, m.
+        depth_m: f64,
+        /// Length along the rail, m.
+        length_m: f64,
+        /// Width across, m.
+        width_m: f64,
+        /// Lateral offset of the centre, m.
+        lateral_m: f64,
+    },
+    /// Dipped insulated joint.
+    Joint {
+        /// Gap, m.
+        gap_m: f64,
+        /// Dip angle, rad.
+        dip_angle_rad: f64,
+        /// Dip length each side, m.
+        dip_length_m: f64,
+    },
+    /// Weld hump (height > 0) or dip.
+    Weld {
+        /// Peak height, m.
+        height_m: f64,
+        /// Length, m.
+        length_m: f64,
+    },
+}
+
+impl Shape {
+    /// Length of rail the shape occupies, m.
+    pub fn extent_m(&self) -> f64 {
+        match *self {
+            Shape::Squat { length_m, .. } | Shape::Weld { length_m, .. } => length_m,
+            Shape::Joint { dip_length_m, .. } => 2.0 * dip_length_m,
+        }
+    }
+}
+
+/// A defect on one rail with its growth per run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Defect {
+    /// Identifier in `defects.csv`.
+    pub id: String,
+    /// Centre, m.
+    pub position_m: f64,
+    /// Rail.
+    pub rail: Rail,
+    /// Geometry in the first run.
+    pub shape: Shape,
+    /// Squat depth added per run, m.
+    pub depth_growth_m: f64,
+    /// Squat length added per run, m.
+    pub length_growth_m: f64,
+}
+
+impl Defect {
+    /// Geometry in run `k` (0-based).
+    pub fn shape_in_run(&self, k: usize) -> Shape {
+        match self.shape {
+            Shape::Squat {
+                depth_m,
+                length_m,
+                width_m,
+                lateral_m,
+            } => Shape::Squat {
+                depth_m: depth_m + k as f64 * self.depth_growth_m,
+                length_m: length_m + k as f64 * self.length_growth_m,
+                width_m,
+                lateral_m,
+            },
+            other => other,
+        }
+    }
+}
+
+/// Squat severity class written to `defects.csv`, from the depth (our labelling
+/// convention for synthetic data): light below 0.3 mm, moderate below 0.7 mm, else severe.
+pub fn squat_severity(depth_m: f64) -> &'static str {
+    if depth_m < 0.3e-3 {
+        "light"
+    } else if depth_m < 0.7e-3 {
+        "moderate"
+    } else {
+        "severe"
+    }
+}
+
+/// The line: sections, sleepers, rails, defects.
+#[derive(Debug, Clone)]
+pub struct Line {
+    /// Section length, m.
+    pub length_m: f64,
+    /// Track sections by start.
+    pub sections: Vec<Section>,
+    /// Sleeper positions, ascending, m.
+    pub sleepers_m: Vec<f64>,
+    /// Roughness of the left and right rail.
+    pub roughness: [RoughnessProfile; 2],
+    /// Defects, sorted by position.
+    pub defects: Vec<Defect>,
+}
+
+/// Index of a rail in [`Line::roughness`].
+pub fn rail_index(r: Rail) -> usize {
+    match r {
+        Rail::Left => 0,
+        Rail::Right => 1,
+    }
+}
+
+impl Line {
+    /// Builds the line of a validated campaign.
+    pub fn build(c: &Campaign) -> Result<Self, SynthError> {
+        let lead = c.runs.iter().map(|r| r.lead_m).fold(0.0, f64::max) + 2.0;
+        let (s0, s1) = (-lead - MARGIN_M, c.length_m + lead + MARGIN_M);
+        let sections: Vec<Section> = c
+            .track_sections
+            .iter()
+            .map(|t| Section {
+                start_m: t.start_m,
+                track: TrackParams {
+                    pad_stiffness_n_per_m: t.pad_stiffness_mn_per_m * 1e6,
+                    sleeper_spacing_m: t.sleeper_spacing_m,
+                    ..TrackParams::default()
+                },
+            })
+            .collect();
+        // Sleepers: each bay its section's spacing plus a seeded jitter (clamped at 3σ).
+        let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(c.seed, "sleepers", 0));
+        let sigma = c.sleeper_spacing_jitter_mm * 1e-3;
+        let mut sleepers_m = vec![s0];
+        let mut x = s0;
+        while x < s1 {
+            let ls = section_at(&sections, x).track.sleeper_spacing_m;
+            let j = (gauss(&mut rng) * sigma).clamp(-3.0 * sigma, 3.0 * sigma);
+            x += ls + j;
+            sleepers_m.push(x);
+        }
+        let bands: Vec<(f64, f64)> = match &c.roughness.spectrum {
+            Some(b) => b
+                .iter()
+                .map(|b| (b.wavelength_mm * 1e-3, b.level_db + c.roughness.offset_db))
+                .collect(),
+            None => ISO3095_LIMIT
+                .iter()
+                .map(|&(l, db)| (l, db + c.roughness.offset_db))
+                .collect(),
+        };
+        let n = ((s1 - s0) / PROFILE_DX_M).ceil() as usize + 1;
+        let roughness = [0u64, 1].map(|r| {
+            let env = LevelEnvelope::new(
+                stream_seed(c.seed, "roughness-level", r),
+                s0,
+                s1 - s0,
+                c.roughness.level_variation_length_m,
+                c.roughness.level_variation_db,
+            );
+            synthesize(
+                &bands,
+                stream_seed(c.seed, "roughness", r),
+                s0,
+                n,
+                Some(&env),
+            )
+        });
+        Ok(Self {
+            length_m: c.length_m,
+            sections,
+            sleepers_m,
+            roughness,
+            defects: place_defects(c)?,
+        })
+    }
+
+    /// Index of the section containing `s`.
+    pub fn section_index(&self, s: f64) -> usize {
+        self.sections
+            .partition_point(|t| t.start_m <= s)
+            .saturating_sub(1)
+    }
+
+    /// Bay phase at `s` seen in the direction of travel: fraction of the bay from the
+    /// sleeper the wheel passed last (`forward`: towards increasing s).
+    pub fn bay_phase(&self, s: f64, forward: bool) -> f64 {
+        let k = self
+            .sleepers_m
+            .partition_point(|&x| x <= s)
+            .clamp(1, self.sleepers_m.len() - 1);
+        let (a, b) = (self.sleepers_m[k - 1], self.sleepers_m[k]);
+        let phi = ((s - a) / (b - a)).clamp(0.0, 1.0);
+        if forward { phi } else { 1.0 - phi }
+    }
+}
+
+fn section_at(sections: &[Section], s: f64) -> &Section {
+    let i = sections
+        .partition_point(|t| t.start_m <= s)
+        .saturating_sub(1);
+    &sections[i]
+}
+
+/// A standard normal variate (Box–Muller).
+pub fn gauss(rng: &mut impl Rng) -> f64 {
+    let u1: f64 = rng.random_range(f64::MIN_POSITIVE..1.0);
+    let u2: f64 = rng.random_range(0.0..1.0);
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
+
+fn place_defects(c: &Campaign) -> Result<Vec<Defect>, SynthError> {
+    let mut out = Vec::new();
+    for (i, s) in c.squats.iter().enumerate() {
+        out.push(Defect {
+            id: s.id.clone().unwrap_or_else(|| format!("S{:03}", i + 1)),
+            position_m: s.position_m,
+            rail: s.rail,
+            shape: Shape::Squat {
+                depth_m: s.depth_mm * 1e-3,
+                length_m: s.length_mm * 1e-3,
+                width_m: s.width_mm * 1e-3,
+                lateral_m: s.lateral_offset_mm * 1e-3,
+            },
+            depth_growth_m: s.depth_growth_mm_per_run * 1e-3,
+            length_growth_m: s.length_growth_mm_per_run * 1e-3,
+        });
+    }
+    for (i, j) in c.joints.iter().enumerate() {
+        let id = j.id.clone().unwrap_or_else(|| format!("J{:03}", i + 1));
+        for (rail, suffix) in [(Rail::Left, "L"), (Rail::Right, "R")] {
+            out.push(Defect {
+                id: format!("{id}{suffix}"),
+                position_m: j.position_m,
+                rail,
+                shape: Shape::Joint {
+                    gap_m: j.gap_mm * 1e-3,
+                    dip_angle_rad: j.dip_angle_mrad * 1e-3,
+                    dip_length_m: j.dip_length_m,
+                },
+                depth_growth_m: 0.0,
+                length_growth_m: 0.0,
+            });
+        }
+    }
+    for (i, w) in c.welds.iter().enumerate() {
+        out.push(Defect {
+            id: w.id.clone().unwrap_or_else(|| format!("W{:03}", i + 1)),
+            position_m: w.position_m,
+            rail: w.rail,
+            shape: Shape::Weld {
+                height_m: w.height_mm * 1e-3,
+                length_m: w.length_mm * 1e-3,
+            },
+            depth_growth_m: 0.0,
+            length_growth_m: 0.0,
+        });
+    }
+    if let Some(rq) = &c.random_squats {
+        let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(c.seed, "random-squats", 0));
+        let mut placed = 0;
+        let mut tries = 0;
+        let uniform = |rng: &mut ChaCha8Rng, r: [f64; 2]| {
+            if r[1] > r[0] {
+                rng.random_range(r[0]..=r[1])
+            } else {
+                r[0]
+            }
+        };
+        // Kept clear of the section ends by one spacing, and of other defects on the rail.
+        while placed < rq.count && tries < 100 * rq.count + 100 {
+            tries += 1;
+            let pos = rng.random_range(
+                rq.min_spacing_m..=(c.length_m - rq.min_spacing_m).max(rq.min_spacing_m),
+            );
+            let rail = if rng.random_bool(0.5) {
+                Rail::Left
+            } else {
+                Rail::Right
+            };
+            let depth = uniform(&mut rng, rq.depth_mm) * 1e-3;
+            let length = uniform(&mut rng, rq.length_mm) * 1e-3;
+            let width = (length * uniform(&mut rng, rq.width_ratio)).clamp(5e-3, 80e-3);
+            let growth = uniform(&mut rng, rq.depth_growth_mm_per_run) * 1e-3;
+            if out
+                .iter()
+                .any(|d| d.rail == rail && (d.position_m - pos).abs() < rq.min_spacing_m)
+            {
+                continue;
+            }
+            placed += 1;
+            out.push(Defect {
+                id: format!("R{placed:03}"),
+                position_m: pos,
+                rail,
+                shape: Shape::Squat {
+                    depth_m: depth,
+                    length_m: length,
+                    width_m: width,
+                    lateral_m: 0.0,
+                },
+                depth_growth_m: growth,
+                length_growth_m: 0.0,
+            });
+        }
+        if placed < rq.count {
+            return Err(SynthError::Invalid(vec![crate::FieldError {
+                path: "random_squats.count".into(),
+                message: format!(
+                    "only {placed} of {} squats fit {} m apart between the other defects",
+                    rq.count, rq.min_spacing_m
+                ),
+            }]));
+        }
+    }
+    out.sort_by(|a, b| a.position_m.total_cmp(&b.position_m).then(a.id.cmp(&b.id)));
+    Ok(out)
+}
