@@ -116,6 +116,24 @@ pub struct BandMatrix {
     pivots: Vec<usize>,
 }
 
+/// Reusable buffers of [`BandMatrix::solve_window_with`].
+#[derive(Debug, Clone)]
+pub struct WindowScratch {
+    chain: BandMatrix,
+    schur: BandMatrix,
+    coupling: Vec<Complex64>,
+}
+
+impl Default for WindowScratch {
+    fn default() -> Self {
+        Self {
+            chain: BandMatrix::zeros(0, 0, 0),
+            schur: BandMatrix::zeros(0, 0, 0),
+            coupling: Vec::new(),
+        }
+    }
+}
+
 impl BandMatrix {
     /// A zero `n × n` band matrix.
     pub fn zeros(n: usize, kl: usize, ku: usize) -> Self {
@@ -173,23 +191,28 @@ impl BandMatrix {
             self.pivots[k] = p;
             let jmax = (k + self.ku + self.kl).min(n - 1);
             if p != k {
-                for j in k..=jmax {
-                    let (a, b) = (self.slot(k, j), self.slot(p, j));
-                    self.data.swap(a, b);
-                }
+                // Columns k..=jmax of rows k and p, contiguous in each row.
+                let len = jmax - k + 1;
+                let (a, b) = (self.slot(k, k), self.slot(p, k));
+                let (head, tail) = self.data.split_at_mut(b);
+                head[a..a + len].swap_with_slice(&mut tail[..len]);
             }
             let inv = 1.0 / self.data[self.slot(k, k)];
+            // Row k's columns k+1..=jmax and row r's same columns are contiguous in the
+            // row-wise band storage: one slice axpy per eliminated row.
+            let len = jmax - k;
+            let (pivot_rows, below) = self.data.split_at_mut((k + 1) * self.width);
+            let start_k = k * self.width + self.kl + 1;
+            let pivot = &pivot_rows[start_k..start_k + len];
             for r in k + 1..=last {
-                let sr = self.slot(r, k);
-                let f = self.data[sr] * inv;
-                self.data[sr] = f;
+                let base = (r - k - 1) * self.width + (k + self.kl - r);
+                let f = below[base] * inv;
+                below[base] = f;
                 if f.norm_sqr() == 0.0 {
                     continue;
                 }
-                for j in k + 1..=jmax {
-                    let a = self.data[self.slot(k, j)];
-                    let s = self.slot(r, j);
-                    self.data[s] -= f * a;
+                for (x, &a) in below[base + 1..base + 1 + len].iter_mut().zip(pivot) {
+                    *x -= f * a;
                 }
             }
         }
@@ -221,42 +244,68 @@ impl BandMatrix {
         b_window: &[Complex64],
         nrhs: usize,
     ) -> Option<Vec<Complex64>> {
+        let mut scratch = WindowScratch::default();
+        let mut x = b_window.to_vec();
+        self.solve_window_with(window, &mut x, nrhs, &mut scratch)
+            .then_some(x)
+    }
+
+    /// [`BandMatrix::solve_window`] in place (`x` holds `B_W` on entry, `X_W` on exit)
+    /// with reusable buffers; `false` if a block is singular.
+    pub fn solve_window_with(
+        &self,
+        window: std::ops::Range<usize>,
+        x: &mut [Complex64],
+        nrhs: usize,
+        scratch: &mut WindowScratch,
+    ) -> bool {
         let (n, kl, ku) = (self.n, self.kl, self.ku);
         let (w0, w1) = (window.start, window.end);
         let nw = w1 - w0;
-        debug_assert_eq!(b_window.len(), nw * nrhs);
-        let mut s = BandMatrix::zeros(nw, kl, ku);
+        debug_assert_eq!(x.len(), nw * nrhs);
+        let WindowScratch {
+            chain,
+            schur: s,
+            coupling,
+        } = scratch;
+        s.reset(nw, kl, ku);
         for i in w0..w1 {
             for j in i.saturating_sub(kl).max(w0)..=(i + ku).min(w1 - 1) {
                 s.add(i - w0, j - w0, self.get(i, j));
             }
         }
-        // Left chain rows 0..w0; coupling columns w0..w0+ku (rows w0−ku..w0 of the chain).
+        // Left chain rows 0..w0 (same band layout: copy its rows, drop the columns of the
+        // window); coupling columns w0..w0+ku, nonzero in the chain's last ku rows.
         if w0 > 0 {
             let nl = w0;
-            let mut a = BandMatrix::zeros(nl, kl, ku);
-            for i in 0..nl {
-                for j in i.saturating_sub(kl)..=(i + ku).min(nl - 1) {
-                    a.add(i, j, self.get(i, j));
+            (chain.n, chain.kl, chain.ku, chain.width) = (nl, kl, ku, self.width);
+            chain.data.clear();
+            chain.data.extend_from_slice(&self.data[..nl * self.width]);
+            chain.pivots.resize(nl, 0);
+            for i in nl.saturating_sub(ku)..nl {
+                for j in nl..=i + ku {
+                    let slot = chain.slot(i, j);
+                    chain.data[slot] = Complex64::new(0.0, 0.0);
                 }
             }
-            if !a.factorize() {
-                return None;
+            if !chain.factorize() {
+                return false;
             }
             let nc = ku.min(nw);
-            let mut x = vec![Complex64::new(0.0, 0.0); nl * nc];
+            coupling.clear();
+            coupling.resize(nl * nc, Complex64::new(0.0, 0.0));
             for c in 0..nc {
                 for i in nl.saturating_sub(ku)..nl {
-                    x[i * nc + c] = self.get(i, w0 + c);
+                    coupling[i * nc + c] = self.get(i, w0 + c);
                 }
             }
             let first = nl.saturating_sub(ku.max(kl));
-            a.solve_many(&mut x, nc, first, first);
+            chain.solve_many(coupling, nc, first, first);
             for i in w0..(w0 + kl).min(w1) {
                 for c in 0..nc {
                     let mut acc = Complex64::new(0.0, 0.0);
                     for l in first..nl {
-                        acc += self.get(i, l) * x[l * nc + c];
+                        acc += self.get(i, l) * coupling[l * nc + c];
                     }
                     s.add(i - w0, c, -acc);
                 }
@@ -266,41 +315,53 @@ impl BandMatrix {
         // sub- and super-diagonal counts swapped.
         if w1 < n {
             let nr = n - w1;
-            let mut a = BandMatrix::zeros(nr, ku, kl);
+            chain.reset(nr, ku, kl);
             for r in 0..nr {
                 for q in r.saturating_sub(ku)..=(r + kl).min(nr - 1) {
-                    a.add(r, q, self.get(n - 1 - r, n - 1 - q));
+                    chain.add(r, q, self.get(n - 1 - r, n - 1 - q));
                 }
             }
-            if !a.factorize() {
-                return None;
+            if !chain.factorize() {
+                return false;
             }
             let nc = kl.min(nw);
             // Column c couples to window column w1 − 1 − c.
-            let mut y = vec![Complex64::new(0.0, 0.0); nr * nc];
+            coupling.clear();
+            coupling.resize(nr * nc, Complex64::new(0.0, 0.0));
             for c in 0..nc {
                 for r in nr.saturating_sub(kl)..nr {
-                    y[r * nc + c] = self.get(n - 1 - r, w1 - 1 - c);
+                    coupling[r * nc + c] = self.get(n - 1 - r, w1 - 1 - c);
                 }
             }
             let first = nr.saturating_sub(ku.max(kl));
-            a.solve_many(&mut y, nc, first, first);
+            chain.solve_many(coupling, nc, first, first);
             for i in w1.saturating_sub(ku).max(w0)..w1 {
                 for c in 0..nc {
                     let mut acc = Complex64::new(0.0, 0.0);
                     for r in first..nr {
-                        acc += self.get(i, n - 1 - r) * y[r * nc + c];
+                        acc += self.get(i, n - 1 - r) * coupling[r * nc + c];
                     }
                     s.add(i - w0, w1 - 1 - c - w0, -acc);
                 }
             }
         }
         if !s.factorize() {
-            return None;
+            return false;
         }
-        let mut x = b_window.to_vec();
-        s.solve_many(&mut x, nrhs, 0, 0);
-        Some(x)
+        s.solve_many(x, nrhs, 0, 0);
+        true
+    }
+
+    /// Makes this an `n × n` zero matrix with `kl`/`ku` diagonals, keeping the allocation.
+    fn reset(&mut self, n: usize, kl: usize, ku: usize) {
+        self.n = n;
+        self.kl = kl;
+        self.ku = ku;
+        self.width = 2 * kl + ku + 1;
+        self.data.clear();
+        self.data.resize(n * self.width, Complex64::new(0.0, 0.0));
+        self.pivots.clear();
+        self.pivots.resize(n, 0);
     }
 
     /// Solves `A X = B` in place for `nrhs` right-hand sides after

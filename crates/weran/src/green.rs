@@ -67,6 +67,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::WeranError;
+use crate::fe::WindowScratch;
 use crate::track::{TrackModel, TrackParams};
 use crate::wheelset::{ModalFilter, Mode, Wheelset};
 
@@ -491,9 +492,10 @@ pub fn track_kernels(
                 (
                     model.band_matrix(),
                     vec![Complex64::new(0.0, 0.0); nw * n_pos],
+                    WindowScratch::default(),
                 )
             },
-            |(d, b), k| {
+            |(d, b, scratch), k| {
                 let omega = 2.0 * std::f64::consts::PI * k as f64 * df;
                 model.assemble(omega, d);
                 // All phases at once (row-major: b[(dof − w0)·n_pos + j]); every load and
@@ -505,11 +507,13 @@ pub fn track_kernels(
                         b[(dof - w0) * n_pos + j] += w;
                     }
                 }
-                let x = d.solve_window(w0..w0 + nw, b, n_pos)?;
+                if !d.solve_window_with(w0..w0 + nw, b, n_pos, scratch) {
+                    return None;
+                }
                 let mut out = vec![Complex64::new(0.0, 0.0); n_pos * nw];
                 for r in 0..nw {
                     for j in 0..n_pos {
-                        out[j * nw + r] = x[r * n_pos + j];
+                        out[j * nw + r] = b[r * n_pos + j];
                     }
                 }
                 Some(out)
