@@ -32,10 +32,13 @@
 //! receptance at `0.85·f_max`; the one that leaves less residual in the taper band is
 //! used (`fit_reference`). Why the band reaches 50 kHz: between 5 and 22 kHz the FE
 //! receptance carries the sleeper reflections (±35 % about any smooth reference), so a
-//! taper there leaks 3 % at 7 kHz (f_max = 10 kHz, the former default) to 5 % (20 kHz);
-//! above 22 kHz the residual of the mass reference is smooth and small, and the kernel
-//! reproduces the receptance within 0.07 % up to 9.5 kHz (over a sleeper; test
-//! `track_green_function_reproduces_receptance_and_is_causal`).
+//! taper there leaks: at 7 kHz the kernel missed the receptance by 2.9 % with
+//! f_max = 10 kHz (the former default) and by 6.7 % with 20 kHz. Above 22 kHz the
+//! residual of the mass reference is smooth and small: with f_max = 50 kHz the kernel
+//! reproduces the receptance over a sleeper within 0.08 % from 4 to 9.5 kHz and 0.26 %
+//! from 20 Hz up (at 1067 Hz, where the 160 ms kernel of the test
+//! `track_green_function_reproduces_receptance_and_is_causal` truncates the ringing of
+//! the pinned-pinned mode).
 //!
 //! Every load and every response the kernels need lies in a window of the rail around the
 //! bay; the rest of the track is condensed onto it per frequency
