@@ -18,7 +18,7 @@
 
 use std::collections::BTreeMap;
 use std::io::{self, Read, Seek, SeekFrom};
-use std::sync::Arc;
+use std::sync::{Arc, mpsc};
 
 use blob::{BlobStore, BlobWriter};
 use bundle::store::{EnvelopeBuilder, MinMax};
@@ -207,8 +207,21 @@ struct SpectroStream {
     rows: u64,
 }
 
-/// Per-channel conversion state.
-struct ChannelOut {
+/// Samples handed to a channel thread per message.
+const BATCH_SAMPLES: usize = 1 << 16;
+
+/// One channel's conversion: sample blob, envelope pyramid and spectrogram pyramid.
+/// Channels are independent, so each runs on its own thread ([`ChannelConv::run`])
+/// while the validating thread decodes and hashes the WAV: the STFT, by far the
+/// largest cost, spreads over the cores.
+struct ChannelConv {
+    rt: Handle,
+    blobs: BlobStore,
+    prefix: String,
+    ch: usize,
+    stft: Arc<Stft<f32>>,
+    scratch: StftScratch<f32>,
+    db: DbScale,
     samples: Out,
     env1: Out,
     /// Levels >= 2 are small (1/256 of the samples and less): kept in memory.
@@ -216,6 +229,22 @@ struct ChannelOut {
     envelope: EnvelopeBuilder,
     spec0: Out,
     spectro: SpectroStream,
+}
+
+/// What the validating thread tells a channel thread. A channel closed without
+/// `Finish` (rejection, failure, cancellation) aborts the channel's writers.
+enum ChannelMsg {
+    Samples(Vec<f32>),
+    /// The bundle is valid: commit every blob.
+    Finish,
+}
+
+fn open_out(rt: &Handle, blobs: &BlobStore, key: &str) -> io::Result<Out> {
+    let w = rt.block_on(blobs.writer(key)).map_err(io::Error::other)?;
+    Ok(Out {
+        writer: Some(w),
+        buf: Vec::with_capacity(WRITE_CHUNK),
+    })
 }
 
 /// Stores one envelope entry: level 1 streams to its blob, higher levels (small)
@@ -238,158 +267,118 @@ fn emit_envelope(
     Ok(())
 }
 
-struct Converter {
-    rt: Handle,
-    blobs: BlobStore,
-    prefix: String,
-    stft: Stft<f32>,
-    scratch: StftScratch<f32>,
-    db: DbScale,
-    channels: Vec<ChannelOut>,
-    written: u64,
-}
-
-impl Converter {
-    fn new(rt: Handle, blobs: BlobStore, prefix: String, sample_rate_hz: f64) -> io::Result<Self> {
-        let stft = Stft::new(StftParams::tiles(sample_rate_hz))
-            .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e.to_string()))?;
-        let scratch = stft.make_scratch();
-        let db = DbScale::new(1.0, layout::DB_MIN)
-            .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e.to_string()))?;
+impl ChannelConv {
+    fn new(
+        rt: Handle,
+        blobs: BlobStore,
+        prefix: String,
+        ch: usize,
+        stft: Arc<Stft<f32>>,
+        db: DbScale,
+    ) -> io::Result<Self> {
+        let n_bins = stft.n_bins();
         Ok(Self {
+            samples: open_out(&rt, &blobs, &layout::sample_key(&prefix, ch))?,
+            env1: open_out(&rt, &blobs, &layout::envelope_key(&prefix, ch, 1))?,
+            spec0: open_out(&rt, &blobs, &layout::spectro_key(&prefix, ch, 0))?,
+            env_high: Vec::new(),
+            envelope: EnvelopeBuilder::new(),
+            spectro: SpectroStream {
+                pending: Vec::new(),
+                power: vec![0.0; n_bins],
+                group_max: vec![0.0; n_bins],
+                in_group: 0,
+                rows: 0,
+            },
+            scratch: stft.make_scratch(),
             rt,
             blobs,
             prefix,
+            ch,
             stft,
-            scratch,
             db,
-            channels: Vec::new(),
-            written: 0,
         })
     }
 
-    fn open(&self, key: String) -> io::Result<Out> {
-        let w = self
-            .rt
-            .block_on(self.blobs.writer(&key))
-            .map_err(io::Error::other)?;
-        Ok(Out {
-            writer: Some(w),
-            buf: Vec::with_capacity(WRITE_CHUNK),
-        })
-    }
-
-    fn channel(&mut self, ch: usize) -> io::Result<&mut ChannelOut> {
-        while self.channels.len() <= ch {
-            let i = self.channels.len();
-            let n_bins = self.stft.n_bins();
-            let c = ChannelOut {
-                samples: self.open(layout::sample_key(&self.prefix, i))?,
-                env1: self.open(layout::envelope_key(&self.prefix, i, 1))?,
-                env_high: Vec::new(),
-                envelope: EnvelopeBuilder::new(),
-                spec0: self.open(layout::spectro_key(&self.prefix, i, 0))?,
-                spectro: SpectroStream {
-                    pending: Vec::new(),
-                    power: vec![0.0; n_bins],
-                    group_max: vec![0.0; n_bins],
-                    in_group: 0,
-                    rows: 0,
-                },
-            };
-            self.channels.push(c);
-        }
-        Ok(&mut self.channels[ch])
-    }
-
-    fn push(&mut self, ch: usize, samples: &[f32]) -> io::Result<()> {
-        let rt = self.rt.clone();
-        self.channel(ch)?;
-        let Self {
-            channels,
-            stft,
-            scratch,
-            db,
-            ..
-        } = self;
-        let c = &mut channels[ch];
-        let mut bytes = Vec::with_capacity(samples.len() * 4);
-        for s in samples {
-            bytes.extend_from_slice(&s.to_le_bytes());
-        }
-        c.samples.push(&rt, &bytes)?;
-        let ChannelOut {
-            env1,
-            env_high,
-            envelope,
-            spec0,
-            spectro,
-            ..
-        } = c;
-        let mut emit = |level: u32, mm: MinMax| emit_envelope(&rt, env1, env_high, level, mm);
-        envelope.push(samples, &mut emit)?;
-        spectro_push(stft, scratch, db, spectro, spec0, &rt, samples)?;
-        self.written += bytes.len() as u64;
-        Ok(())
-    }
-
-    /// Commits every blob; returns (envelope levels, spectrogram levels) per channel.
-    fn finish(mut self) -> io::Result<Vec<(u32, u32)>> {
-        let rt = self.rt.clone();
-        let mut levels = Vec::new();
-        for (i, mut c) in std::mem::take(&mut self.channels).into_iter().enumerate() {
-            let ChannelOut {
-                env1,
-                env_high,
-                envelope,
-                spec0,
-                spectro,
-                ..
-            } = &mut c;
-            let mut emit = |level: u32, mm: MinMax| emit_envelope(&rt, env1, env_high, level, mm);
-            let n = std::mem::take(envelope).finish(&mut emit)?;
-            if spectro.in_group > 0 {
-                spec0.push(&rt, &quantize_row(&self.db, &spectro.group_max))?;
-                spectro.rows += 1;
-                spectro.in_group = 0;
-            }
-            let rows0 = spectro.rows;
-            for out in [&mut c.samples, &mut c.env1, &mut c.spec0] {
-                out.flush(&rt)?;
-                if let Some(w) = out.writer.take() {
-                    rt.block_on(w.finish()).map_err(io::Error::other)?;
+    /// The thread body: converts batches until `Finish` (then commits) or until the
+    /// sender goes away (then aborts). Returns (envelope levels, spectrogram levels).
+    fn run(mut self, rx: mpsc::Receiver<ChannelMsg>) -> io::Result<(u32, u32)> {
+        loop {
+            match rx.recv() {
+                Ok(ChannelMsg::Samples(x)) => {
+                    if let Err(e) = self.push(&x) {
+                        self.abort();
+                        return Err(e);
+                    }
+                }
+                Ok(ChannelMsg::Finish) => return self.finish(),
+                Err(mpsc::RecvError) => {
+                    self.abort();
+                    return Err(io::Error::other("conversion abandoned"));
                 }
             }
-            for (j, blob) in c.env_high.iter().enumerate() {
-                let key = layout::envelope_key(&self.prefix, i, j as u32 + 2);
-                rt.block_on(self.blobs.put(&key, bytes::Bytes::from(blob.clone())))
-                    .map_err(io::Error::other)?;
-            }
-            let n_frames = self.stft_frames(n);
-            let spec_levels = self.build_spectro_levels(i, rows0, n_frames)?;
-            levels.push((bundle::store::n_levels(n), spec_levels));
         }
-        Ok(levels)
     }
 
-    fn stft_frames(&self, n_samples: u64) -> u64 {
-        let w = self.stft.params().window_len as u64;
-        let hop = self.stft.params().hop as u64;
-        if n_samples < w {
-            0
-        } else {
-            (n_samples - w) / hop + 1
+    fn push(&mut self, samples: &[f32]) -> io::Result<()> {
+        let rt = &self.rt;
+        let out = &mut self.samples;
+        for s in samples {
+            out.buf.extend_from_slice(&s.to_le_bytes());
         }
+        if out.buf.len() >= WRITE_CHUNK {
+            out.flush(rt)?;
+        }
+        let (env1, env_high) = (&mut self.env1, &mut self.env_high);
+        let mut emit = |level: u32, mm: MinMax| emit_envelope(rt, env1, env_high, level, mm);
+        self.envelope.push(samples, &mut emit)?;
+        spectro_push(
+            &self.stft,
+            &mut self.scratch,
+            &self.db,
+            &mut self.spectro,
+            &mut self.spec0,
+            rt,
+            samples,
+        )
+    }
+
+    /// Commits every blob of the channel.
+    fn finish(mut self) -> io::Result<(u32, u32)> {
+        let rt = self.rt.clone();
+        let (env1, env_high) = (&mut self.env1, &mut self.env_high);
+        let mut emit = |level: u32, mm: MinMax| emit_envelope(&rt, env1, env_high, level, mm);
+        let n = std::mem::take(&mut self.envelope).finish(&mut emit)?;
+        let s = &mut self.spectro;
+        if s.in_group > 0 {
+            self.spec0.push(&rt, &quantize_row(&self.db, &s.group_max))?;
+            s.rows += 1;
+            s.in_group = 0;
+        }
+        let rows0 = s.rows;
+        for out in [&mut self.samples, &mut self.env1, &mut self.spec0] {
+            out.flush(&rt)?;
+            if let Some(w) = out.writer.take() {
+                rt.block_on(w.finish()).map_err(io::Error::other)?;
+            }
+        }
+        for (j, blob) in std::mem::take(&mut self.env_high).into_iter().enumerate() {
+            let key = layout::envelope_key(&self.prefix, self.ch, j as u32 + 2);
+            rt.block_on(self.blobs.put(&key, bytes::Bytes::from(blob)))
+                .map_err(io::Error::other)?;
+        }
+        let spec_levels = self.build_spectro_levels(rows0, stft_frames(&self.stft, n))?;
+        Ok((bundle::store::n_levels(n), spec_levels))
     }
 
     /// Levels 1.. from level 0 by pairwise max of rows, one level in memory at a time.
-    fn build_spectro_levels(&self, ch: usize, rows0: u64, n_frames: u64) -> io::Result<u32> {
+    fn build_spectro_levels(&self, rows0: u64, n_frames: u64) -> io::Result<u32> {
         let want = layout::n_levels(n_frames);
         if want <= 1 || rows0 <= 1 {
             return Ok(1);
         }
         let n_bins = self.stft.n_bins();
-        let key0 = layout::spectro_key(&self.prefix, ch, 0);
+        let key0 = layout::spectro_key(&self.prefix, self.ch, 0);
         let mut prev = self
             .rt
             .block_on(self.blobs.get(&key0))
@@ -403,7 +392,7 @@ impl Converter {
                     (0..n_bins).map(move |j| a[j].max(b.get(j).copied().unwrap_or(0)))
                 })
                 .collect();
-            let key = layout::spectro_key(&self.prefix, ch, k);
+            let key = layout::spectro_key(&self.prefix, self.ch, k);
             self.rt
                 .block_on(self.blobs.put(&key, bytes::Bytes::from(next.clone())))
                 .map_err(io::Error::other)?;
@@ -412,16 +401,128 @@ impl Converter {
         Ok(want)
     }
 
-    /// Leaves nothing in the store: aborts every open writer.
-    fn abort(mut self) {
-        let rt = self.rt.clone();
-        for c in std::mem::take(&mut self.channels) {
-            for out in [c.samples, c.env1, c.spec0] {
-                if let Some(w) = out.writer {
-                    let _ = rt.block_on(w.abort());
-                }
+    /// Leaves nothing of the open writers in the store.
+    fn abort(self) {
+        for out in [self.samples, self.env1, self.spec0] {
+            if let Some(w) = out.writer {
+                let _ = self.rt.block_on(w.abort());
             }
         }
+    }
+}
+
+fn stft_frames(stft: &Stft<f32>, n_samples: u64) -> u64 {
+    let w = stft.params().window_len as u64;
+    let hop = stft.params().hop as u64;
+    if n_samples < w {
+        0
+    } else {
+        (n_samples - w) / hop + 1
+    }
+}
+
+/// A channel thread as the validating thread sees it.
+struct Lane {
+    tx: mpsc::SyncSender<ChannelMsg>,
+    batch: Vec<f32>,
+    thread: std::thread::JoinHandle<io::Result<(u32, u32)>>,
+}
+
+fn join(thread: std::thread::JoinHandle<io::Result<(u32, u32)>>) -> io::Result<(u32, u32)> {
+    thread
+        .join()
+        .unwrap_or_else(|_| Err(io::Error::other("channel conversion thread panicked")))
+}
+
+/// The validation sink's side of the conversion: batches each channel's samples
+/// and hands them to the channel's thread.
+struct Converter {
+    rt: Handle,
+    blobs: BlobStore,
+    prefix: String,
+    stft: Arc<Stft<f32>>,
+    db: DbScale,
+    lanes: Vec<Lane>,
+}
+
+impl Converter {
+    fn new(rt: Handle, blobs: BlobStore, prefix: String, sample_rate_hz: f64) -> io::Result<Self> {
+        let stft = Stft::new(StftParams::tiles(sample_rate_hz))
+            .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e.to_string()))?;
+        let db = DbScale::new(1.0, layout::DB_MIN)
+            .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e.to_string()))?;
+        Ok(Self {
+            rt,
+            blobs,
+            prefix,
+            stft: Arc::new(stft),
+            db,
+            lanes: Vec::new(),
+        })
+    }
+
+    fn lane(&mut self, ch: usize) -> io::Result<&mut Lane> {
+        while self.lanes.len() <= ch {
+            let i = self.lanes.len();
+            let conv = ChannelConv::new(
+                self.rt.clone(),
+                self.blobs.clone(),
+                self.prefix.clone(),
+                i,
+                self.stft.clone(),
+                self.db,
+            )?;
+            // Two batches in flight per channel bound the memory.
+            let (tx, rx) = mpsc::sync_channel(2);
+            let thread = std::thread::Builder::new()
+                .name(format!("ingest-ch{i}"))
+                .spawn(move || conv.run(rx))?;
+            self.lanes.push(Lane {
+                tx,
+                batch: Vec::with_capacity(BATCH_SAMPLES),
+                thread,
+            });
+        }
+        Ok(&mut self.lanes[ch])
+    }
+
+    fn push(&mut self, ch: usize, samples: &[f32]) -> io::Result<()> {
+        let lane = self.lane(ch)?;
+        lane.batch.extend_from_slice(samples);
+        if lane.batch.len() >= BATCH_SAMPLES {
+            let full = std::mem::replace(&mut lane.batch, Vec::with_capacity(BATCH_SAMPLES));
+            // A closed channel means the thread stopped on an error; `abort` reports it.
+            lane.tx
+                .send(ChannelMsg::Samples(full))
+                .map_err(|_| io::Error::other(format!("channel {ch}: conversion stopped")))?;
+        }
+        Ok(())
+    }
+
+    /// Commits every blob; returns (envelope levels, spectrogram levels) per channel.
+    fn finish(self) -> io::Result<Vec<(u32, u32)>> {
+        let mut sent = Ok(());
+        for lane in &self.lanes {
+            let rest = ChannelMsg::Samples(lane.batch.clone());
+            if lane.tx.send(rest).and(lane.tx.send(ChannelMsg::Finish)).is_err() {
+                sent = Err(io::Error::other("a channel conversion stopped"));
+            }
+        }
+        let results: Vec<io::Result<(u32, u32)>> =
+            self.lanes.into_iter().map(|l| join(l.thread)).collect();
+        sent?;
+        results.into_iter().collect()
+    }
+
+    /// Stops every channel thread, which aborts its writers; returns the first
+    /// error a thread stopped with (the cause of a failed sink), if any.
+    fn abort(self) -> Option<String> {
+        let threads: Vec<_> = self.lanes.into_iter().map(|l| l.thread).collect();
+        threads
+            .into_iter()
+            .filter_map(|t| join(t).err())
+            .map(|e| e.to_string())
+            .find(|e| e != "conversion abandoned")
     }
 
     /// Every key this conversion may have written (for deletion of a duplicate).
@@ -573,26 +674,17 @@ fn validate_and_convert(
             Ok(Verdict::Rejected { errors })
         }
         Err(BundleError::Sink(e)) => {
-            if let Some(c) = conv {
-                c.abort();
-            }
+            let cause = conv.and_then(Converter::abort);
             if cancel.is_set() {
                 Err(JobFailure::Stopped)
             } else {
                 Err(JobFailure::Retryable(format!(
                     "ingest: {}",
-                    sink_error.unwrap_or_else(|| e.to_string())
+                    cause.or(sink_error).unwrap_or_else(|| e.to_string())
                 )))
             }
         }
     }
-}
-
-fn label<T: serde::Serialize>(v: &T) -> String {
-    serde_json::to_value(v)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_owned))
-        .unwrap_or_default()
 }
 
 fn new_trip(
@@ -610,7 +702,7 @@ fn new_trip(
         vehicle: b.trip.vehicle.clone(),
         recorded_at,
         sample_rate_hz: i32::try_from(b.trip.sample_rate_hz).unwrap_or(i32::MAX),
-        orientation: label(&b.trip.orientation),
+        orientation: trips::wire_name(&b.trip.orientation),
         n_frames: i64::try_from(b.n_frames).unwrap_or(i64::MAX),
         duration_s: b.duration_s,
         blob_prefix: prefix.to_owned(),
@@ -627,8 +719,8 @@ fn new_trip(
                 trips::NewChannel {
                     name: c.name.clone(),
                     axle: i32::try_from(c.axle).unwrap_or(i32::MAX),
-                    side: label(&c.side),
-                    axis: label(&c.axis),
+                    side: trips::wire_name(&c.side),
+                    axis: trips::wire_name(&c.axis),
                     offset_m: c.offset_m,
                     scale: c.scale,
                     envelope_levels: i32::try_from(env).unwrap_or(0),
@@ -636,34 +728,12 @@ fn new_trip(
                 }
             })
             .collect(),
-        positions: b
-            .fixes
-            .iter()
-            .map(|f| trips::PositionRow {
-                t_s: f.t_s,
-                line: f.line.clone(),
-                chainage_m: f.chainage_m,
-                speed_m_s: f.speed_m_s,
-                track: f.track.clone(),
-                lat_deg: f.lat_deg,
-                lon_deg: f.lon_deg,
-            })
-            .collect(),
+        positions: b.fixes.iter().map(trips::PositionRow::from).collect(),
         defects: b
             .defects
             .iter()
             .flatten()
-            .map(|d| trips::DefectRow {
-                defect_id: d.id.clone(),
-                line: d.line.clone(),
-                chainage_m: d.chainage_m,
-                rail: label(&d.rail),
-                kind: label(&d.kind),
-                severity: d.severity.as_ref().map(label),
-                depth_m: d.depth_m,
-                length_m: d.length_m,
-                width_m: d.width_m,
-            })
+            .map(trips::DefectRow::from)
             .collect(),
     }
 }

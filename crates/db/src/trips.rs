@@ -403,6 +403,44 @@ pub struct DefectRow {
     pub width_m: Option<f64>,
 }
 
+/// The wire name of a `bundle` enum (its serde name, e.g. `insulated_joint`), as stored.
+pub fn wire_name<T: serde::Serialize>(v: &T) -> String {
+    serde_json::to_value(v)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_owned))
+        .unwrap_or_default()
+}
+
+impl From<&bundle::Fix> for PositionRow {
+    fn from(f: &bundle::Fix) -> Self {
+        Self {
+            t_s: f.t_s,
+            line: f.line.clone(),
+            chainage_m: f.chainage_m,
+            speed_m_s: f.speed_m_s,
+            track: f.track.clone(),
+            lat_deg: f.lat_deg,
+            lon_deg: f.lon_deg,
+        }
+    }
+}
+
+impl From<&bundle::Defect> for DefectRow {
+    fn from(d: &bundle::Defect) -> Self {
+        Self {
+            defect_id: d.id.clone(),
+            line: d.line.clone(),
+            chainage_m: d.chainage_m,
+            rail: wire_name(&d.rail),
+            kind: wire_name(&d.kind),
+            severity: d.severity.as_ref().map(wire_name),
+            depth_m: d.depth_m,
+            length_m: d.length_m,
+            width_m: d.width_m,
+        }
+    }
+}
+
 /// Everything a new trip is made of.
 #[derive(Debug, Clone)]
 pub struct NewTrip {
@@ -672,4 +710,50 @@ pub async fn count_uploads(conn: impl PgExecutor<'_>) -> Result<i64, DbError> {
         .fetch_one(conn)
         .await?;
     Ok(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The rows carry the values of the CSV text (the spec's example rows), in SI.
+    #[test]
+    fn rows_from_parsed_bundle_files() {
+        let mut w = Vec::new();
+        let csv = "id,line,km,rail,kind,severity,depth_mm,length_mm,width_mm\n\
+                   A,5510,12.8031,right,squat,severe,1.1,48,40\n\
+                   J1,5510,13.5000,left,insulated_joint,,,,\n";
+        let d: Vec<DefectRow> = bundle::parse_defects(csv.as_bytes(), &mut w)
+            .expect("spec example parses")
+            .iter()
+            .map(DefectRow::from)
+            .collect();
+        let close = |a: Option<f64>, b: f64| a.is_some_and(|a| (a - b).abs() < 1e-9);
+        assert_eq!(d.len(), 2);
+        assert_eq!(
+            (d[0].defect_id.as_str(), d[0].line.as_str()),
+            ("A", "5510")
+        );
+        assert!((d[0].chainage_m - 12_803.1).abs() < 1e-6);
+        assert_eq!((d[0].rail.as_str(), d[0].kind.as_str()), ("right", "squat"));
+        assert_eq!(d[0].severity.as_deref(), Some("severe"));
+        assert!(close(d[0].depth_m, 0.0011) && close(d[0].length_m, 0.048));
+        assert!(close(d[0].width_m, 0.040));
+        assert_eq!((d[1].rail.as_str(), d[1].kind.as_str()), ("left", "insulated_joint"));
+        assert_eq!((d[1].severity.clone(), d[1].depth_m), (None, None));
+
+        let pos = "t_s,line,km,speed_kmh,track,lat,lon\n0.000,5510,12.3450,79.2,1,48.1612,11.5263\n\
+                   0.100,5510,12.3472,79.2,,,\n";
+        let p: Vec<PositionRow> = bundle::parse_positions(pos.as_bytes(), &mut w)
+            .expect("spec example parses")
+            .iter()
+            .map(PositionRow::from)
+            .collect();
+        assert_eq!(p.len(), 2);
+        assert!((p[0].chainage_m - 12_345.0).abs() < 1e-6 && (p[1].t_s - 0.1).abs() < 1e-12);
+        assert!((p[0].speed_m_s - 22.0).abs() < 1e-9, "79.2 km/h = 22 m/s");
+        assert_eq!((p[0].track.as_deref(), p[1].track.as_deref()), (Some("1"), None));
+        assert!(close(p[0].lat_deg, 48.1612) && close(p[0].lon_deg, 11.5263));
+        assert_eq!((p[1].lat_deg, p[1].line.as_str()), (None, "5510"));
+    }
 }
