@@ -37,6 +37,7 @@ pub struct AppState {
     pub pool: db::PgPool,
     pub blobs: blob::BlobStore,
     metrics: Arc<metrics::HttpMetrics>,
+    tiles: Arc<tiles::TileCaches>,
 }
 
 impl AppState {
@@ -45,6 +46,7 @@ impl AppState {
             pool,
             blobs,
             metrics: Arc::new(metrics::HttpMetrics::default()),
+            tiles: Arc::default(),
         }
     }
 }

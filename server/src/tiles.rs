@@ -17,7 +17,7 @@
 //! in-memory LRU (by bytes) and in the blob store under `tiles/`.
 
 use std::collections::HashMap;
-use std::sync::{LazyLock, Mutex};
+use std::sync::{Arc, LazyLock, Mutex};
 
 use axum::Json;
 use axum::body::Body;
@@ -29,7 +29,7 @@ use bytes::Bytes;
 use db::trips::{self, ChannelRecord, TripRecord};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
-use signal::{DbScale, Stft, StftParams};
+use signal::{Stft, StftParams};
 use utoipa::ToSchema;
 
 use crate::{ApiError, AppState, ProblemItem};
@@ -39,11 +39,15 @@ pub const TILE_HEIGHT_PX: usize = 256;
 /// Default upper band edge, Hz (the spec's 0–10 kHz, clipped to Nyquist).
 pub const DEFAULT_BAND_HI_HZ: f64 = 10_000.0;
 /// Renderer version: part of every ETag, bumped when the drawing changes.
-const RENDER_VERSION: u32 = 1;
+const RENDER_VERSION: u32 = 2;
 /// Most points a trace returns.
 pub const MAX_TRACE_PX: u64 = 20_000;
 /// Byte budget of the in-memory tile cache.
 const CACHE_BYTES: usize = 64 << 20;
+/// Byte budget of the fine-zoom frame blocks (a 10-minute 6-channel trip needs 72 MB).
+const BLOCK_CACHE_BYTES: usize = 96 << 20;
+/// Frames per block of per-frame row levels: one tile at one frame per pixel.
+const BLOCK_FRAMES: u64 = layout::TILE_WIDTH_PX;
 
 fn bad(location: &str, reason: impl Into<String>) -> ApiError {
     let reason = reason.into();
@@ -72,22 +76,107 @@ fn stft_frames(n_samples: u64) -> u64 {
     }
 }
 
+/// A trip's row and channels, as the tile and trace handlers need them.
+#[derive(Debug)]
+struct TripMeta {
+    trip: TripRecord,
+    channels: Vec<ChannelRecord>,
+}
+
+/// Most trips whose metadata is kept in memory.
+const META_TRIPS: usize = 1024;
+
+/// The tile handlers' memory, one per [`AppState`]: trip metadata (a trip's rows never
+/// change once committed, so a tile needs no query after the first), STFT plans per
+/// sample rate, rendered tiles, and the fine-zoom frame blocks: the image-row levels of
+/// every STFT frame of [`BLOCK_FRAMES`]-frame blocks, computed once and shared by all
+/// fine zoom levels over them (a column at 2^k frames per pixel is the maximum of its
+/// frames' levels), so zooming in on a region does not repeat its FFTs.
+pub struct TileCaches {
+    trips: Mutex<HashMap<i64, Arc<TripMeta>>>,
+    plans: Mutex<HashMap<u64, Arc<Stft<f32>>>>,
+    tiles: Mutex<TileCache>,
+    blocks: Mutex<TileCache>,
+}
+
+impl Default for TileCaches {
+    fn default() -> Self {
+        Self {
+            trips: Mutex::default(),
+            plans: Mutex::default(),
+            tiles: Mutex::new(TileCache::with_budget(CACHE_BYTES)),
+            blocks: Mutex::new(TileCache::with_budget(BLOCK_CACHE_BYTES)),
+        }
+    }
+}
+
+impl std::fmt::Debug for TileCaches {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TileCaches").finish_non_exhaustive()
+    }
+}
+
+impl TileCaches {
+    /// The STFT plan of the tiles at `fs` (planning costs more than a tile's few frames).
+    fn plan(&self, fs: f64) -> Result<Arc<Stft<f32>>, ApiError> {
+        let mut m = self
+            .plans
+            .lock()
+            .map_err(|_| ApiError::Unavailable("tile renderer: plan cache poisoned".into()))?;
+        if let Some(p) = m.get(&fs.to_bits()) {
+            return Ok(p.clone());
+        }
+        let p = Arc::new(
+            Stft::<f32>::new(StftParams::tiles(fs))
+                .map_err(|e| ApiError::Unavailable(format!("tile renderer: {e}")))?,
+        );
+        m.insert(fs.to_bits(), p.clone());
+        Ok(p)
+    }
+}
+
+async fn trip_meta(state: &AppState, trip_id: i64) -> Result<Arc<TripMeta>, ApiError> {
+    let cached = state
+        .tiles
+        .trips
+        .lock()
+        .ok()
+        .and_then(|m| m.get(&trip_id).cloned());
+    if let Some(m) = cached {
+        return Ok(m);
+    }
+    let trip = trips::get_trip(&state.pool, trip_id)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("trip {trip_id}")))?;
+    let channels = trips::trip_channels(&state.pool, trip_id).await?;
+    let meta = Arc::new(TripMeta { trip, channels });
+    if let Ok(mut m) = state.tiles.trips.lock() {
+        if m.len() >= META_TRIPS {
+            // Any entry: a miss costs two queries, not worth an LRU here.
+            if let Some(k) = m.keys().next().copied() {
+                m.remove(&k);
+            }
+        }
+        m.insert(trip_id, meta.clone());
+    }
+    Ok(meta)
+}
+
 async fn trip_channel(
     state: &AppState,
     trip_raw: &str,
     ch_raw: &str,
-) -> Result<(TripRecord, ChannelRecord), ApiError> {
+) -> Result<(Arc<TripMeta>, ChannelRecord), ApiError> {
     let trip_id: i64 = parse_pos(trip_raw, "path.trip")?;
     let ch: i32 = parse_pos(ch_raw, "path.ch")?;
-    let t = trips::get_trip(&state.pool, trip_id)
-        .await?
-        .ok_or_else(|| ApiError::not_found(format!("trip {trip_id}")))?;
-    let c = trips::trip_channels(&state.pool, trip_id)
-        .await?
-        .into_iter()
+    let meta = trip_meta(state, trip_id).await?;
+    let c = meta
+        .channels
+        .iter()
         .find(|c| c.idx == ch)
+        .cloned()
         .ok_or_else(|| ApiError::not_found(format!("trip {trip_id} channel {ch}")))?;
-    Ok((t, c))
+    Ok((meta, c))
 }
 
 /// Tile geometry of a recording.
@@ -237,6 +326,8 @@ struct TileSpec {
     ch: usize,
     prefix: String,
     spectro_levels: u32,
+    stft: Arc<Stft<f32>>,
+    digest: String,
 }
 
 fn parse_band(raw: Option<&str>, nyquist: f64) -> Result<(f64, f64), ApiError> {
@@ -289,15 +380,24 @@ fn immutable(mut r: Response, etag: &str) -> Response {
     r
 }
 
-/// In-memory LRU of rendered tiles, bounded by bytes.
-#[derive(Default)]
+/// In-memory LRU of byte blobs (rendered tiles, frame blocks), bounded by bytes.
 struct TileCache {
     map: HashMap<String, (Bytes, u64)>,
+    budget: usize,
     bytes: usize,
     tick: u64,
 }
 
 impl TileCache {
+    fn with_budget(budget: usize) -> Self {
+        Self {
+            map: HashMap::new(),
+            budget,
+            bytes: 0,
+            tick: 0,
+        }
+    }
+
     fn get(&mut self, k: &str) -> Option<Bytes> {
         self.tick += 1;
         let t = self.tick;
@@ -312,7 +412,7 @@ impl TileCache {
         if let Some(old) = self.map.insert(k, (v, self.tick)) {
             self.bytes -= old.0.len();
         }
-        while self.bytes > CACHE_BYTES {
+        while self.bytes > self.budget {
             let Some(oldest) = self
                 .map
                 .iter()
@@ -328,8 +428,6 @@ impl TileCache {
     }
 }
 
-static CACHE: LazyLock<Mutex<TileCache>> = LazyLock::new(|| Mutex::new(TileCache::default()));
-
 /// One spectrogram tile as PNG.
 #[utoipa::path(get, path = "/api/v1/trips/{trip}/channels/{ch}/tiles/{z}/{x}.png",
     params(("trip" = i64, Path), ("ch" = i32, Path), ("z" = u32, Path), ("x" = String, Path, description = "tile index then .png"),
@@ -343,7 +441,8 @@ pub async fn tile(
     Query(q): Query<TileQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let (t, c) = trip_channel(&state, &trip_raw, &ch_raw).await?;
+    let (meta, c) = trip_channel(&state, &trip_raw, &ch_raw).await?;
+    let t = &meta.trip;
     let z: u32 = parse_pos(&z_raw, "path.z")?;
     let x_str = x_raw
         .strip_suffix(".png")
@@ -380,12 +479,12 @@ pub async fn tile(
         return Ok(immutable(StatusCode::NOT_MODIFIED.into_response(), &etag));
     }
     let cache_key = format!("tiles/{}/{parts}-r{RENDER_VERSION}.png", t.digest);
-    let cached = CACHE.lock().ok().and_then(|mut m| m.get(&cache_key));
+    let cached = state.tiles.tiles.lock().ok().and_then(|mut m| m.get(&cache_key));
     let png = match cached {
         Some(b) => b,
         None => match state.blobs.get(&cache_key).await {
             Ok(b) => {
-                if let Ok(mut m) = CACHE.lock() {
+                if let Ok(mut m) = state.tiles.tiles.lock() {
                     m.put(cache_key.clone(), b.clone());
                 }
                 b
@@ -403,9 +502,11 @@ pub async fn tile(
                     ch: usize::try_from(c.idx).unwrap_or(0),
                     prefix: t.blob_prefix.clone(),
                     spectro_levels: u32::try_from(c.spectro_levels).unwrap_or(0),
+                    stft: state.tiles.plan(fs)?,
+                    digest: t.digest.clone(),
                 };
-                let png = render(&state.blobs, spec).await?;
-                if let Ok(mut m) = CACHE.lock() {
+                let png = render(&state.blobs, &state.tiles, spec).await?;
+                if let Ok(mut m) = state.tiles.tiles.lock() {
                     m.put(cache_key.clone(), png.clone());
                 }
                 let (blobs, key, b) = (state.blobs.clone(), cache_key, png.clone());
@@ -425,12 +526,64 @@ pub async fn tile(
     Ok(immutable(r, &etag))
 }
 
-/// Per-column quantised dB rows (`n_bins` bytes each; `None` beyond the recording).
+/// `layout::quantize_db(DbScale::to_db(p))` for PSD `p` re 1 (m/s²)²/Hz, by table: level
+/// `k` starts at `p_k = 10^((DB_MIN + (k − ½)·DB_STEP)/10)` (round half up, as
+/// `quantize_db`; equal but for rounding exactly at a boundary). The fine-zoom blocks
+/// quantise every row of every frame, so the level is found in O(1) instead of by
+/// `log10`: the top 16 bits of a positive `f32` (exponent and 7 mantissa bits) name a
+/// bucket 2^-7 wide (0.034 dB), narrower than a level (0.5 dB), so a bucket holds at
+/// most one level start and one comparison with it finishes the lookup.
+struct Quantizer {
+    /// `starts[k - 1]` = `p_k`, k = 1..=255.
+    starts: Vec<f64>,
+    /// Level of the smallest value of each bucket.
+    bucket_level: Vec<u8>,
+}
+
+impl Quantizer {
+    #[allow(clippy::cast_possible_truncation)]
+    fn new() -> Self {
+        let starts: Vec<f64> = (1..=255)
+            .map(|k| 10f64.powf((layout::DB_MIN + (f64::from(k) - 0.5) * layout::DB_STEP) / 10.0))
+            .collect();
+        let bucket_level = (0u32..1 << 15)
+            .map(|b| {
+                let lo = f64::from(f32::from_bits(b << 16));
+                starts.partition_point(|&t| t <= lo) as u8
+            })
+            .collect();
+        Self {
+            starts,
+            bucket_level,
+        }
+    }
+
+    fn level(&self, p: f32) -> u8 {
+        // NaN, zero and negative powers sit at the floor, as in quantize_db.
+        if p.is_nan() || p <= 0.0 {
+            return 0;
+        }
+        let q = self.bucket_level[(p.to_bits() >> 16) as usize];
+        match self.starts.get(usize::from(q)) {
+            Some(&next) if f64::from(p) >= next => q + 1,
+            _ => q,
+        }
+    }
+}
+
+static QUANTIZER: LazyLock<Quantizer> = LazyLock::new(Quantizer::new);
+
+/// Per pixel column, the quantised level of each image row (`rows[r]` = the bin range
+/// row `r` shows, maximum over it); `None` beyond the recording. Levels are monotone
+/// in power, so the maximum is taken before quantising (over power) or after (over
+/// stored levels) with the same result.
 async fn columns(
     blobs: &blob::BlobStore,
+    caches: &TileCaches,
     s: &TileSpec,
-    n_bins: usize,
+    rows: Vec<(usize, usize)>,
 ) -> Result<Vec<Option<Vec<u8>>>, ApiError> {
+    let n_bins = s.stft.n_bins();
     let w = layout::TILE_WIDTH_PX;
     let g = layout::frames_per_px(s.n_frames, s.z);
     let col0 = s.x * w;
@@ -443,62 +596,97 @@ async fn columns(
         if k < s.spectro_levels {
             let key = layout::spectro_key(&s.prefix, s.ch, k);
             let row_bytes = n_bins as u64;
-            let rows = layout::rows(s.n_frames, k);
-            let end = (col0 + n_cols).min(rows);
+            let n_rows = layout::rows(s.n_frames, k);
+            let end = (col0 + n_cols).min(n_rows);
             let bytes = blobs
                 .get_range(&key, col0 * row_bytes..end * row_bytes)
                 .await?;
-            for (i, row) in bytes.chunks_exact(n_bins).enumerate() {
-                out[i] = Some(row.to_vec());
+            for (i, col) in bytes.chunks_exact(n_bins).enumerate() {
+                out[i] = Some(
+                    rows.iter()
+                        .map(|&(k0, k1)| col[k0..k1].iter().copied().max().unwrap_or(0))
+                        .collect(),
+                );
             }
             return Ok(out);
         }
     }
-    // Fine zoom: frames from the samples with the shared STFT, max over g frames.
-    let p = StftParams::tiles(s.fs);
-    let (win, hop) = (p.window_len as u64, p.hop as u64);
+    // Fine zoom: per-frame row levels by blocks (cached), max over g frames per column.
     let f0 = col0 * g;
     let f1 = ((col0 + n_cols) * g).min(s.n_frames);
-    let a = f0 * hop;
-    let b = ((f1 - 1) * hop + win).min(s.n_samples);
-    let key = layout::sample_key(&s.prefix, s.ch);
-    let raw = blobs.get_range(&key, a * 4..b * 4).await?;
-    let samples = bundle::store::read_samples(&raw, 0, b - a)
-        .map_err(|e| ApiError::Unavailable(format!("recording store: {e}")))?;
-    let out = tokio::task::spawn_blocking(move || -> Result<Vec<Option<Vec<u8>>>, String> {
-        let stft = Stft::<f32>::new(p).map_err(|e| e.to_string())?;
-        let db = DbScale::new(1.0, layout::DB_MIN).map_err(|e| e.to_string())?;
-        let mut scratch = stft.make_scratch();
-        let mut power = vec![0f32; n_bins];
-        let mut maxp = vec![0f32; n_bins];
-        let mut cols = out;
-        for c in 0..n_cols {
-            let fa = f0 + c * g;
-            let fb = (fa + g).min(f1);
-            for (j, f) in (fa..fb).enumerate() {
-                let at = usize::try_from(f * hop - a).unwrap_or(0);
-                let frame = &samples[at..at + p.window_len];
-                stft.frame_power(frame, &mut power, &mut scratch)
-                    .map_err(|e| e.to_string())?;
-                if j == 0 {
-                    maxp.copy_from_slice(&power);
-                } else {
-                    for (m, &v) in maxp.iter_mut().zip(&power) {
-                        *m = m.max(v);
+    let (b0, b1) = (f0 / BLOCK_FRAMES, f1.div_ceil(BLOCK_FRAMES));
+    let block_key = |b: u64| format!("{}/c{}/b{}-{}/f{b}", s.digest, s.ch, s.lo_hz, s.hi_hz);
+    let mut blocks: Vec<Option<Bytes>> = match caches.blocks.lock() {
+        Ok(mut m) => (b0..b1).map(|b| m.get(&block_key(b))).collect(),
+        Err(_) => vec![None; usize::try_from(b1 - b0).unwrap_or(0)],
+    };
+    let missing: Vec<u64> = (b0..b1)
+        .zip(&blocks)
+        .filter(|(_, v)| v.is_none())
+        .map(|(b, _)| b)
+        .collect();
+    if let (Some(&m0), Some(&m1)) = (missing.first(), missing.last()) {
+        let p = *s.stft.params();
+        let (win, hop) = (p.window_len as u64, p.hop as u64);
+        let fa = m0 * BLOCK_FRAMES;
+        let fb = ((m1 + 1) * BLOCK_FRAMES).min(s.n_frames);
+        let a = fa * hop;
+        let b = ((fb - 1) * hop + win).min(s.n_samples);
+        let key = layout::sample_key(&s.prefix, s.ch);
+        let raw = blobs.get_range(&key, a * 4..b * 4).await?;
+        let samples = bundle::store::read_samples(&raw, 0, b - a)
+            .map_err(|e| ApiError::Unavailable(format!("recording store: {e}")))?;
+        let (stft, todo, n_frames) = (s.stft.clone(), missing.clone(), s.n_frames);
+        let computed = tokio::task::spawn_blocking(move || -> Result<Vec<Bytes>, String> {
+            let quant = &*QUANTIZER;
+            let mut scratch = stft.make_scratch();
+            let mut power = vec![0f32; n_bins];
+            todo.iter()
+                .map(|&blk| {
+                    let fs = blk * BLOCK_FRAMES..((blk + 1) * BLOCK_FRAMES).min(n_frames);
+                    let mut levels = Vec::with_capacity(rows.len() * BLOCK_FRAMES as usize);
+                    for f in fs {
+                        let at = usize::try_from(f * hop - a).unwrap_or(0);
+                        stft.frame_power(&samples[at..at + p.window_len], &mut power, &mut scratch)
+                            .map_err(|e| e.to_string())?;
+                        levels.extend(rows.iter().map(|&(k0, k1)| {
+                            quant.level(power[k0..k1].iter().copied().fold(0.0, f32::max))
+                        }));
                     }
+                    Ok(Bytes::from(levels))
+                })
+                .collect()
+        })
+        .await
+        .map_err(|e| ApiError::Unavailable(format!("tile renderer: {e}")))?
+        .map_err(ApiError::Unavailable)?;
+        if let Ok(mut m) = caches.blocks.lock() {
+            for (&blk, v) in missing.iter().zip(&computed) {
+                m.put(block_key(blk), v.clone());
+            }
+        }
+        for (blk, v) in missing.into_iter().zip(computed) {
+            blocks[usize::try_from(blk - b0).unwrap_or(0)] = Some(v);
+        }
+    }
+    let h = TILE_HEIGHT_PX;
+    for (c, col) in out.iter_mut().enumerate().take(usize::try_from(n_cols).unwrap_or(0)) {
+        let fa = f0 + c as u64 * g;
+        let fb = (fa + g).min(f1);
+        let mut levels = vec![0u8; h];
+        for f in fa..fb {
+            let blk = blocks[usize::try_from(f / BLOCK_FRAMES - b0).unwrap_or(0)]
+                .as_deref()
+                .unwrap_or(&[]);
+            let at = usize::try_from(f % BLOCK_FRAMES).unwrap_or(0) * h;
+            if let Some(frame) = blk.get(at..at + h) {
+                for (m, &v) in levels.iter_mut().zip(frame) {
+                    *m = (*m).max(v);
                 }
             }
-            cols[usize::try_from(c).unwrap_or(0)] = Some(
-                maxp.iter()
-                    .map(|&v| layout::quantize_db(db.to_db(f64::from(v))))
-                    .collect(),
-            );
         }
-        Ok(cols)
-    })
-    .await
-    .map_err(|e| ApiError::Unavailable(format!("tile renderer: {e}")))?
-    .map_err(ApiError::Unavailable)?;
+        *col = Some(levels);
+    }
     Ok(out)
 }
 
@@ -529,38 +717,61 @@ fn row_bins(lo: f64, hi: f64, fs: f64, fft_len: usize, n_bins: usize) -> Vec<(us
         .collect()
 }
 
-async fn render(blobs: &blob::BlobStore, s: TileSpec) -> Result<Bytes, ApiError> {
-    let p = StftParams::tiles(s.fs);
-    let n_bins = p.fft_len / 2 + 1;
-    let cols = columns(blobs, &s, n_bins).await?;
-    let rows = row_bins(s.lo_hz, s.hi_hz, s.fs, p.fft_len, n_bins);
+async fn render(
+    blobs: &blob::BlobStore,
+    caches: &TileCaches,
+    s: TileSpec,
+) -> Result<Bytes, ApiError> {
+    let p = *s.stft.params();
+    let rows = row_bins(s.lo_hz, s.hi_hz, s.fs, p.fft_len, s.stft.n_bins());
+    let cols = columns(blobs, caches, &s, rows).await?;
     let lut = &LUTS[usize::from(s.cmap == ColorMap::Inferno)];
     let w = cols.len();
+    let width = u32::try_from(w).unwrap_or(256);
+    if cols.iter().all(Option::is_some) {
+        // Every pixel is a level: an indexed PNG with the colour map as palette is a
+        // quarter of the RGBA bytes to filter and compress.
+        let mut idx = vec![0u8; w * TILE_HEIGHT_PX];
+        for (c, col) in cols.iter().enumerate() {
+            for (r, &q) in col.iter().flatten().enumerate() {
+                idx[r * w + c] = q;
+            }
+        }
+        return encode_png(&idx, width, Some(lut));
+    }
+    // The recording's last tile: transparent beyond its end.
     let mut rgba = vec![0u8; w * TILE_HEIGHT_PX * 4];
     for (c, col) in cols.iter().enumerate() {
         let Some(col) = col else { continue };
-        for (r, &(k0, k1)) in rows.iter().enumerate() {
-            let q = col[k0..k1].iter().copied().max().unwrap_or(0);
+        for (r, &q) in col.iter().enumerate() {
             let i = (r * w + c) * 4;
             let q = usize::from(q);
             rgba[i..i + 3].copy_from_slice(&lut[3 * q..3 * q + 3]);
             rgba[i + 3] = 255;
         }
     }
-    encode_png(&rgba, u32::try_from(w).unwrap_or(256))
+    encode_png(&rgba, width, None)
 }
 
-fn encode_png(rgba: &[u8], w: u32) -> Result<Bytes, ApiError> {
-    let mut out = Vec::with_capacity(rgba.len() / 2);
+/// A `w` × [`TILE_HEIGHT_PX`] PNG: 8-bit indices into `palette` (256 RGB entries,
+/// opaque), or RGBA when `palette` is `None`.
+fn encode_png(pixels: &[u8], w: u32, palette: Option<&[u8; 768]>) -> Result<Bytes, ApiError> {
+    let mut out = Vec::with_capacity(pixels.len() / 2);
     {
         let mut enc = png::Encoder::new(&mut out, w, TILE_HEIGHT_PX as u32);
-        enc.set_color(png::ColorType::Rgba);
+        match palette {
+            Some(lut) => {
+                enc.set_color(png::ColorType::Indexed);
+                enc.set_palette(&lut[..]);
+            }
+            None => enc.set_color(png::ColorType::Rgba),
+        }
         enc.set_depth(png::BitDepth::Eight);
         enc.set_compression(png::Compression::Fast);
         let mut wr = enc
             .write_header()
             .map_err(|e| ApiError::Unavailable(format!("png: {e}")))?;
-        wr.write_image_data(rgba)
+        wr.write_image_data(pixels)
             .map_err(|e| ApiError::Unavailable(format!("png: {e}")))?;
     }
     Ok(Bytes::from(out))
@@ -621,7 +832,8 @@ pub async fn trace(
     Query(q): Query<TraceQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let (t, c) = trip_channel(&state, &trip_raw, &ch_raw).await?;
+    let (meta, c) = trip_channel(&state, &trip_raw, &ch_raw).await?;
+    let t = &meta.trip;
     let mut errors = Vec::new();
     let mut num = |raw: &Option<String>, loc: &str| -> Option<f64> {
         match raw.as_deref().map(str::parse::<f64>) {
@@ -731,4 +943,34 @@ pub async fn trace(
         })
         .collect();
     Ok(immutable(Json(view).into_response(), &etag))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The table gives the levels of the definition (`log10`, then round), over the
+    /// whole range and beyond, wherever the dB value is not within 1e-9 of a boundary.
+    #[test]
+    fn quantizer_matches_the_log_definition() {
+        let db = signal::DbScale::new(1.0, layout::DB_MIN).expect("scale");
+        let q = Quantizer::new();
+        let mut checked = 0;
+        for i in 0..200_000 {
+            // -100 dB .. +50 dB in irregular steps.
+            let level_db = -100.0 + 150.0 * (f64::from(i) * 0.618_033_988_75).fract();
+            let p = 10f64.powf(level_db / 10.0) as f32;
+            let d = db.to_db(f64::from(p));
+            let frac = ((d - layout::DB_MIN) / layout::DB_STEP).fract();
+            if (frac - 0.5).abs() < 1e-9 {
+                continue;
+            }
+            assert_eq!(q.level(p), layout::quantize_db(d), "p = {p:e} ({d} dB)");
+            checked += 1;
+        }
+        assert!(checked > 199_000);
+        assert_eq!(q.level(0.0), 0);
+        assert_eq!(q.level(f32::NAN), layout::quantize_db(f64::NAN));
+        assert_eq!(q.level(f32::INFINITY), 255);
+    }
 }

@@ -37,15 +37,22 @@ fn lut() -> Vec<[u8; 3]> {
 
 /// Decodes a tile to quantised levels (row-major, 256 × 256) via the inverse LUT.
 fn decode(png_bytes: &[u8]) -> (u32, u32, Vec<Option<u8>>) {
-    let dec = png::Decoder::new(std::io::Cursor::new(png_bytes));
+    let mut dec = png::Decoder::new(std::io::Cursor::new(png_bytes));
+    // Indexed tiles (palette) decode to RGB, tiles with transparency to RGBA.
+    dec.set_transformations(png::Transformations::EXPAND);
     let mut r = dec.read_info().expect("png header");
     let mut buf = vec![0u8; r.output_buffer_size().expect("size")];
     let info = r.next_frame(&mut buf).expect("png data");
+    let bpp = match info.color_type {
+        png::ColorType::Rgb => 3,
+        png::ColorType::Rgba => 4,
+        other => panic!("tile decodes to {other:?}"),
+    };
     let lut = lut();
     let px = buf[..info.buffer_size()]
-        .chunks_exact(4)
+        .chunks_exact(bpp)
         .map(|p| {
-            if p[3] == 0 {
+            if bpp == 4 && p[3] == 0 {
                 return None;
             }
             let (q, _) = lut
