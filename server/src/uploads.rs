@@ -21,7 +21,7 @@ use std::collections::HashMap;
 use std::sync::{LazyLock, Mutex};
 
 use axum::Json;
-use axum::body::Body;
+use axum::body::{Body, Bytes};
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -46,8 +46,6 @@ pub const TUS_VERSION: &str = "1.0.0";
 pub const MAX_UPLOAD_BYTES: u64 = 64 << 30;
 /// An incomplete upload expires this long after its creation.
 pub const UPLOAD_LIFETIME_H: i64 = 72;
-/// Bytes of a PATCH body buffered before a write to the blob part.
-const WRITE_CHUNK: usize = 1 << 20;
 
 const ROLES: [&str; 5] = ["trip", "position", "defects", "wav", "tar"];
 
@@ -207,6 +205,37 @@ fn put_hasher(id: Uuid, offset: i64, h: Sha256) {
 fn drop_hasher(id: Uuid) {
     if let Ok(mut m) = HASHERS.lock() {
         m.remove(&id);
+    }
+}
+
+/// A SHA-256 advanced on a blocking thread: the PATCH loop hands it each body frame
+/// (a reference-counted `Bytes`, no copy), so hashing overlaps receiving and writing.
+struct BackgroundHash {
+    tx: tokio::sync::mpsc::Sender<Bytes>,
+    task: tokio::task::JoinHandle<Sha256>,
+}
+
+impl BackgroundHash {
+    fn start(mut h: Sha256) -> Self {
+        let (tx, mut rx) = tokio::sync::mpsc::channel::<Bytes>(64);
+        let task = tokio::task::spawn_blocking(move || {
+            while let Some(b) = rx.blocking_recv() {
+                h.update(&b);
+            }
+            h
+        });
+        Self { tx, task }
+    }
+
+    async fn update(&self, b: Bytes) {
+        // The receiver lives until `finish`; a failed send shows there as a failed join.
+        let _ = self.tx.send(b).await;
+    }
+
+    /// The state after every frame sent; `None` if the hashing thread failed.
+    async fn finish(self) -> Option<Sha256> {
+        drop(self.tx);
+        self.task.await.ok()
     }
 }
 
@@ -438,10 +467,10 @@ pub async fn patch(
     }
     let room = u.length - u.offset;
     let key = part_key(id, offset);
-    let mut whole = take_hasher(id, offset);
-    let mut part_hash = Sha256::new();
+    // Both hashes run on their own threads beside the receive loop and the blob writes.
+    let whole = take_hasher(id, offset).map(BackgroundHash::start);
+    let part_hash = BackgroundHash::start(Sha256::new());
     let mut writer = state.blobs.writer(&key).await?;
-    let mut buf: Vec<u8> = Vec::with_capacity(WRITE_CHUNK);
     let mut received: i64 = 0;
     let mut stream = body.into_data_stream();
     let mut interrupted = false;
@@ -453,24 +482,31 @@ pub async fn patch(
         received += chunk.len() as i64;
         if received > room {
             let _ = writer.abort().await;
-            if let Some(h) = whole {
-                put_hasher(id, offset, h);
-            }
+            // The whole-file state has taken bytes that are not kept: recomputed later.
+            drop_hasher(id);
             return Err(UploadError::TooLarge(format!(
                 "body exceeds the {room} bytes left of Upload-Length"
             )));
         }
-        part_hash.update(&chunk);
-        if let Some(h) = &mut whole {
-            h.update(&chunk);
+        part_hash.update(chunk.clone()).await;
+        if let Some(h) = &whole {
+            h.update(chunk.clone()).await;
         }
-        buf.extend_from_slice(&chunk);
-        if buf.len() >= WRITE_CHUNK {
-            writer.write(&buf).await?;
-            buf.clear();
-        }
+        writer.write(&chunk).await?;
     }
-    let digest: [u8; 32] = part_hash.finalize().into();
+    let digest: [u8; 32] = match part_hash.finish().await {
+        Some(h) => h.finalize().into(),
+        None => {
+            let _ = writer.abort().await;
+            return Err(UploadError::Api(ApiError::Unavailable(
+                "hashing the chunk failed".into(),
+            )));
+        }
+    };
+    let whole = match whole {
+        Some(h) => h.finish().await,
+        None => None,
+    };
     let keep = received > 0 && !(interrupted && checksum.is_some());
     if let Some(expected) = &checksum
         && !interrupted
@@ -491,7 +527,6 @@ pub async fn patch(
         }
         return Ok(patched(u.offset, u.expires_at));
     }
-    writer.write(&buf).await?;
     writer.finish().await?;
     let part = UploadPart {
         offset,
