@@ -38,7 +38,10 @@
 //! reproduces the receptance over a sleeper within 0.08 % from 4 to 9.5 kHz and 0.26 %
 //! from 20 Hz up (at 1067 Hz, where the 160 ms kernel of the test
 //! `track_green_function_reproduces_receptance_and_is_causal` truncates the ringing of
-//! the pinned-pinned mode).
+//! the pinned-pinned mode). This needs the mesh's highest wave below the taper: it scales
+//! with 1/element length, and with 24 elements per bay (0.025 m, waves to about twice
+//! the frequency) the kernel misses the receptance by 4.9 % at 6.5 kHz (8 elements per
+//! bay: 0.26 %, as with the default 12).
 //!
 //! Every load and every response the kernels need lies in a window of the rail around the
 //! bay; the rest of the track is condensed onto it per frequency
