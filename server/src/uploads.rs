@@ -776,7 +776,34 @@ async fn view(state: &AppState, b: trips::BundleRecord) -> Result<BundleView, Ap
     })
 }
 
-/// Creates a bundle from complete uploads and queues its validation.
+/// The content digest of a bundle of separate files (the `bundle` crate's definition:
+/// SHA-256 over `name ‖ 0x00 ‖ SHA-256(content)` in name order), from the uploads'
+/// whole-file SHA-256s — verified against the bytes when each upload completed. `None`
+/// for a `.tar` (its members' hashes are known only after reading it) or when an
+/// upload came without a SHA-256. Only a valid bundle's digest can match a trip, so a
+/// match means the same files as that trip.
+fn early_digest(parts: &[BundlePart], shas: &[Option<String>]) -> Option<String> {
+    let mut files: Vec<(&str, [u8; 32])> = Vec::with_capacity(parts.len());
+    for (p, sha) in parts.iter().zip(shas) {
+        if p.role == "tar" {
+            return None;
+        }
+        let raw: [u8; 32] = hex::decode(sha.as_deref()?).ok()?.try_into().ok()?;
+        files.push((p.filename.as_str(), raw));
+    }
+    files.sort_by(|a, b| a.0.cmp(b.0));
+    let mut d = Sha256::new();
+    for (name, h) in files {
+        d.update(name.as_bytes());
+        d.update([0u8]);
+        d.update(h);
+    }
+    Some(hex::encode(d.finalize()))
+}
+
+/// Creates a bundle from complete uploads and queues its validation; a bundle whose
+/// files (by their SHA-256s) are those of an existing trip is answered at once as a
+/// duplicate of it (state `duplicate`, `trip_id`), without an ingest.
 #[utoipa::path(post, path = "/api/v1/bundles", request_body = NewBundle, responses(
     (status = 202, body = BundleView),
     (status = 409, body = Problem, content_type = "application/problem+json"),
@@ -795,6 +822,7 @@ pub async fn create_bundle(
     })?;
     let mut errors = Vec::new();
     let mut parts = Vec::new();
+    let mut shas = Vec::new();
     for (i, raw) in req.uploads.iter().enumerate() {
         let loc = format!("uploads[{i}]");
         let Ok(id) = Uuid::parse_str(raw) else {
@@ -820,12 +848,15 @@ pub async fn create_bundle(
                 location: loc,
                 reason: format!("upload {id} already belongs to a bundle"),
             }),
-            Some(u) => parts.push(BundlePart {
-                upload_id: u.id,
-                filename: u.filename,
-                role: u.role,
-                length: u.length,
-            }),
+            Some(u) => {
+                shas.push(u.sha256.clone());
+                parts.push(BundlePart {
+                    upload_id: u.id,
+                    filename: u.filename,
+                    role: u.role,
+                    length: u.length,
+                });
+            }
         }
     }
     let tars = parts.iter().filter(|p| p.role == "tar").count();
@@ -869,11 +900,35 @@ pub async fn create_bundle(
             )));
         }
     };
-    let job = db::queue::NewJob::new("ingest", serde_json::json!({ "bundle_id": bundle_id }))
-        .unique_key(format!("ingest:{bundle_id}"))
-        .max_attempts(3);
-    let job_id = db::queue::enqueue(&mut tx, &job).await?;
-    trips::set_bundle_job(&mut tx, bundle_id, job_id).await?;
+    let known = match early_digest(&parts, &shas) {
+        Some(d) => trips::trip_by_digest(&mut *tx, &d).await?.map(|t| (d, t)),
+        None => None,
+    };
+    if let Some((digest, trip_id)) = known {
+        // The same files as an accepted trip: decided without an ingest; the cleanup
+        // job deletes the uploads, as after any verdict.
+        trips::finish_bundle(
+            &mut tx,
+            bundle_id,
+            trips::BundleState::Duplicate,
+            Some(&digest),
+            Some(trip_id),
+            &serde_json::json!([]),
+        )
+        .await?;
+        let cleanup = db::queue::NewJob::new(
+            "ingest_cleanup",
+            serde_json::json!({ "bundle_id": bundle_id }),
+        )
+        .unique_key(format!("ingest_cleanup:{bundle_id}"));
+        db::queue::enqueue(&mut tx, &cleanup).await?;
+    } else {
+        let job = db::queue::NewJob::new("ingest", serde_json::json!({ "bundle_id": bundle_id }))
+            .unique_key(format!("ingest:{bundle_id}"))
+            .max_attempts(3);
+        let job_id = db::queue::enqueue(&mut tx, &job).await?;
+        trips::set_bundle_job(&mut tx, bundle_id, job_id).await?;
+    }
     tx.commit().await.map_err(db::DbError::from)?;
     let b = trips::get_bundle(&state.pool, bundle_id)
         .await?

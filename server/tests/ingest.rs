@@ -146,6 +146,13 @@ mod support {
         }
 
         pub async fn create_bundle(&self, ids: &[String]) -> i64 {
+            self.create_bundle_view(ids).await["id"]
+                .as_i64()
+                .expect("bundle id")
+        }
+
+        /// `POST /api/v1/bundles`, which must answer 202; returns the bundle view.
+        pub async fn create_bundle_view(&self, ids: &[String]) -> Value {
             let (status, v) = self
                 .json(
                     Request::post("/api/v1/bundles")
@@ -157,7 +164,7 @@ mod support {
                 )
                 .await;
             assert_eq!(status, StatusCode::ACCEPTED, "{v}");
-            v["id"].as_i64().expect("bundle id")
+            v
         }
 
         /// Polls the bundle until its verdict and the cleanup of its uploads.

@@ -88,6 +88,55 @@ async fn accepted_bundle_is_converted_and_a_second_upload_is_a_duplicate() {
     app.stop().await;
 }
 
+/// The same files uploaded again are answered at bundle creation, from the uploads'
+/// SHA-256s, as a duplicate of the trip: no ingest job runs for them.
+#[tokio::test]
+async fn identical_files_are_a_duplicate_when_the_bundle_is_created() {
+    use sha2::{Digest, Sha256};
+
+    let app = App::new().await;
+    let (_, src) = valid();
+    let b = app.submit(&src).await;
+    let v = app.verdict(b).await;
+    assert_eq!(v["state"], "accepted", "{v}");
+    let trip_id = v["trip_id"].as_i64().expect("trip id");
+
+    // Truth: the digest of the bundle crate's docs, computed here from the file bytes.
+    let mut files: Vec<(&String, &Vec<u8>)> = src.files.iter().collect();
+    files.sort();
+    let mut d = Sha256::new();
+    for (name, data) in files {
+        d.update(name.as_bytes());
+        d.update([0u8]);
+        d.update(Sha256::digest(data));
+    }
+    let digest = hex::encode(d.finalize());
+    assert_eq!(v["digest"], digest.as_str());
+
+    let mut ids = Vec::new();
+    for (name, data) in &src.files {
+        ids.push(app.upload(name, data).await);
+    }
+    let v2 = app.create_bundle_view(&ids).await;
+    assert_eq!(v2["state"], "duplicate", "{v2}");
+    assert_eq!(v2["trip_id"].as_i64(), Some(trip_id));
+    assert_eq!(v2["digest"], digest.as_str());
+    assert!(v2["job_id"].is_null(), "{v2}");
+    let b2 = v2["id"].as_i64().expect("bundle id");
+    // The verdict stands and the uploads are cleaned up.
+    let after = app.verdict(b2).await;
+    assert_eq!(after["state"], "duplicate");
+    let (ingests,): (i64,) = sqlx::query_as("SELECT count(*) FROM job WHERE kind = 'ingest'")
+        .fetch_one(&app.db.pool)
+        .await
+        .expect("db");
+    assert_eq!(ingests, 1, "only the first bundle was ingested");
+    assert_eq!(db::trips::count_trips(&app.db.pool).await.expect("db"), 1);
+    let other = format!("recordings/{b2}/");
+    assert!(!app.blob_files().iter().any(|f| f.contains(&other)));
+    app.stop().await;
+}
+
 /// One corrupted bundle per validation rule and the error code it must produce.
 fn corruptions() -> Vec<(&'static str, &'static str, &'static str, Source)> {
     let (spec, good) = valid();
