@@ -143,7 +143,11 @@ fn main() -> Result<(), ContactError> {
     let plan = PassagePlan {
         x_start_m: 0.0,
         x_end_m: length,
-        spacing_m: 1e-3,
+        spacing_m: 4e-3,
+        min_spacing_m: 62.5e-6,
+        force_tolerance: 0.005,
+        force_floor_n: q,
+        max_force_n: f_max,
         max_approach_m: d_max,
         n_approaches: n_d,
     };

@@ -371,6 +371,11 @@ impl NormalContactSolver {
         &self.grid
     }
 
+    /// Iteration control.
+    pub fn options(&self) -> SolverOptions {
+        self.options
+    }
+
     /// Contact modulus `E*` (Pa).
     pub fn contact_modulus_pa(&self) -> f64 {
         self.e_star
@@ -541,15 +546,15 @@ impl NormalContactSolver {
                 since_refresh = 0;
             }
             since_refresh += 1;
-            // Deformed gap and its mean over the current contact set.
-            let mut n_c = 0usize;
-            let mut sum_g = 0.0;
+            // Deformed gap, its mean and squared norm over the current contact set.
+            let (mut n_c, mut sum_g, mut g_norm) = (0usize, 0.0, 0.0);
             for k in 0..n {
                 let g = self.u[k] + self.h[k];
                 self.g[k] = g;
                 if self.p[k] > 0.0 {
                     n_c += 1;
                     sum_g += g;
+                    g_norm += g * g;
                 }
             }
             if n_c == 0 {
@@ -561,14 +566,12 @@ impl NormalContactSolver {
             }
             if force_control && n_c > 0 {
                 mean_gap = sum_g / n_c as f64;
-                for g in &mut self.g {
-                    *g -= mean_gap;
-                }
-            }
-            let mut g_norm = 0.0;
-            for k in 0..n {
-                if self.p[k] > 0.0 {
-                    g_norm += self.g[k] * self.g[k];
+                g_norm = 0.0;
+                for k in 0..n {
+                    self.g[k] -= mean_gap;
+                    if self.p[k] > 0.0 {
+                        g_norm += self.g[k] * self.g[k];
+                    }
                 }
             }
             // Conjugate direction on the contact set (steepest descent after a reset).
@@ -577,9 +580,12 @@ impl NormalContactSolver {
             } else {
                 g_norm / g_old
             };
+            let mut num = 0.0;
             for k in 0..n {
                 self.t[k] = if self.p[k] > 0.0 {
-                    self.g[k] + beta * self.t[k]
+                    let t = self.g[k] + beta * self.t[k];
+                    num += self.g[k] * t;
+                    t
                 } else {
                     0.0
                 };
@@ -598,22 +604,25 @@ impl NormalContactSolver {
             } else {
                 0.0
             };
-            let mut num = 0.0;
             let mut den = 0.0;
             for k in 0..n {
                 if self.p[k] > 0.0 {
-                    num += self.g[k] * self.t[k];
                     den += (self.r[k] - mean_r) * self.t[k];
                 }
             }
             let tau = if den > 0.0 { num / den } else { 0.0 };
-            self.p_old.copy_from_slice(&self.p);
-            // Step, projection onto p >= 0, and re-entry of overlapping points.
+            // Step, projection onto p >= 0, and re-entry of overlapping points; the
+            // displacement follows the step (u -= τ C t; stale, and refreshed, if too many
+            // off-step changes), and the pressure change is summed on the way.
             reset = false;
             self.changes.clear();
+            let (mut change, mut total) = (0.0, 0.0);
             for k in 0..n {
-                if self.p_old[k] > 0.0 {
-                    let next = self.p[k] - tau * self.t[k];
+                let old = self.p[k];
+                self.p_old[k] = old;
+                self.u[k] -= tau * self.r[k];
+                if old > 0.0 {
+                    let next = old - tau * self.t[k];
                     if next < 0.0 {
                         self.changes.push((k, -next));
                     }
@@ -629,36 +638,34 @@ impl NormalContactSolver {
                     self.changes.push((k, self.p[k]));
                     reset = true;
                 }
-            }
-            let mut scale = 1.0;
-            if let Target::Force(w) = target {
-                let total: f64 = self.p.iter().sum::<f64>() * area;
-                if total > 0.0 {
-                    scale = w / total;
-                    for p in &mut self.p {
-                        *p *= scale;
-                    }
-                }
+                change += (self.p[k] - old).abs();
+                total += self.p[k];
             }
             u_current = self.changes.len() <= MAX_SPARSE_UPDATES;
             if u_current {
-                for (u, r) in self.u.iter_mut().zip(&self.r) {
-                    *u -= tau * r;
-                }
                 for &(k, dp) in &self.changes {
                     self.conv.add_point(k, dp, &mut self.u);
                 }
-                if force_control {
-                    for u in &mut self.u {
-                        *u *= scale;
+            }
+            if let Target::Force(w) = target {
+                // Load control rescales p (and u = C p) to the target force.
+                if total > 0.0 {
+                    let scale = w / (total * area);
+                    for p in &mut self.p {
+                        *p *= scale;
+                    }
+                    if u_current {
+                        for u in &mut self.u {
+                            *u *= scale;
+                        }
                     }
                 }
-            }
-            let mut change = 0.0;
-            let mut total = 0.0;
-            for k in 0..n {
-                change += (self.p[k] - self.p_old[k]).abs();
-                total += self.p[k];
+                change = 0.0;
+                total = 0.0;
+                for k in 0..n {
+                    change += (self.p[k] - self.p_old[k]).abs();
+                    total += self.p[k];
+                }
             }
             residual = if total > 0.0 { change / total } else { 0.0 };
             if residual < self.options.tolerance {

@@ -448,6 +448,11 @@ fn passage_plan_tabulates_only_near_defects() {
         x_start_m: 0.0,
         x_end_m: 1.0,
         spacing_m: 2e-3,
+        // Uniform spacing (no bisection).
+        min_spacing_m: 2e-3,
+        force_tolerance: 0.01,
+        force_floor_n: 0.0,
+        max_force_n: 80e3,
         max_approach_m: d_max,
         n_approaches: 6,
     };

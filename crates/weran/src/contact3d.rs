@@ -8,7 +8,10 @@
 //! Hence `F = F(x, δ)` is a function of two scalars that does not depend on the path by
 //! which the time loop reaches `(x, δ)`, and may be tabulated once per scenario before
 //! the loop; the only approximation is the interpolation between tabulated points
-//! (`F^{2/3}` linear in `δ`, exact for Hertz; positions every `table_spacing_mm`).
+//! (`F^{2/3}` linear in `δ`, exact for Hertz, and in `x`), which the table bounds by
+//! placing positions and approaches adaptively (`contact::ForceApproachTable::tabulate_passage`:
+//! bisection until the midpoint's direct solve agrees within `table_force_tolerance` of
+//! `max(F, Q)`).
 //!
 //! Where the rail is smooth under the whole potential contact area (no surface component
 //! overlaps it), the 3D solution is the Hertz solution of the same radii and material, so
@@ -46,8 +49,13 @@ use crate::scenario::ValidScenario;
 pub struct Kalker3dSettings {
     /// Square element size, m.
     pub element_m: f64,
-    /// Spacing of the tabulated positions over non-smooth rail, m.
+    /// First-pass spacing of the tabulated positions over non-smooth rail, m
+    /// (`contact::PassagePlan::spacing_m`).
     pub spacing_m: f64,
+    /// Finest spacing of the adaptive bisection, m.
+    pub min_spacing_m: f64,
+    /// Relative force tolerance of the bisection, of `max(F, Q)`.
+    pub force_tolerance: f64,
     /// Approach intervals of the table.
     pub approach_intervals: usize,
     /// Force the table and grid are sized for, N.
@@ -77,11 +85,11 @@ pub struct Kalker3dLaw {
 }
 
 /// Stopping tolerance of the table's solves (relative pressure change per iteration).
-/// 3e-3 instead of the solver's 1e-6: against direct 1e-6 solves the table's worst error
-/// is 0.806 % at 1e-4, 0.815 % at 1e-3 and 0.830 % at 3e-3 (`tests/contact3d.rs`:
-/// `table_matches_direct_solves_between_nodes`, which bounds table error and tolerance
-/// together by 1 %) — the interpolation dominates — and 3e-3 saves 48 % of the
-/// iterations of 1e-4 (bench: peak force of the 50 mm squat unchanged at 107.0 kN).
+/// 3e-3 instead of the solver's 1e-6: the interpolation, not the solves, dominates the
+/// table's error (with uniform 1 mm positions: worst 0.806 % at 1e-4, 0.830 % at 3e-3
+/// against direct 1e-6 solves at approach midpoints), and 3e-3 saves 48 % of the
+/// iterations of 1e-4. `tests/contact3d.rs`: `table_matches_direct_solves_between_positions`
+/// bounds table and tolerance together against direct 1e-6 solves.
 pub const TABLE_TOLERANCE: f64 = 3e-3;
 
 fn err(e: impl std::fmt::Display) -> WeranError {
@@ -125,6 +133,11 @@ impl Kalker3dLaw {
             x_start_m: x0,
             x_end_m: x1,
             spacing_m: s.spacing_m,
+            min_spacing_m: s.min_spacing_m,
+            force_tolerance: s.force_tolerance,
+            // Small forces count as a fraction of the static load.
+            force_floor_n: sc.static_load_n,
+            max_force_n: s.max_force_n,
             max_approach_m: max_approach,
             n_approaches: s.approach_intervals,
         };
@@ -281,11 +294,13 @@ fn size_grid(
         }
         Ok(())
     };
-    // The smooth rail, and every non-smooth position at the table spacing.
+    // The smooth rail, and non-smooth positions at most 1 mm apart (the bisection puts
+    // positions anywhere in between; the two-element margin covers that).
     scan(x0)?;
-    let n = ((x1 - x0) / s.spacing_m).ceil() as usize;
+    let step = s.spacing_m.min(1e-3);
+    let n = ((x1 - x0) / step).ceil() as usize;
     for k in 0..=n {
-        let x = x0 + s.spacing_m * k as f64;
+        let x = x0 + step * k as f64;
         if !surface.is_flat_over(x - half_l, x + half_l) {
             scan(x)?;
         }

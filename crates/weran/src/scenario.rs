@@ -41,6 +41,18 @@ pub struct Scenario {
     pub output: OutputSpec,
 }
 
+impl Scenario {
+    /// The seed paper's reference case as the paper simulates it: [`Scenario::default`]
+    /// with the 3D contact ([`ContactSpec::paper_faithful`]); in JSON
+    /// `{"contact": {"model": "kalker_3d"}}`.
+    pub fn paper_faithful() -> Self {
+        Self {
+            contact: ContactSpec::paper_faithful(),
+            ..Self::default()
+        }
+    }
+}
+
 impl Default for Scenario {
     fn default() -> Self {
         Self {
@@ -185,8 +197,14 @@ pub enum ContactModelKind {
 pub struct Kalker3dSpec {
     /// Square element size of the potential contact area, mm (≤ 0.5, the spec's limit).
     pub element_size_mm: f64,
-    /// Spacing of the tabulated wheel positions over non-smooth rail, mm.
+    /// First-pass spacing of the tabulated wheel positions over non-smooth rail, mm;
+    /// intervals are then bisected adaptively (`contact::PassagePlan`).
     pub table_spacing_mm: f64,
+    /// Finest spacing of the adaptive bisection, mm.
+    pub table_min_spacing_mm: f64,
+    /// Bisection tolerance: an interval is split while the interpolated force at its
+    /// midpoint misses the direct solve by more than this fraction of `max(F, Q)`.
+    pub table_force_tolerance: f64,
     /// Approach intervals of the table (`F^{2/3}` is interpolated linearly in between).
     pub approach_intervals: usize,
     /// Largest force the table and the grid are sized for, kN (beyond: extrapolated).
@@ -197,9 +215,11 @@ impl Default for Kalker3dSpec {
     fn default() -> Self {
         Self {
             element_size_mm: 0.5,
-            table_spacing_mm: 1.0,
-            approach_intervals: 8,
-            max_force_kn: 200.0,
+            table_spacing_mm: 4.0,
+            table_min_spacing_mm: 0.03125,
+            table_force_tolerance: 0.01,
+            approach_intervals: 6,
+            max_force_kn: 150.0,
         }
     }
 }
@@ -222,6 +242,20 @@ pub struct ContactSpec {
     pub poisson_ratio: f64,
     /// 3D contact numerics.
     pub kalker_3d: Kalker3dSpec,
+}
+
+impl ContactSpec {
+    /// The paper-faithful contact: the 3D half-space contact (`"model": "kalker_3d"`) with
+    /// every other field at its default — what the seed paper's WERAN uses. Not the
+    /// default, which stays Hertz: a 3D passage costs about 1 s of table against ~20 ms for
+    /// the Hertz loop, and random roughness makes every position of a run tabulated
+    /// (`docs/weran-scenario.md`, "The 3D contact").
+    pub fn paper_faithful() -> Self {
+        Self {
+            model: ContactModelKind::Kalker3d,
+            ..Self::default()
+        }
+    }
 }
 
 impl Default for ContactSpec {
@@ -824,6 +858,20 @@ impl Scenario {
             true,
             10.0,
         );
+        c.range(
+            "contact.kalker_3d.table_min_spacing_mm",
+            k3.table_min_spacing_mm,
+            1e-3,
+            false,
+            10.0,
+        );
+        c.range(
+            "contact.kalker_3d.table_force_tolerance",
+            k3.table_force_tolerance,
+            1e-5,
+            false,
+            0.5,
+        );
         if !(2..=200).contains(&k3.approach_intervals) {
             c.push(
                 "contact.kalker_3d.approach_intervals",
@@ -842,6 +890,8 @@ impl Scenario {
             ContactModelKind::Kalker3d => ContactModel::Kalker3d(Kalker3dSettings {
                 element_m: k3.element_size_mm * 1e-3,
                 spacing_m: k3.table_spacing_mm * 1e-3,
+                min_spacing_m: k3.table_min_spacing_mm * 1e-3,
+                force_tolerance: k3.table_force_tolerance,
                 approach_intervals: k3.approach_intervals,
                 max_force_n: k3.max_force_kn * 1e3,
             }),
