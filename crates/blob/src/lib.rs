@@ -5,11 +5,14 @@
 //! docker-compose) when `S3_BUCKET` is configured. Keys are `/`-separated relative
 //! paths such as `trips/<id>/ch0.f32`.
 
+use std::collections::HashMap;
 use std::ops::Range;
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::SystemTime;
 
 use bytes::Bytes;
+use futures_util::StreamExt;
 use object_store::aws::AmazonS3Builder;
 use object_store::local::LocalFileSystem;
 use object_store::path::Path as ObjectPath;
@@ -48,6 +51,9 @@ pub enum BlobConfig {
 pub struct BlobStore {
     inner: Arc<dyn ObjectStore>,
     description: String,
+    /// The folder of a local store: unfinished writes leave staging files there
+    /// (`<key>#<n>`) that the object-store listing does not show.
+    local_root: Option<PathBuf>,
 }
 
 fn path(key: &str) -> Result<ObjectPath, BlobError> {
@@ -75,6 +81,7 @@ impl BlobStore {
                 Ok(BlobStore {
                     inner: Arc::new(store),
                     description: format!("local folder {}", root.display()),
+                    local_root: Some(root.clone()),
                 })
             }
             BlobConfig::S3 {
@@ -101,6 +108,7 @@ impl BlobStore {
                 Ok(BlobStore {
                     inner: Arc::new(b.build()?),
                     description: format!("s3 bucket {bucket}"),
+                    local_root: None,
                 })
             }
         }
@@ -156,6 +164,78 @@ impl BlobStore {
         }
     }
 
+    /// The folders directly below `prefix` (`recordings/12` below `recordings`), each with
+    /// the newest modification time of anything in it — in a local store including the
+    /// staging files of writes that never finished (a crashed process).
+    pub async fn folders(&self, prefix: &str) -> Result<Vec<(String, SystemTime)>, BlobError> {
+        let base = path(prefix)?;
+        if let Some(root) = &self.local_root {
+            let dir = root.join(prefix);
+            let prefix = prefix.to_owned();
+            return tokio::task::spawn_blocking(move || {
+                let mut out = Vec::new();
+                let Ok(rd) = std::fs::read_dir(&dir) else {
+                    return Ok(out);
+                };
+                for e in rd.flatten() {
+                    if let (true, Some(name)) = (e.path().is_dir(), e.file_name().to_str()) {
+                        let newest = newest_in(&e.path())?;
+                        out.push((format!("{prefix}/{name}"), newest));
+                    }
+                }
+                Ok(out)
+            })
+            .await
+            .map_err(|e| BlobError::Config(format!("listing {}: {e}", dir_name(&base))))?;
+        }
+        let mut newest: HashMap<String, SystemTime> = HashMap::new();
+        let mut list = self.inner.list(Some(&base));
+        while let Some(meta) = list.next().await {
+            let meta = meta?;
+            let Some(child) = meta.location.prefix_match(&base).and_then(|mut p| p.next()) else {
+                continue;
+            };
+            let key = format!("{prefix}/{}", child.as_ref());
+            let t = SystemTime::from(meta.last_modified);
+            let e = newest.entry(key).or_insert(t);
+            *e = (*e).max(t);
+        }
+        Ok(newest.into_iter().collect())
+    }
+
+    /// Deletes everything under `prefix`, in a local store also unfinished writes'
+    /// staging files. (S3 keeps unfinished multipart uploads out of listings; a bucket
+    /// lifecycle rule aborting incomplete multipart uploads removes those.)
+    pub async fn delete_prefix(&self, prefix: &str) -> Result<(), BlobError> {
+        let base = path(prefix)?;
+        if let Some(root) = &self.local_root {
+            let dir = root.join(prefix);
+            return tokio::task::spawn_blocking(move || match std::fs::remove_dir_all(&dir) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(BlobError::Config(
+                    format!("deleting {}: {e}", dir.display()),
+                )),
+                _ => Ok(()),
+            })
+            .await
+            .map_err(|e| BlobError::Config(format!("deleting {}: {e}", dir_name(&base))))?;
+        }
+        let keys: Vec<ObjectPath> = self
+            .inner
+            .list(Some(&base))
+            .map(|m| m.map(|m| m.location))
+            .collect::<Vec<_>>()
+            .await
+            .into_iter()
+            .collect::<Result<_, _>>()?;
+        for k in keys {
+            match self.inner.delete(&k).await {
+                Ok(()) | Err(object_store::Error::NotFound { .. }) => {}
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Ok(())
+    }
+
     /// Readiness: a small probe object can be written, read back and deleted.
     pub async fn ping(&self) -> Result<(), BlobError> {
         let key = ".squatwatch-readyz";
@@ -170,6 +250,29 @@ impl BlobStore {
             ))
         }
     }
+}
+
+fn dir_name(p: &ObjectPath) -> String {
+    p.as_ref().to_owned()
+}
+
+/// The newest modification time of the files below `dir` (its own if it has none).
+fn newest_in(dir: &std::path::Path) -> Result<SystemTime, BlobError> {
+    let io = |e: std::io::Error| BlobError::Config(format!("reading {}: {e}", dir.display()));
+    let mut newest = std::fs::metadata(dir).and_then(|m| m.modified()).map_err(io)?;
+    for e in std::fs::read_dir(dir).map_err(io)?.flatten() {
+        let t = if e.path().is_dir() {
+            newest_in(&e.path())?
+        } else {
+            match e.metadata().and_then(|m| m.modified()) {
+                Ok(t) => t,
+                // Deleted meanwhile.
+                Err(_) => continue,
+            }
+        };
+        newest = newest.max(t);
+    }
+    Ok(newest)
 }
 
 /// A streamed upload; call [`finish`](BlobWriter::finish) to commit it, or
@@ -241,6 +344,36 @@ mod tests {
             Err(BlobError::NotFound { .. })
         ));
         assert_eq!(store.size("a/b.bin").await.expect("size"), None);
+    }
+
+    /// A writer that never finishes (its process killed: no destructor runs) leaves a
+    /// staging file the listing does not show; `folders` sees it, `delete_prefix`
+    /// removes it.
+    #[tokio::test]
+    async fn unfinished_writes_are_found_and_deleted_by_prefix() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let store = BlobStore::open(&BlobConfig::Local {
+            root: dir.path().to_path_buf(),
+        })
+        .expect("open");
+        store
+            .put("rec/1/done.bin", Bytes::from_static(b"x"))
+            .await
+            .expect("put");
+        let mut w = store.writer("rec/2/part.bin").await.expect("writer");
+        w.write(&[7u8; 10_000_000]).await.expect("write");
+        std::mem::forget(w);
+        let files = |d: &std::path::Path| std::fs::read_dir(d).map_or(0, |r| r.count());
+        assert_eq!(files(&dir.path().join("rec/2")), 1, "a staging file");
+        let mut f = store.folders("rec").await.expect("folders");
+        f.sort();
+        let names: Vec<&str> = f.iter().map(|(k, _)| k.as_str()).collect();
+        assert_eq!(names, ["rec/1", "rec/2"]);
+        assert!(f.iter().all(|(_, t)| t.elapsed().expect("past").as_secs() < 60));
+        store.delete_prefix("rec/2").await.expect("delete");
+        assert!(!dir.path().join("rec/2").exists());
+        assert_eq!(store.get("rec/1/done.bin").await.expect("kept").as_ref(), b"x");
+        store.delete_prefix("rec/3").await.expect("absent is fine");
     }
 
     /// The S3 code path against a real S3-compatible HTTP server. `scripts/test` starts
