@@ -116,24 +116,6 @@ pub struct BandMatrix {
     pivots: Vec<usize>,
 }
 
-/// Reusable buffers of [`BandMatrix::solve_window_with`].
-#[derive(Debug, Clone)]
-pub struct WindowScratch {
-    chain: BandMatrix,
-    schur: BandMatrix,
-    coupling: Vec<Complex64>,
-}
-
-impl Default for WindowScratch {
-    fn default() -> Self {
-        Self {
-            chain: BandMatrix::zeros(0, 0, 0),
-            schur: BandMatrix::zeros(0, 0, 0),
-            coupling: Vec::new(),
-        }
-    }
-}
-
 impl BandMatrix {
     /// A zero `n × n` band matrix.
     pub fn zeros(n: usize, kl: usize, ku: usize) -> Self {
@@ -219,141 +201,8 @@ impl BandMatrix {
         true
     }
 
-    /// Entry (i, j) of an unfactorised matrix; zero outside the band.
-    pub fn get(&self, i: usize, j: usize) -> Complex64 {
-        if j + self.kl < i || j > i + self.ku {
-            Complex64::new(0.0, 0.0)
-        } else {
-            self.data[self.slot(i, j)]
-        }
-    }
-
-    /// Solves `A X = B` for right-hand sides that are zero outside the rows `window`
-    /// and returns only the window rows of `X` (row-major, `nrhs` per row), on an
-    /// *unfactorised* `A`, by condensing the two outer chains onto the window:
-    /// `S = A_WW − A_WL A_LL⁻¹ A_LW − A_WR A_RR⁻¹ A_RW`, then `S X_W = B_W`.
-    ///
-    /// `A_LL` (rows above the window) is factorised top-down and `A_RR` (rows below it)
-    /// in reversed order, so that the rows coupled to the window are the *last* rows of
-    /// each chain: their solves touch only those rows, and the cost is one factorisation
-    /// of the matrix instead of `nrhs` full-length solves. `A` is left unchanged.
-    /// Returns `None` if a block is singular.
-    pub fn solve_window(
-        &self,
-        window: std::ops::Range<usize>,
-        b_window: &[Complex64],
-        nrhs: usize,
-    ) -> Option<Vec<Complex64>> {
-        let mut scratch = WindowScratch::default();
-        let mut x = b_window.to_vec();
-        self.solve_window_with(window, &mut x, nrhs, &mut scratch)
-            .then_some(x)
-    }
-
-    /// [`BandMatrix::solve_window`] in place (`x` holds `B_W` on entry, `X_W` on exit)
-    /// with reusable buffers; `false` if a block is singular.
-    pub fn solve_window_with(
-        &self,
-        window: std::ops::Range<usize>,
-        x: &mut [Complex64],
-        nrhs: usize,
-        scratch: &mut WindowScratch,
-    ) -> bool {
-        let (n, kl, ku) = (self.n, self.kl, self.ku);
-        let (w0, w1) = (window.start, window.end);
-        let nw = w1 - w0;
-        debug_assert_eq!(x.len(), nw * nrhs);
-        let WindowScratch {
-            chain,
-            schur: s,
-            coupling,
-        } = scratch;
-        s.reset(nw, kl, ku);
-        for i in w0..w1 {
-            for j in i.saturating_sub(kl).max(w0)..=(i + ku).min(w1 - 1) {
-                s.add(i - w0, j - w0, self.get(i, j));
-            }
-        }
-        // Left chain rows 0..w0 (same band layout: copy its rows, drop the columns of the
-        // window); coupling columns w0..w0+ku, nonzero in the chain's last ku rows.
-        if w0 > 0 {
-            let nl = w0;
-            (chain.n, chain.kl, chain.ku, chain.width) = (nl, kl, ku, self.width);
-            chain.data.clear();
-            chain.data.extend_from_slice(&self.data[..nl * self.width]);
-            chain.pivots.resize(nl, 0);
-            for i in nl.saturating_sub(ku)..nl {
-                for j in nl..=i + ku {
-                    let slot = chain.slot(i, j);
-                    chain.data[slot] = Complex64::new(0.0, 0.0);
-                }
-            }
-            if !chain.factorize() {
-                return false;
-            }
-            let nc = ku.min(nw);
-            coupling.clear();
-            coupling.resize(nl * nc, Complex64::new(0.0, 0.0));
-            for c in 0..nc {
-                for i in nl.saturating_sub(ku)..nl {
-                    coupling[i * nc + c] = self.get(i, w0 + c);
-                }
-            }
-            let first = nl.saturating_sub(ku.max(kl));
-            chain.solve_many(coupling, nc, first, first);
-            for i in w0..(w0 + kl).min(w1) {
-                for c in 0..nc {
-                    let mut acc = Complex64::new(0.0, 0.0);
-                    for l in first..nl {
-                        acc += self.get(i, l) * coupling[l * nc + c];
-                    }
-                    s.add(i - w0, c, -acc);
-                }
-            }
-        }
-        // Right chain rows w1..n, reversed: r = n − 1 − i; the reversed band has the
-        // sub- and super-diagonal counts swapped.
-        if w1 < n {
-            let nr = n - w1;
-            chain.reset(nr, ku, kl);
-            for r in 0..nr {
-                for q in r.saturating_sub(ku)..=(r + kl).min(nr - 1) {
-                    chain.add(r, q, self.get(n - 1 - r, n - 1 - q));
-                }
-            }
-            if !chain.factorize() {
-                return false;
-            }
-            let nc = kl.min(nw);
-            // Column c couples to window column w1 − 1 − c.
-            coupling.clear();
-            coupling.resize(nr * nc, Complex64::new(0.0, 0.0));
-            for c in 0..nc {
-                for r in nr.saturating_sub(kl)..nr {
-                    coupling[r * nc + c] = self.get(n - 1 - r, w1 - 1 - c);
-                }
-            }
-            let first = nr.saturating_sub(ku.max(kl));
-            chain.solve_many(coupling, nc, first, first);
-            for i in w1.saturating_sub(ku).max(w0)..w1 {
-                for c in 0..nc {
-                    let mut acc = Complex64::new(0.0, 0.0);
-                    for r in first..nr {
-                        acc += self.get(i, n - 1 - r) * coupling[r * nc + c];
-                    }
-                    s.add(i - w0, w1 - 1 - c - w0, -acc);
-                }
-            }
-        }
-        if !s.factorize() {
-            return false;
-        }
-        s.solve_many(x, nrhs, 0, 0);
-        true
-    }
-
     /// Makes this an `n × n` zero matrix with `kl`/`ku` diagonals, keeping the allocation.
-    fn reset(&mut self, n: usize, kl: usize, ku: usize) {
+    pub(crate) fn reset(&mut self, n: usize, kl: usize, ku: usize) {
         self.n = n;
         self.kl = kl;
         self.ku = ku;
@@ -527,11 +376,12 @@ mod tests {
         }
     }
 
-    /// Truth: the full-length band solve (checked against its residual above) — the
-    /// condensed window solve and the multi-column solve give the same window rows, on a
-    /// seeded random non-symmetric band matrix with `kl ≠ ku` that needs pivoting.
+    /// Truth: the single-column band solve (checked against its residual above) — the
+    /// multi-column solve gives the same rows from `keep_from` on, for right-hand sides
+    /// zero above `first_nonzero`, on a seeded random non-symmetric band matrix with
+    /// `kl ≠ ku` that needs pivoting.
     #[test]
-    fn window_and_many_rhs_solves_match_full_solve() {
+    fn many_rhs_solve_matches_single_solves() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         let (n, kl, ku, nrhs) = (60, 3, 2, 3);
@@ -546,32 +396,21 @@ mod tests {
                 a.add(i, j, v);
             }
         }
-        let window = 25..37;
-        let nw = window.len();
-        let bw: Vec<Complex64> = (0..nw * nrhs)
-            .map(|_| Complex64::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)))
-            .collect();
-        let xw = a.solve_window(window.clone(), &bw, nrhs).expect("regular");
-        let mut lu = a.clone();
-        assert!(lu.factorize());
-        let mut many = vec![Complex64::new(0.0, 0.0); n * nrhs];
-        many[window.start * nrhs..window.end * nrhs].copy_from_slice(&bw);
-        lu.solve_many(&mut many, nrhs, window.start, window.start);
+        let (first_nonzero, keep_from) = (25, 20);
+        let mut b = vec![Complex64::new(0.0, 0.0); n * nrhs];
+        for v in &mut b[first_nonzero * nrhs..] {
+            *v = Complex64::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+        }
+        assert!(a.factorize());
+        let mut many = b.clone();
+        a.solve_many(&mut many, nrhs, first_nonzero, keep_from);
         for c in 0..nrhs {
-            let mut x = vec![Complex64::new(0.0, 0.0); n];
-            for r in 0..nw {
-                x[window.start + r] = bw[r * nrhs + c];
-            }
-            lu.solve(&mut x);
+            let mut x: Vec<Complex64> = (0..n).map(|r| b[r * nrhs + c]).collect();
+            a.solve(&mut x);
             let scale = x.iter().fold(0.0f64, |m, v| m.max(v.norm()));
-            for r in 0..nw {
-                let full = x[window.start + r];
-                let e1 = (xw[r * nrhs + c] - full).norm();
-                let e2 = (many[(window.start + r) * nrhs + c] - full).norm();
-                assert!(
-                    e1 < 1e-9 * scale && e2 < 1e-9 * scale,
-                    "row {r} rhs {c}: {e1} {e2}"
-                );
+            for r in keep_from..n {
+                let e = (many[r * nrhs + c] - x[r]).norm();
+                assert!(e < 1e-9 * scale, "row {r} rhs {c}: {e}");
             }
         }
     }

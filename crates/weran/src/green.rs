@@ -44,9 +44,10 @@
 //! bay: 0.26 %, as with the default 12).
 //!
 //! Every load and every response the kernels need lies in a window of the rail around the
-//! bay; the rest of the track is condensed onto it per frequency
-//! ([`crate::fe::BandMatrix::solve_window`]), so a frequency costs about one band
-//! factorisation whatever the number of phases.
+//! bay; the rest of the track, chains of identical elements and bays, is condensed onto
+//! the window's end nodes per frequency
+//! ([`crate::track::TrackModel::assemble_condensed_window`], `O(log bays)`), so a
+//! frequency costs a band solve of the window only.
 //!
 //! `h_0 > 0` (the hat of the current sample extends back one step), so the contact
 //! equation at each step is implicit in the current force; it is solved by a safeguarded
@@ -73,7 +74,6 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::WeranError;
-use crate::fe::WindowScratch;
 use crate::track::{TrackModel, TrackParams};
 use crate::wheelset::{ModalFilter, Mode, Wheelset};
 
@@ -498,24 +498,23 @@ pub fn track_kernels(
                 (
                     model.band_matrix(),
                     vec![Complex64::new(0.0, 0.0); nw * n_pos],
-                    WindowScratch::default(),
                 )
             },
-            |(d, b, scratch), k| {
+            |(s, b), k| {
                 let omega = 2.0 * std::f64::consts::PI * k as f64 * df;
-                model.assemble(omega, d);
-                // All phases at once (row-major: b[(dof − w0)·n_pos + j]); every load and
-                // every response needed lies in the window, so the rest of the track is
-                // condensed onto it.
+                // The window's dynamic stiffness with the rest of the track condensed onto
+                // it; every load and every response needed lies in the window. All phases
+                // at once (row-major: b[(dof − w0)·n_pos + j]).
+                if !model.assemble_condensed_window(omega, x0[0], x_end, s) || !s.factorize() {
+                    return None;
+                }
                 b.fill(Complex64::new(0.0, 0.0));
                 for (j, &x) in x0.iter().enumerate() {
                     for (dof, w) in model.point_weights(x) {
                         b[(dof - w0) * n_pos + j] += w;
                     }
                 }
-                if !d.solve_window_with(w0..w0 + nw, b, n_pos, scratch) {
-                    return None;
-                }
+                s.solve_many(b, n_pos, 0, 0);
                 let mut out = vec![Complex64::new(0.0, 0.0); n_pos * nw];
                 for r in 0..nw {
                     for j in 0..n_pos {

@@ -211,6 +211,141 @@ impl TrackModel {
         first..=last
     }
 
+    /// Assembles into `s` the dynamic stiffness of the window `dofs_covering(x_from, x_to)`
+    /// with the rest of the track condensed onto its two end nodes — the Schur complement
+    /// `D_WW − D_WO D_OO⁻¹ D_OW`, so that solving `s` for loads inside the window gives
+    /// the window rows of `D⁻¹` exactly as the whole track would (dof `i` of `s` is dof
+    /// `first + i` of the track, `first` the window's first dof).
+    ///
+    /// The outer parts are chains of identical elements and, between sleepers, identical
+    /// bays; they are condensed by two-port (end-node stiffness) algebra: element by
+    /// element over the end overhangs and partial bays, and over the `N` full bays by
+    /// repeated squaring of the bay's two-port (`O(log N)` 4 × 4 eliminations). A sleeper
+    /// (pad, mass, ballast) enters as the support stiffness
+    /// `k_s = z_p z_b' / (z_p + z_b')`, `z_b' = z_b − ω²m_s`, on its node's `w`.
+    /// Returns `false` if an elimination meets a singular block.
+    pub fn assemble_condensed_window(
+        &self,
+        omega: f64,
+        x_from: f64,
+        x_to: f64,
+        s: &mut crate::fe::BandMatrix,
+    ) -> bool {
+        let (e0, _) = self.locate(x_from);
+        let (e1, _) = self.locate(x_to);
+        let n_last = e1 + 1;
+        let first = self.node_base[e0];
+        let nw = self.node_base[n_last] + 2 - first;
+        s.reset(nw, BAND, BAND);
+        let w2 = omega * omega;
+        let el: [[Complex64; 4]; 4] = std::array::from_fn(|i| {
+            std::array::from_fn(|j| Complex64::new(self.ke[i][j] - w2 * self.me[i][j], 0.0))
+        });
+        let p = &self.params;
+        let zp = Complex64::new(p.pad_stiffness_n_per_m, omega * p.pad_damping_ns_per_m);
+        let zb = Complex64::new(
+            p.ballast_stiffness_n_per_m,
+            omega * p.ballast_damping_ns_per_m,
+        ) - w2 * p.sleeper_mass_kg;
+        let ks = zp * zb / (zp + zb);
+        // Window: its elements and the sleepers whose dof lies inside.
+        for e in e0..n_last {
+            let dofs = self.element_dofs(e);
+            for i in 0..4 {
+                for j in 0..4 {
+                    s.add(dofs[i] - first, dofs[j] - first, el[i][j]);
+                }
+            }
+        }
+        for node in e0..n_last {
+            if let Some(sl) = self.sleeper_of_node[node] {
+                let (w, sl) = (self.node_base[node] - first, sl - first);
+                s.add(w, w, zp);
+                s.add(w, sl, -zp);
+                s.add(sl, w, -zp);
+                s.add(sl, sl, zp + zb);
+            }
+        }
+        let elem = TwoPort::of_element(&el);
+        let ne = p.elements_per_bay;
+        let first_sleeper = ne / 2;
+        let last_sleeper = first_sleeper + (p.bays - 1) * ne;
+        let support = |z: &mut M2| z[0][0] += ks;
+        let add_node = |s: &mut crate::fe::BandMatrix, w: usize, z: &M2| {
+            for (i, row) in z.iter().enumerate() {
+                for (j, &v) in row.iter().enumerate() {
+                    s.add(w + i, w + j, v);
+                }
+            }
+        };
+        let mut with_sleeper = elem;
+        with_sleeper.a[0][0] += ks;
+        let Some(bay) = (1..ne).try_fold(with_sleeper, |b, _| b.then(&elem)) else {
+            return false;
+        };
+        // Left: free end at node 0, overhang, full bays from the first sleeper, partial bay.
+        let mut z: M2 = [[Complex64::new(0.0, 0.0); 2]; 2];
+        let overhang = first_sleeper.min(e0);
+        for _ in 0..overhang {
+            let Some(next) = elem.load_left(&z) else {
+                return false;
+            };
+            z = next;
+        }
+        if e0 > first_sleeper {
+            let full = (e0 - first_sleeper) / ne;
+            if full > 0 {
+                let Some(next) = bay.power(full).and_then(|b| b.load_left(&z)) else {
+                    return false;
+                };
+                z = next;
+            }
+            let partial = e0 - first_sleeper - full * ne;
+            if partial > 0 {
+                support(&mut z);
+                for _ in 0..partial {
+                    let Some(next) = elem.load_left(&z) else {
+                        return false;
+                    };
+                    z = next;
+                }
+            }
+        }
+        add_node(s, self.node_base[e0] - first, &z);
+        // Right: free end at the last node, overhang to the last sleeper, full bays down to
+        // the first sleeper at or after `n_last`, then single elements.
+        let n_end = self.node_base.len() - 1;
+        let mut z: M2 = [[Complex64::new(0.0, 0.0); 2]; 2];
+        let stop = last_sleeper.max(n_last);
+        for _ in stop..n_end {
+            let Some(next) = elem.load_right(&z) else {
+                return false;
+            };
+            z = next;
+        }
+        if n_last < last_sleeper {
+            support(&mut z);
+            let s_r = first_sleeper + (n_last - first_sleeper).div_ceil(ne) * ne;
+            let full = (last_sleeper - s_r) / ne;
+            if full > 0 {
+                let Some(next) = bay.power(full).and_then(|b| b.load_right(&z)) else {
+                    return false;
+                };
+                z = next;
+            }
+            for _ in n_last..s_r {
+                let Some(next) = elem.load_right(&z) else {
+                    return false;
+                };
+                z = next;
+            }
+        } else if n_last == last_sleeper {
+            support(&mut z);
+        }
+        add_node(s, self.node_base[n_last] - first, &z);
+        true
+    }
+
     /// Receptance `α(x_r, x_e; f)`: rail displacement at `x_r` per unit harmonic force at
     /// `x_e`, m/N, at frequency `f` Hz. `None` if the system is singular.
     pub fn receptance(&self, x_resp: f64, x_exc: f64, f_hz: f64) -> Option<Complex64> {
@@ -248,4 +383,164 @@ pub fn winkler_point_stiffness(p: &TrackParams) -> f64 {
     let ei = p.rail.young_modulus_pa * p.rail.second_moment_m4;
     let beta = (s / (4.0 * ei)).powf(0.25);
     8.0 * ei * beta.powi(3)
+}
+
+/// 2 × 2 complex block (a node's `w`, `θ`).
+type M2 = [[Complex64; 2]; 2];
+
+fn mul2(x: &M2, y: &M2) -> M2 {
+    std::array::from_fn(|i| std::array::from_fn(|j| x[i][0] * y[0][j] + x[i][1] * y[1][j]))
+}
+
+fn sub2(x: &M2, y: &M2) -> M2 {
+    std::array::from_fn(|i| std::array::from_fn(|j| x[i][j] - y[i][j]))
+}
+
+fn add2(x: &M2, y: &M2) -> M2 {
+    std::array::from_fn(|i| std::array::from_fn(|j| x[i][j] + y[i][j]))
+}
+
+/// Inverse of a 2 × 2 block; `None` if singular or not finite.
+fn inv2(x: &M2) -> Option<M2> {
+    let det = x[0][0] * x[1][1] - x[0][1] * x[1][0];
+    let inv = 1.0 / det;
+    if !(inv.re.is_finite() && inv.im.is_finite()) || det.norm_sqr() == 0.0 {
+        return None;
+    }
+    Some([
+        [x[1][1] * inv, -x[0][1] * inv],
+        [-x[1][0] * inv, x[0][0] * inv],
+    ])
+}
+
+/// Dynamic stiffness of a chain between its end nodes `a` and `b`:
+/// `(f_a, f_b) = [[a, b], [c, d]] (u_a, u_b)`.
+#[derive(Debug, Clone, Copy)]
+struct TwoPort {
+    a: M2,
+    b: M2,
+    c: M2,
+    d: M2,
+}
+
+impl TwoPort {
+    fn of_element(e: &[[Complex64; 4]; 4]) -> Self {
+        let blk = |r: usize, c: usize| -> M2 {
+            std::array::from_fn(|i| std::array::from_fn(|j| e[r + i][c + j]))
+        };
+        Self {
+            a: blk(0, 0),
+            b: blk(0, 2),
+            c: blk(2, 0),
+            d: blk(2, 2),
+        }
+    }
+
+    /// `self` (a–b) followed by `next` (b–c), node b eliminated:
+    /// `M = (d + next.a)⁻¹`, `[[a − b M c, −b M next.b], [−next.c M c, next.d − next.c M next.b]]`.
+    fn then(&self, next: &Self) -> Option<Self> {
+        let m = inv2(&add2(&self.d, &next.a))?;
+        let bm = mul2(&self.b, &m);
+        let cm = mul2(&next.c, &m);
+        let neg = |x: M2| -> M2 { std::array::from_fn(|i| std::array::from_fn(|j| -x[i][j])) };
+        Some(Self {
+            a: sub2(&self.a, &mul2(&bm, &self.c)),
+            b: neg(mul2(&bm, &next.b)),
+            c: neg(mul2(&cm, &self.c)),
+            d: sub2(&next.d, &mul2(&cm, &next.b)),
+        })
+    }
+
+    /// `n` copies in a row, by repeated squaring.
+    fn power(&self, mut n: usize) -> Option<Self> {
+        let mut base = *self;
+        let mut acc: Option<Self> = None;
+        while n > 0 {
+            if n & 1 == 1 {
+                acc = Some(match acc {
+                    None => base,
+                    Some(a) => a.then(&base)?,
+                });
+            }
+            n >>= 1;
+            if n > 0 {
+                base = base.then(&base)?;
+            }
+        }
+        acc
+    }
+
+    /// Stiffness at node b of this chain with `z` (everything left of it) at node a:
+    /// `d − c (z + a)⁻¹ b`.
+    fn load_left(&self, z: &M2) -> Option<M2> {
+        let m = inv2(&add2(z, &self.a))?;
+        Some(sub2(&self.d, &mul2(&mul2(&self.c, &m), &self.b)))
+    }
+
+    /// Stiffness at node a of this chain with `z` (everything right of it) at node b:
+    /// `a − b (d + z)⁻¹ c`.
+    fn load_right(&self, z: &M2) -> Option<M2> {
+        let m = inv2(&add2(&self.d, z))?;
+        Some(sub2(&self.a, &mul2(&mul2(&self.b, &m), &self.c)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Truth: the whole-track band solve ([`TrackModel::receptance`]) — the condensed
+    /// window gives the same transfer receptances between points inside it (relative
+    /// difference < 1e-8), for windows starting on and off a sleeper node, from 0 Hz to
+    /// the 50 kHz top of the FE band, on the default track and on one with 8 elements per
+    /// bay and 61 bays (other overhang and partial bays).
+    #[test]
+    fn condensed_window_matches_whole_track_solve() {
+        let tracks = [
+            TrackParams::default(),
+            TrackParams {
+                elements_per_bay: 8,
+                bays: 61,
+                ..TrackParams::default()
+            },
+        ];
+        for p in tracks {
+            let tm = TrackModel::new(&p);
+            for (from, to) in [(0.0, 1.9), (0.3, 1.07)] {
+                let (x_from, x_to) = (tm.x_of_phase(from), tm.x_of_phase(to));
+                let first = *tm.dofs_covering(x_from, x_to).start();
+                let points = [x_from, 0.5 * (x_from + x_to), x_to - 0.013];
+                for f in [0.0, 510.0, 1067.0, 7003.0, 49_000.0] {
+                    let mut s = tm.band_matrix();
+                    assert!(tm.assemble_condensed_window(
+                        2.0 * std::f64::consts::PI * f,
+                        x_from,
+                        x_to,
+                        &mut s
+                    ));
+                    assert!(s.factorize());
+                    for &xe in &points {
+                        let mut b = vec![Complex64::new(0.0, 0.0); s.order()];
+                        for (dof, w) in tm.point_weights(xe) {
+                            b[dof - first] += w;
+                        }
+                        s.solve(&mut b);
+                        for &xr in &points {
+                            let got: Complex64 = tm
+                                .point_weights(xr)
+                                .iter()
+                                .map(|&(dof, w)| w * b[dof - first])
+                                .sum();
+                            let full = tm.receptance(xr, xe, f).expect("regular");
+                            assert!(
+                                (got - full).norm() < 1e-8 * full.norm(),
+                                "{} elements/bay, window {from}..{to}, {f} Hz, {xe} -> {xr}: {got} vs {full}",
+                                p.elements_per_bay
+                            );
+                        }
+                    }
+                }
+            }
+        }
+    }
 }
