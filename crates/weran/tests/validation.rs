@@ -584,7 +584,8 @@ fn squat_diameter_grows_peak_and_width_not_frequency() {
 /// Checked: the first ABA peak is higher for softer pads, at 50 mm and, for robustness,
 /// at 40 and 60 mm; the contact force, which drives the ABA, has a higher and narrower
 /// peak (width at half height). NOT reproduced, and therefore not asserted: a narrower
-/// first ABA peak. Evidence (measured when this test was written; the run prints them):
+/// first ABA peak. Evidence (measured when this test was written; the run prints the
+/// figures of the first two points, the others come from variants of this scenario):
 /// * at 50 mm the width at half height of the first ABA peak is 0.271 / 0.258 / 0.241 ms
 ///   (55 / 135 / 400; 800: 0.365) at 20 kHz and 0.268 / 0.253 / 0.236 ms at the 100 kHz
 ///   simulation rate — not a sampling effect: the peak is one lobe of the wheelset's
