@@ -128,14 +128,14 @@ fn main() -> Result<(), ContactError> {
     .validate()?;
     let surface = RailSurface::smooth().with(squat);
     let element = 0.5e-3;
-    let f_max = 3.0 * q;
-    let pgrid = geo.grid_for_force(f_max, element, 1.4)?;
+    // The weran defaults (`contact.kalker_3d`): 150 kN design force, 6 base approach
+    // intervals, solves to 3e-3, 1 % of max(F, Q) bisection tolerance.
+    let f_max = 150e3;
+    let pgrid = geo.grid_for_force(f_max, element, 2.0)?;
     let d_max = geo.hertz().approach_m(f_max);
-    let n_d = 12;
-    // 1e-4 relative pressure change: force error ~1e-5 (measured on Hertz), well below the
-    // interpolation error of the table.
+    let n_d = 6;
     let table_options = SolverOptions {
-        tolerance: 1e-4,
+        tolerance: 3e-3,
         ..SolverOptions::default()
     };
     let mut psolver = NormalContactSolver::new(pgrid, geo.contact_modulus_pa(), table_options)?;
@@ -144,8 +144,8 @@ fn main() -> Result<(), ContactError> {
         x_start_m: 0.0,
         x_end_m: length,
         spacing_m: 4e-3,
-        min_spacing_m: 62.5e-6,
-        force_tolerance: 0.005,
+        min_spacing_m: 31.25e-6,
+        force_tolerance: 0.01,
         force_floor_n: q,
         max_force_n: f_max,
         max_approach_m: d_max,
@@ -167,7 +167,7 @@ fn main() -> Result<(), ContactError> {
     let total = t_table + t_loop;
     println!(
         "  squat passage proxy (0.5 mm deep, 30 mm squat; 2 m at 80 km/h, dt 10 us): {} x {} grid ({} mm), \
-         {} positions (1 mm apart over the squat) x {} approaches -> {} solves, {:.1} iterations each (tolerance 1e-4)",
+         {} positions (adaptive, 4 mm first pass, >= 1/32 mm) x {} base approaches -> {} solves, {:.1} iterations each (tolerance 3e-3)",
         pgrid.nx(),
         pgrid.ny(),
         element * 1e3,
