@@ -24,31 +24,40 @@ mod support {
 
     impl App {
         pub async fn new() -> Self {
+            let mut app = Self::without_worker().await;
+            app.start_worker().await;
+            app
+        }
+
+        /// The server alone; the jobs wait for [`App::start_worker`] or another process.
+        pub async fn without_worker() -> Self {
             let db = db::testing::TestDb::new().await.expect("test database");
             let dir = tempfile::tempdir().expect("tempdir");
-            let blobs = blob::BlobStore::open(&blob::BlobConfig::Local {
-                root: dir.path().to_path_buf(),
-            })
-            .expect("blob store");
-            let router = server::router(server::AppState::new(db.pool.clone(), blobs.clone()));
+            let router = server::router(server::AppState::new(db.pool.clone(), blob_store(&dir)));
+            App {
+                db,
+                dir,
+                router,
+                worker: None,
+            }
+        }
+
+        /// An in-process worker on the app's database and blob folder.
+        pub async fn start_worker(&mut self) {
             let worker = worker::Worker::start(
-                db.pool.clone(),
-                Some(blobs),
+                self.db.pool.clone(),
+                Some(blob_store(&self.dir)),
                 worker::Registry::standard(),
                 worker::WorkerConfig {
                     poll_interval: Duration::from_millis(50),
+                    rescue_interval: Duration::from_millis(200),
                     concurrency: 2,
                     ..Default::default()
                 },
             )
             .await
             .expect("worker");
-            App {
-                db,
-                dir,
-                router,
-                worker: Some(worker),
-            }
+            self.worker = Some(worker);
         }
 
         pub async fn stop(mut self) {
@@ -225,6 +234,37 @@ mod support {
         }
     }
 
+    pub fn blob_store(dir: &tempfile::TempDir) -> blob::BlobStore {
+        blob::BlobStore::open(&blob::BlobConfig::Local {
+            root: dir.path().to_path_buf(),
+        })
+        .expect("blob store")
+    }
+
+    /// The `squatwatch` binary of this test's profile, built first.
+    pub fn squatwatch() -> std::path::PathBuf {
+        let status = std::process::Command::new(env!("CARGO"))
+            .args(["build", "-p", "squatwatch", "--bin", "squatwatch"])
+            .status()
+            .expect("cargo build squatwatch");
+        assert!(status.success());
+        let exe = std::env::current_exe().expect("test exe");
+        // target/<profile>/deps/ingest-… → target/<profile>/squatwatch
+        exe.parent()
+            .and_then(|p| p.parent())
+            .map(|p| p.join("squatwatch"))
+            .expect("target dir")
+    }
+
+    /// A child process killed (SIGKILL) and reaped when dropped.
+    pub struct Kill(pub std::process::Child);
+    impl Drop for Kill {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+
     pub async fn bytes(r: Response<Body>) -> Vec<u8> {
         r.into_body()
             .collect()
@@ -237,6 +277,8 @@ mod support {
 
 #[path = "ingest/bundles.rs"]
 mod bundles;
+#[path = "ingest/crash.rs"]
+mod crash;
 #[path = "ingest/rss.rs"]
 mod rss;
 #[path = "ingest/tiles.rs"]

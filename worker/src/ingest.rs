@@ -880,6 +880,9 @@ impl JobHandler for Ingest {
             }
             ctx.set_progress(json!({ "phase": "validating" }));
             let prefix = layout::prefix(b.id);
+            // The bundle is not final, so its prefix is provisional: whatever an earlier,
+            // crashed attempt left there (staging files of unfinished writes) goes first.
+            blobs.delete_prefix(&prefix).await.map_err(retry)?;
             let rt = Handle::current();
             let cancel = ctx.cancel.clone();
             let (blobs2, prefix2) = (blobs.clone(), prefix.clone());
@@ -920,6 +923,34 @@ impl JobHandler for Ingest {
     }
 }
 
+/// The folder of every bundle's prefix ([`layout::prefix`]).
+const RECORDINGS: &str = "recordings";
+
+/// Provisional recording prefixes untouched this long, with no trip referring to them,
+/// are orphans (an ingest that crashed and was not retried); a live conversion writes
+/// continuously, so its prefix is always younger.
+pub const ORPHAN_AGE: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// Deletes every `recordings/<bundle>` prefix that no trip refers to and that nothing
+/// was written to for `older_than`, staging files included. Returns the prefixes deleted.
+pub async fn sweep_orphans(
+    pool: &db::PgPool,
+    blobs: &BlobStore,
+    older_than: std::time::Duration,
+) -> Result<Vec<String>, Box<dyn std::error::Error + Send + Sync>> {
+    let now = std::time::SystemTime::now();
+    let mut deleted = Vec::new();
+    for (prefix, newest) in blobs.folders(RECORDINGS).await? {
+        let age = now.duration_since(newest).unwrap_or_default();
+        if age < older_than || trips::prefix_in_use(pool, &prefix).await? {
+            continue;
+        }
+        blobs.delete_prefix(&prefix).await?;
+        deleted.push(prefix);
+    }
+    Ok(deleted)
+}
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct CleanupArgs {
@@ -948,5 +979,16 @@ impl JobHandler for IngestCleanup {
                 .map_err(retry)?;
             Ok(Completion::Done)
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_sweep_looks_where_bundles_write() {
+        let p = layout::prefix(42);
+        assert_eq!(p.rsplit_once('/'), Some((RECORDINGS, "42")));
     }
 }

@@ -587,6 +587,15 @@ async fn housekeeping(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
             if let Err(e) = queue::prune_finished(&shared.pool, r, r * 4).await {
                 tracing::warn!(error = %e, "pruning finished jobs failed");
             }
+            if let Some(blobs) = &shared.blobs {
+                match ingest::sweep_orphans(&shared.pool, blobs, ingest::ORPHAN_AGE).await {
+                    Ok(d) if !d.is_empty() => {
+                        tracing::warn!(prefixes = ?d, "deleted orphaned ingest output");
+                    }
+                    Ok(_) => {}
+                    Err(e) => tracing::warn!(error = %e, "sweeping orphaned ingest output failed"),
+                }
+            }
         }
     }
 }

@@ -364,6 +364,15 @@ pub async fn trip_by_digest(
     Ok(row.map(|(i,)| i))
 }
 
+/// Whether a trip's recording lives under `prefix` (its provisional prefix committed).
+pub async fn prefix_in_use(conn: impl PgExecutor<'_>, prefix: &str) -> Result<bool, DbError> {
+    let (used,): (bool,) = sqlx::query_as("SELECT EXISTS (SELECT 1 FROM trip WHERE blob_prefix = $1)")
+        .bind(prefix)
+        .fetch_one(conn)
+        .await?;
+    Ok(used)
+}
+
 /// A channel row of a new trip.
 #[derive(Debug, Clone)]
 pub struct NewChannel {

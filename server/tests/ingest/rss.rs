@@ -2,44 +2,23 @@
 //! server's peak RSS (VmHWM) stays under 200 MB through the upload and the bundle's
 //! creation. The WAV is generated while it streams; nothing of its size is written by
 //! the test. The worker's conversion of the same 2 GB is measured by
-//! `bench/ingest/run 1740` (a debug-build worker needs ~15 min for it, too long here).
+//! `bench/ingest/run 4167` (4167 s × 6 channels × 20 kHz × 4 B = 2.0 GB; a debug-build
+//! worker needs ~15 min for it, too long here).
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use base64::Engine;
 use base64::engine::general_purpose::STANDARD as B64;
 
+use crate::support::{Kill, squatwatch};
+
 const FS: u32 = 20_000;
 const NCH: usize = 6;
 const WAV_BYTES: u64 = 2_000_000_000;
 const RSS_LIMIT_MB: f64 = 200.0;
-
-fn squatwatch() -> PathBuf {
-    // Build the binary of the same profile next to this test's target folder.
-    let status = Command::new(env!("CARGO"))
-        .args(["build", "-p", "squatwatch", "--bin", "squatwatch"])
-        .status()
-        .expect("cargo build squatwatch");
-    assert!(status.success());
-    let exe = std::env::current_exe().expect("test exe");
-    // target/<profile>/deps/ingest-… → target/<profile>/squatwatch
-    exe.parent()
-        .and_then(|p| p.parent())
-        .map(|p| p.join("squatwatch"))
-        .expect("target dir")
-}
-
-struct Kill(Child);
-impl Drop for Kill {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
 
 fn vm_hwm_mb(pid: u32) -> f64 {
     let s = std::fs::read_to_string(format!("/proc/{pid}/status")).expect("proc status");
