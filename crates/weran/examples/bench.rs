@@ -145,7 +145,7 @@ fn main() {
         (build, total, law, hertz_peak, k3_peak, cpu)
     });
     println!(
-        "3D-contact squat passage ({:.0} x {:.0} mm squat, grid {} x {} elements of {:.2} mm, {} table positions x {} approaches, {} solves, {} CG iterations), one core: table {:.3} s + loop {:.3} s = {:.3} s (CPU {:.3} s)   target <= 1 s; peak force 3D {:.1} kN vs Hertz {:.1} kN",
+        "3D-contact squat passage ({:.0} x {:.0} mm squat, grid {} x {} elements of {:.2} mm, {} table positions (adaptive) x {} base approaches, {} solves, {} CG iterations), one core: table {:.3} s + loop {:.3} s = {:.3} s (CPU {:.3} s)   target <= 1 s; peak force 3D {:.1} kN vs Hertz {:.1} kN",
         k3.surface.squats[0].length_mm,
         k3.surface.squats[0].width_mm,
         law.grid().nx(),
