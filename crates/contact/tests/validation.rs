@@ -599,3 +599,38 @@ mod case_file {
         assert!(e.to_string().contains("force_kN"));
     }
 }
+
+// Truth: the plan's documented constraints — every bad field of a passage plan is named
+// before any solve (and nothing panics or returns NaN).
+#[test]
+fn passage_plan_names_every_bad_field() {
+    let geo = default_geometry();
+    let grid = geo.grid_for_force(60e3, 0.5e-3, 1.5).expect("grid");
+    let mut s = solver(grid, &geo);
+    let plan = contact::PassagePlan {
+        x_start_m: 0.0,
+        x_end_m: 1.0,
+        spacing_m: 1e-3,
+        min_spacing_m: 0.0,
+        force_tolerance: f64::NAN,
+        force_floor_n: -1.0,
+        max_force_n: 0.0,
+        max_approach_m: 1e-4,
+        n_approaches: 0,
+    };
+    let Err(contact::ContactError::InvalidParameters(fields)) =
+        ForceApproachTable::tabulate_passage(&mut s, &geo, &RailSurface::smooth(), &plan)
+    else {
+        panic!("expected invalid parameters");
+    };
+    let names: Vec<&str> = fields.iter().map(|f| f.field.as_str()).collect();
+    for name in [
+        "min_spacing_m",
+        "force_tolerance",
+        "force_floor_n",
+        "max_force_n",
+        "n_approaches",
+    ] {
+        assert!(names.contains(&name), "{name} not in {names:?}");
+    }
+}
