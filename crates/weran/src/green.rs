@@ -12,8 +12,11 @@
 //!   `ξ`, at least 10 phases per bay) and every rail node ahead, inverse-transformed node
 //!   by node and then read at the moving contact point `x_ξ + v·m·dt` through the element
 //!   shape functions (the moving Green's function). `T(f)` is a raised-cosine taper from
-//!   `0.7·f_max` to `f_max`, the top of the FE band (default 50 kHz, the Nyquist frequency
-//!   of the default 10 µs step). The excitation point is held at `x_ξ` over the support of
+//!   `0.7·f_max` to `f_max`, the top of the FE band (a scenario's default: the Nyquist
+//!   frequency of its time step, at most 50 kHz, which it is at the default 10 µs; the
+//!   mesh's highest wave, ≈ 22 kHz, stays below the taper, from 0.7·f_max, for steps up to
+//!   ≈ 16 µs, about the largest the contact allows at the default load and speed). The
+//!   excitation point is held at `x_ξ` over the support of
 //!   one hat (an O(v·dt) approximation, 0.2 mm at the defaults, symmetric so first-order
 //!   accurate). Kernels between phases are interpolated linearly.
 //! * **Wheel**: exact recursive modal filters under the same piecewise-linear force

@@ -25,13 +25,17 @@
 //! Design choices (each validated by a test in `tests/validation.rs`):
 //! * convolution with a piecewise-linear (first-order-hold) force, kernels `h_m = (g ∗ Λ)(m·dt)`;
 //!   implicit scalar contact solve per step (`h_0 > 0`) — see [`green`];
-//! * track kernels band-limited to the FE band with a causal spring–damper reference split
-//!   off, truncated at 25 ms (doubling changes the peak force < 0.5 %), 24 excitation
-//!   phases per bay with linear interpolation; the hot loop (two f32 axpys of the kernel
-//!   length per step into a ring buffer of future rail displacements) — see [`sim`];
+//! * track kernels band-limited to the FE band (by default up to the Nyquist frequency of
+//!   the time step, at most 50 kHz) with a causal spring–damper or spring–damper–mass
+//!   reference split off (whichever leaves less residual in the band-edge taper),
+//!   truncated at 25 ms (doubling changes the peak force < 0.5 %), 24 excitation phases
+//!   per bay with linear interpolation; the hot loop (two f32 axpys of the kernel length
+//!   per step into a ring buffer of future rail displacements) — see [`sim`];
 //! * the rail convolves the *full* force (the spec writes `F − Q`), so that the moving
 //!   static load sees the discrete supports (sleeper-passing modulation); the wheel, which
-//!   is time-invariant, uses `F − Q` through exact recursive modal filters;
+//!   is time-invariant, uses `F − Q` through exact recursive modal filters; the shipped
+//!   mode table has no instantaneous feed-through from the contact force to the axle-box
+//!   acceleration (`Σ φ_c φ_ab ≈ 0`, as for any two distinct points of a structure);
 //! * outputs resampled to the recording rate through a 0.45·fs windowed-sinc anti-alias
 //!   filter; spectrum and spectrogram by the `signal` crate's STFT (the detector's).
 //!

@@ -469,12 +469,23 @@ impl Default for RunSpec {
 pub struct GreenSpec {
     /// Excitation positions per bay (≥ 10).
     pub positions_per_bay: usize,
-    /// Top of the FE band, Hz.
-    pub max_frequency_hz: f64,
+    /// Top of the FE band, Hz; `None` (`null` or absent) = the Nyquist frequency of the
+    /// time step, `min(50 kHz, 1/(2 dt))` (see [`GreenSpec::band_top_hz`]).
+    pub max_frequency_hz: Option<f64>,
     /// Kept length of the track kernel, ms.
     pub track_duration_ms: f64,
     /// FFT period, ms.
     pub fft_period_ms: f64,
+}
+
+impl GreenSpec {
+    /// The FE band top for time step `dt_s` (s), Hz: the given value, or the Nyquist
+    /// frequency `1/(2 dt)` capped at [`GreenSettings::default`]'s 50 kHz (the band the
+    /// track kernels are validated with, [`crate::green`]).
+    pub fn band_top_hz(&self, dt_s: f64) -> f64 {
+        self.max_frequency_hz
+            .unwrap_or_else(|| GreenSettings::default().max_frequency_hz.min(0.5 / dt_s))
+    }
 }
 
 impl Default for GreenSpec {
@@ -482,7 +493,7 @@ impl Default for GreenSpec {
         let d = GreenSettings::default();
         Self {
             positions_per_bay: d.positions_per_bay,
-            max_frequency_hz: d.max_frequency_hz,
+            max_frequency_hz: None,
             track_duration_ms: d.track_duration_s * 1e3,
             fft_period_ms: d.fft_period_s * 1e3,
         }
@@ -1101,13 +1112,9 @@ impl Scenario {
 
         let g = &self.green;
         c.count("green.positions_per_bay", g.positions_per_bay, 10, 200);
-        c.range(
-            "green.max_frequency_hz",
-            g.max_frequency_hz,
-            1000.0,
-            false,
-            50_000.0,
-        );
+        if let Some(f) = g.max_frequency_hz {
+            c.range("green.max_frequency_hz", f, 1000.0, false, 50_000.0);
+        }
         c.range(
             "green.track_duration_ms",
             g.track_duration_ms,
@@ -1184,13 +1191,10 @@ impl Scenario {
                 );
             }
         }
-        if 1.0 / (2.0 * dt) < g.max_frequency_hz {
+        if let Some(f) = g.max_frequency_hz.filter(|&f| 1.0 / (2.0 * dt) < f) {
             c.push(
                 "green.max_frequency_hz",
-                format!(
-                    "{} Hz is above the Nyquist frequency of the time step",
-                    g.max_frequency_hz
-                ),
+                format!("{f} Hz is above the Nyquist frequency of the time step"),
             );
         }
         if o.sample_rate_hz > 1.0 / dt {
@@ -1271,7 +1275,7 @@ impl Scenario {
             max_force_n: ru.max_force_kn * 1e3,
             green: GreenSettings {
                 positions_per_bay: g.positions_per_bay,
-                max_frequency_hz: g.max_frequency_hz,
+                max_frequency_hz: g.band_top_hz(dt),
                 track_duration_s: g.track_duration_ms * 1e-3,
                 fft_period_s: g.fft_period_ms * 1e-3,
             },

@@ -188,6 +188,25 @@ impl Wheelset {
         self.sum(f_hz, |m| m.shape_contact * m.shape_axle_box)
     }
 
+    /// Transfer accelerance contact → axle box `A(ω) = −ω² α_ab(ω)`, (m/s²)/N.
+    pub fn axle_box_accelerance(&self, f_hz: f64) -> Complex64 {
+        let w = 2.0 * std::f64::consts::PI * f_hz;
+        -w * w * self.axle_box_receptance(f_hz)
+    }
+
+    /// Instantaneous feed-through of the contact force into the axle-box acceleration,
+    /// `Σ φ_c φ_ab` over all modes (rigid body included), 1/kg: the limit of
+    /// [`Wheelset::axle_box_accelerance`] as ω → ∞, and the weight of the `δ(t)` in the
+    /// acceleration impulse response (`q̈ = φ_c ΔF − …`). For a complete modal set it is
+    /// the inverse mass matrix between the contact and the axle-box point (`M⁻¹ = Φ Φᵀ`),
+    /// zero for two distinct points: a physical table has it ≈ 0, a rigid wheel has `1/m`.
+    pub fn axle_box_feed_through(&self) -> f64 {
+        self.modes
+            .iter()
+            .map(|m| m.shape_contact * m.shape_axle_box)
+            .sum()
+    }
+
     fn sum(&self, f_hz: f64, num: impl Fn(&Mode) -> f64) -> Complex64 {
         let w = 2.0 * std::f64::consts::PI * f_hz;
         self.modes

@@ -302,14 +302,18 @@ fn track_green_function_reproduces_receptance_and_is_causal() {
 
 /// Truth: the modal-sum receptances of the wheelset (contact point, and contact → axle-box
 /// acceleration `−ω²α_ab`) against the transforms of the recursive-filter kernels
-/// (first-order hold), within 1 % from 20 Hz to 5 kHz; the kernels are causal by
-/// construction (a recursion).
+/// (first-order hold), within 1 % from 20 Hz to 5 kHz (the transfer relative to
+/// `max(|A|, 0.1/m)`: it has anti-resonances); the kernels are causal by construction (a
+/// recursion).
 #[test]
 fn wheel_green_function_reproduces_modal_receptance() {
-    let w = ModeTable::smw_like().to_wheelset();
+    let table = ModeTable::smw_like();
+    let w = table.to_wheelset();
     let dt = 1e-5;
     let filt = w.discretise(dt);
     let h = filt.contact_kernel(300_000); // 3 s: the suspension mode has decayed
+    let ha = filt.axle_box_kernel(300_000);
+    let floor = 0.1 / table.unsprung_mass_per_wheel_kg;
     for f in [
         20.0, 95.0, 244.0, 700.0, 1200.0, 2000.0, 2300.0, 3500.0, 5000.0,
     ] {
@@ -317,7 +321,59 @@ fn wheel_green_function_reproduces_modal_receptance() {
         let g = dtft(&h, f, dt);
         let e = (g - a).norm() / a.norm();
         assert!(e < 0.01, "{f} Hz: {g} vs {a} ({:.2} %)", e * 100.0);
+        let a = w.axle_box_accelerance(f);
+        let g = dtft(&ha, f, dt);
+        let e = (g - a).norm() / a.norm().max(floor);
+        assert!(
+            e < 0.01,
+            "transfer, {f} Hz: {g} vs {a} ({:.2} %)",
+            e * 100.0
+        );
     }
+}
+
+/// Truth: completeness of a structure's modes — summed over all mass-normalised modes,
+/// `φ_i(x) φ_i(y)` is the inverse mass matrix between the points x and y (`M⁻¹ = Φ Φᵀ`),
+/// zero for two distinct points of a continuum; the contact on the tread and the axle-box
+/// point are ≈ 0.5 m apart through the wheel web and the axle, and no wave crosses that
+/// in less than ≈ 0.1 ms. The weight of the `δ(t)` in the acceleration impulse response,
+/// and the limit of the transfer accelerance `A = −ω²α_ab` as ω → ∞, is `Σ φ_c φ_ab`
+/// ([`weran::wheelset::Wheelset::axle_box_feed_through`]), so for the shipped table:
+/// * `Σ φ_c φ_ab` (rigid body included) is below 0.1 % of the rigid body's `1/m`;
+/// * above the highest axle-coupled mode (1750 Hz) `A` decays like its stiffness-like
+///   tail `Σ φ_c φ_ab ω_r²/ω²` instead of tending to a constant: `|A(20 kHz)| < 3 %` of
+///   `1/m`, and `|A(40 kHz)| / |A(20 kHz)|` within 10 % of 1/4;
+/// * the axle-box kernel (first-order-hold unit force sample at t = 0) answers at t = 0
+///   with less than 1 % of `1/m`: what is left is the `O((ω_r dt)²)` ramp of the hat.
+///
+/// Control: the rigid wheel, whose contact and axle box are the same rigid body, has
+/// `Σ = 1/m` and a kernel answering `1/m` at t = 0.
+#[test]
+fn axle_box_transfer_has_no_instantaneous_feed_through() {
+    let table = ModeTable::smw_like();
+    let m = table.unsprung_mass_per_wheel_kg;
+    let w = table.to_wheelset();
+    let s = w.axle_box_feed_through();
+    let a20 = w.axle_box_accelerance(20_000.0).norm();
+    let a40 = w.axle_box_accelerance(40_000.0).norm();
+    let dt = 1e-5;
+    let k0 = w.discretise(dt).axle_box_kernel(1)[0];
+    println!(
+        "shipped table: Σ φ_c φ_ab = {:.2e} × 1/m; |A| at 20 kHz {:.2} % of 1/m, 40/20 kHz ratio {:.3}; kernel at t = 0 {:.3} % of 1/m",
+        s * m,
+        a20 * m * 100.0,
+        a40 / a20,
+        k0 * m * 100.0
+    );
+    assert!((s * m).abs() < 1e-3);
+    assert!(a20 * m < 0.03);
+    assert!(rel(a40 / a20, 0.25) < 0.10);
+    assert!((k0 * m).abs() < 0.01);
+
+    let rigid = ModeTable::rigid(m).to_wheelset();
+    assert!(rel(rigid.axle_box_feed_through() * m, 1.0) < 1e-12);
+    let k0 = rigid.discretise(dt).axle_box_kernel(1)[0];
+    assert!(rel(k0 * m, 1.0) < 1e-9, "rigid kernel at t = 0: {k0}");
 }
 
 // ---------------------------------------------------------------- 4. Wheel on Hertz spring
@@ -579,59 +635,40 @@ fn squat_diameter_grows_peak_and_width_not_frequency() {
 /// Truth: the seed paper §4.3 (Fig. 4b) — "the softer the pads, the higher and narrower
 /// the first peak in the ABA time series" (55 → 135 → 400 MN/m, squat 0.5 mm × 50 mm;
 /// 800 MN/m reported). The first peak is the impact response after the unloading dip
-/// (§4.2): the first local maximum of the ABA after the dip.
+/// (§4.2): the first local maximum of the recorded (20 kHz) ABA after the dip; its width
+/// is the full width at half height.
 ///
-/// Checked: the first ABA peak is higher for softer pads, at 50 mm and, for robustness,
-/// at 40 and 60 mm; the contact force, which drives the ABA, has a higher and narrower
-/// peak (width at half height). NOT reproduced, and therefore not asserted: a narrower
-/// first ABA peak. Evidence (measured when this test was written; the run prints the
-/// figures of the first two points, the others come from variants of this scenario):
-/// * at 50 mm the width at half height of the first ABA peak is 0.271 / 0.258 / 0.241 ms
-///   (55 / 135 / 400; 800: 0.365) at 20 kHz and 0.268 / 0.253 / 0.236 ms at the 100 kHz
-///   simulation rate — not a sampling effect: the peak is one lobe of the wheelset's
-///   flexible-mode response (≈ 0.25 ms whatever the pads; 40 mm: 0.249 / 0.236 / 0.193,
-///   60 mm: 0.289 / 0.279 / 0.297);
-/// * the impact lobe (zero crossing to zero crossing, the "first major positive lobe")
-///   lasts 1.115 / 1.122 / 1.208 ms (800: 1.248) at 50 mm, narrower for softer pads, but
-///   it holds a second, larger maximum ~0.6 ms after the impact (190 / 181 / 194 m/s²,
-///   800: 231) and the measure is not robust: at 40 mm the dip between the two maxima
-///   crosses zero for the soft pads only (0.566 / 0.539 / 1.118 ms), at 60 mm
-///   1.134 / 1.136 / 1.192 ms;
-/// * low-passing the ABA (0.5 or 1 kHz) makes the first peak *lower* for 135 than for
-///   400 MN/m (1 kHz: 112 / 100 / 120 m/s²);
-/// * raising the damping of every axle-coupled mode of the table to ζ ≥ 0.01 (≥ 0.02)
-///   gives first-peak widths of 0.275 / 0.262 / 0.247 ms (0.282 / 0.268 / 0.254 ms):
-///   still narrowest for the stiffest pads;
-/// * with the rigid wheelset (ABA = (F − Q)/m) both trends hold: first peak 113 / 92 /
-///   59 m/s², impact lobe 0.965 / 1.086 / 1.996 ms; with the table but only the rigid
-///   body and the modes below 1 kHz coupled to the axle box, too: 136 / 115 / 86 m/s²,
-///   width 0.826 / 0.909 / 1.272 ms (800: 157 m/s², 1.022 ms); keeping the 1.2 kHz mode's
-///   coupling brings the width back to 0.321 / 0.310 / 0.315 ms, a lobe of that mode.
+/// Checked: the first ABA peak is higher for softer pads at 50 mm and, for robustness, at
+/// 40 and 60 mm; the contact force, which drives the ABA, has a higher and narrower peak
+/// at 50 mm. NOT reproduced, and therefore not asserted: a narrower first ABA peak.
+/// Evidence (measured when this test was written; the run prints the 50, 40 and 60 mm
+/// figures):
+/// * shipped table (no instantaneous feed-through, `axle_box_transfer_has_no_instantaneous_
+///   feed_through`): at 50 mm the first peak is 145.8 / 123.3 / 89.5 m/s² (800: 93.2),
+///   its width 0.251 / 0.243 / 0.229 ms (800: 0.257) — wider for softer pads, as with the
+///   former table, whose `Σ φ_c φ_ab` was 1.86 × the rigid body's `1/m` (0.271 / 0.258 /
+///   0.241 ms); 40 mm: 0.234 / 0.225 / 0.202 ms, 60 mm: 0.261 / 0.250 / 0.255 ms. So the
+///   feed-through was not what hid the narrowing;
+/// * the constraint is one equation on assumed shapes; the table applies it as the
+///   least-squares change of the five axle-coupled shapes (its notes). Concentrating it in
+///   the 1750 Hz wheel/axle mode instead (axle-box shape −0.0561) gives narrowing (0.233 /
+///   0.237 / 0.247 ms) but makes that mode's ≈ 0.24 ms lobe the whole ABA: peak ABA 290 /
+///   321 / 326 m/s² for 30 / 50 / 70 mm, +12 % for the diameter against +19 % for 0.5 →
+///   1.4 mm deep, against §4.2 (diameter matters more than depth); and it needs an
+///   axle box moving 1.6 × the tread in a rim-against-hub mode. A residual mode at 10 kHz
+///   carrying the cancellation, above the recorded band, changes nothing in band (0.276 /
+///   0.262 / 0.242 ms);
+/// * with the rigid wheelset (ABA = (F − Q)/m) both trends hold (first peak 113 / 92 / 59
+///   m/s², impact lobe 0.965 / 1.086 / 1.996 ms): the force narrows; the first ABA peak
+///   of the flexible wheelset is a lobe of its modal response (≈ 0.23–0.25 ms whatever the
+///   pads), whose shape the assumed mode shapes set — only the 244 Hz and ≈ 1.2 kHz
+///   frequencies come from the seed; the BA093 FE modes are not published.
 ///
-/// So the width of the first ABA peak is set by the flexible modes of the default table,
-/// above all the 1.2 kHz axle-bending mode, whose shapes and damping are assumed (only
-/// the 244 Hz and ≈ 1.2 kHz frequencies come from the seed; the BA093 FE modes are not
-/// published). The table's `Σ φ_c φ_ab` is 2.06·10⁻³ 1/kg, 1.86 × the rigid body's 1/m:
-/// the axle box answers a tread impact at the same instant with that acceleration, which
-/// a real wheelset, with the wheel (0.47 m radius) and part of the axle between the two
-/// points, does not (waves take time to cross it; a complete modal set sums to ≈ 0 there).
-/// The first peak then follows the force at the instant of impact (higher for softer
-/// pads) and lasts as long as the modal sum takes to dephase (≈ 0.25 ms). At 800 MN/m
-/// the trends end: the first ABA peak and the force peak rise again (50 mm: 120.6 vs
-/// 114.1 m/s², 126.0 vs 113.1 kN) while the force peak narrows (1.35 vs 1.93 ms).
+/// At 800 MN/m the height trend ends: the first ABA peak and the force peak rise again
+/// (50 mm: 93.2 vs 89.5 m/s², 126.0 vs 113.1 kN) while the force peak narrows (1.35 vs
+/// 1.93 ms) and the first ABA peak widens (0.257 vs 0.229 ms).
 #[test]
 fn softer_pads_give_higher_narrower_first_peak() {
-    let table = ModeTable::smw_like();
-    let instantaneous = 1.0 / table.unsprung_mass_per_wheel_kg
-        + table
-            .modes
-            .iter()
-            .map(|m| m.shape_contact_per_sqrt_kg * m.shape_axle_box_per_sqrt_kg)
-            .sum::<f64>();
-    println!(
-        "default table: instantaneous transfer contact force → axle-box acceleration Σ φ_c φ_ab = {instantaneous:.3e} 1/kg = {:.2} × the rigid body's 1/m",
-        instantaneous * table.unsprung_mass_per_wheel_kg
-    );
     let pads = [55.0, 135.0, 400.0, 800.0];
     // The force checks at the seed's 50 mm (the first diameter) only.
     for (n, d) in [50.0, 40.0, 60.0].into_iter().enumerate() {
@@ -807,7 +844,6 @@ fn bad_scenarios_name_every_field() {
         time_step_us: 100.0,
         ..Scenario::default()
     };
-    sc.green.max_frequency_hz = 4000.0;
     sc.output.sample_rate_hz = 5000.0;
     let e = sc
         .validate(&RunLimits {
@@ -838,6 +874,40 @@ fn bad_scenarios_name_every_field() {
     assert_eq!(path, "surface.squats[0].depth_mm");
 }
 
+/// Truth: the sampling theorem — a kernel sampled at `dt` holds nothing above `1/(2 dt)`.
+/// With `green.max_frequency_hz` absent or `null` the FE band follows the Nyquist
+/// frequency of the time step, `min(50 kHz, 1/(2 dt))` (10 µs → 50 kHz, 5 µs → 50 kHz,
+/// 15 µs → 33.3 kHz), so a longer step validates without touching the band; a band given
+/// above the Nyquist frequency is still rejected, naming the field.
+#[test]
+fn green_band_follows_the_nyquist_frequency_of_the_step() {
+    let band = |sc: &Scenario| valid(sc).green_inputs().settings.max_frequency_hz;
+    let with_step = |us: f64| Scenario {
+        time_step_us: us,
+        ..Scenario::default()
+    };
+    for us in [10.0, 5.0, 15.0] {
+        let nyquist = 0.5 / (us * 1e-6);
+        assert!(rel(band(&with_step(us)), nyquist.min(50_000.0)) < 1e-12);
+    }
+    let json =
+        Scenario::from_json_str(r#"{"time_step_us": 15, "green": {"max_frequency_hz": null}}"#)
+            .expect("null parses");
+    assert_eq!(json.green.max_frequency_hz, None);
+    assert!(rel(band(&json), 0.5 / 15e-6) < 1e-12);
+    let mut sc = with_step(15.0);
+    sc.green.max_frequency_hz = Some(20_000.0);
+    assert!(rel(band(&sc), 20_000.0) < 1e-12);
+    sc.green.max_frequency_hz = Some(50_000.0);
+    let Err(ScenarioError::Invalid(errs)) = sc.validate(&RunLimits::default()) else {
+        panic!("a band above the Nyquist frequency must be rejected")
+    };
+    assert!(
+        errs.iter().any(|e| e.path == "green.max_frequency_hz"),
+        "{errs:?}"
+    );
+}
+
 /// Property: Green's functions survive the byte round trip exactly; corruption and version
 /// changes are detected; the cache key changes with track parameters but not with the
 /// surface.
@@ -846,7 +916,7 @@ fn green_functions_round_trip_and_cache_key() {
     let mut sc = Scenario::default();
     sc.track.bays = 60;
     sc.green.positions_per_bay = 10;
-    sc.green.max_frequency_hz = 3000.0;
+    sc.green.max_frequency_hz = Some(3000.0);
     let v = valid(&sc);
     let g = green(&v);
     let bytes = g.to_bytes();
