@@ -479,7 +479,12 @@ pub async fn tile(
         return Ok(immutable(StatusCode::NOT_MODIFIED.into_response(), &etag));
     }
     let cache_key = format!("tiles/{}/{parts}-r{RENDER_VERSION}.png", t.digest);
-    let cached = state.tiles.tiles.lock().ok().and_then(|mut m| m.get(&cache_key));
+    let cached = state
+        .tiles
+        .tiles
+        .lock()
+        .ok()
+        .and_then(|mut m| m.get(&cache_key));
     let png = match cached {
         Some(b) => b,
         None => match state.blobs.get(&cache_key).await {
@@ -670,7 +675,11 @@ async fn columns(
         }
     }
     let h = TILE_HEIGHT_PX;
-    for (c, col) in out.iter_mut().enumerate().take(usize::try_from(n_cols).unwrap_or(0)) {
+    for (c, col) in out
+        .iter_mut()
+        .enumerate()
+        .take(usize::try_from(n_cols).unwrap_or(0))
+    {
         let fa = f0 + c as u64 * g;
         let fb = (fa + g).min(f1);
         let mut levels = vec![0u8; h];

@@ -351,7 +351,8 @@ impl ChannelConv {
         let n = std::mem::take(&mut self.envelope).finish(&mut emit)?;
         let s = &mut self.spectro;
         if s.in_group > 0 {
-            self.spec0.push(&rt, &quantize_row(&self.db, &s.group_max))?;
+            self.spec0
+                .push(&rt, &quantize_row(&self.db, &s.group_max))?;
             s.rows += 1;
             s.in_group = 0;
         }
@@ -504,7 +505,12 @@ impl Converter {
         let mut sent = Ok(());
         for lane in &self.lanes {
             let rest = ChannelMsg::Samples(lane.batch.clone());
-            if lane.tx.send(rest).and(lane.tx.send(ChannelMsg::Finish)).is_err() {
+            if lane
+                .tx
+                .send(rest)
+                .and(lane.tx.send(ChannelMsg::Finish))
+                .is_err()
+            {
                 sent = Err(io::Error::other("a channel conversion stopped"));
             }
         }

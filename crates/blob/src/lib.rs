@@ -259,7 +259,9 @@ fn dir_name(p: &ObjectPath) -> String {
 /// The newest modification time of the files below `dir` (its own if it has none).
 fn newest_in(dir: &std::path::Path) -> Result<SystemTime, BlobError> {
     let io = |e: std::io::Error| BlobError::Config(format!("reading {}: {e}", dir.display()));
-    let mut newest = std::fs::metadata(dir).and_then(|m| m.modified()).map_err(io)?;
+    let mut newest = std::fs::metadata(dir)
+        .and_then(|m| m.modified())
+        .map_err(io)?;
     for e in std::fs::read_dir(dir).map_err(io)?.flatten() {
         let t = if e.path().is_dir() {
             newest_in(&e.path())?
@@ -369,10 +371,16 @@ mod tests {
         f.sort();
         let names: Vec<&str> = f.iter().map(|(k, _)| k.as_str()).collect();
         assert_eq!(names, ["rec/1", "rec/2"]);
-        assert!(f.iter().all(|(_, t)| t.elapsed().expect("past").as_secs() < 60));
+        assert!(
+            f.iter()
+                .all(|(_, t)| t.elapsed().expect("past").as_secs() < 60)
+        );
         store.delete_prefix("rec/2").await.expect("delete");
         assert!(!dir.path().join("rec/2").exists());
-        assert_eq!(store.get("rec/1/done.bin").await.expect("kept").as_ref(), b"x");
+        assert_eq!(
+            store.get("rec/1/done.bin").await.expect("kept").as_ref(),
+            b"x"
+        );
         store.delete_prefix("rec/3").await.expect("absent is fine");
     }
 

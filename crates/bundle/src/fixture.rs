@@ -201,9 +201,15 @@ pub fn wav_bytes(
     let n_frames = data.len() / usize::from(channels.max(1));
     let mut out = Vec::with_capacity(data.len() * format.bytes() + 80);
     let c = usize::from(channels);
-    write_wav(&mut out, format, extensible, channels, rate, n_frames, |f, ch| {
-        data[f * c + ch]
-    })
+    write_wav(
+        &mut out,
+        format,
+        extensible,
+        channels,
+        rate,
+        n_frames,
+        |f, ch| data[f * c + ch],
+    )
     .unwrap_or_default();
     out
 }

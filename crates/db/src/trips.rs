@@ -366,10 +366,11 @@ pub async fn trip_by_digest(
 
 /// Whether a trip's recording lives under `prefix` (its provisional prefix committed).
 pub async fn prefix_in_use(conn: impl PgExecutor<'_>, prefix: &str) -> Result<bool, DbError> {
-    let (used,): (bool,) = sqlx::query_as("SELECT EXISTS (SELECT 1 FROM trip WHERE blob_prefix = $1)")
-        .bind(prefix)
-        .fetch_one(conn)
-        .await?;
+    let (used,): (bool,) =
+        sqlx::query_as("SELECT EXISTS (SELECT 1 FROM trip WHERE blob_prefix = $1)")
+            .bind(prefix)
+            .fetch_one(conn)
+            .await?;
     Ok(used)
 }
 
@@ -739,16 +740,16 @@ mod tests {
             .collect();
         let close = |a: Option<f64>, b: f64| a.is_some_and(|a| (a - b).abs() < 1e-9);
         assert_eq!(d.len(), 2);
-        assert_eq!(
-            (d[0].defect_id.as_str(), d[0].line.as_str()),
-            ("A", "5510")
-        );
+        assert_eq!((d[0].defect_id.as_str(), d[0].line.as_str()), ("A", "5510"));
         assert!((d[0].chainage_m - 12_803.1).abs() < 1e-6);
         assert_eq!((d[0].rail.as_str(), d[0].kind.as_str()), ("right", "squat"));
         assert_eq!(d[0].severity.as_deref(), Some("severe"));
         assert!(close(d[0].depth_m, 0.0011) && close(d[0].length_m, 0.048));
         assert!(close(d[0].width_m, 0.040));
-        assert_eq!((d[1].rail.as_str(), d[1].kind.as_str()), ("left", "insulated_joint"));
+        assert_eq!(
+            (d[1].rail.as_str(), d[1].kind.as_str()),
+            ("left", "insulated_joint")
+        );
         assert_eq!((d[1].severity.clone(), d[1].depth_m), (None, None));
 
         let pos = "t_s,line,km,speed_kmh,track,lat,lon\n0.000,5510,12.3450,79.2,1,48.1612,11.5263\n\
@@ -761,7 +762,10 @@ mod tests {
         assert_eq!(p.len(), 2);
         assert!((p[0].chainage_m - 12_345.0).abs() < 1e-6 && (p[1].t_s - 0.1).abs() < 1e-12);
         assert!((p[0].speed_m_s - 22.0).abs() < 1e-9, "79.2 km/h = 22 m/s");
-        assert_eq!((p[0].track.as_deref(), p[1].track.as_deref()), (Some("1"), None));
+        assert_eq!(
+            (p[0].track.as_deref(), p[1].track.as_deref()),
+            (Some("1"), None)
+        );
         assert!(close(p[0].lat_deg, 48.1612) && close(p[0].lon_deg, 11.5263));
         assert_eq!((p[1].lat_deg, p[1].line.as_str()), (None, "5510"));
     }
