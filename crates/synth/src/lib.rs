@@ -19,7 +19,7 @@ pub mod run;
 pub mod windows;
 
 use sha2::{Digest, Sha256};
-use weran::{GreenFunctions, GreenInputs, WeranError};
+use weran::{GreenFunctions, GreenInputs};
 
 pub use campaign::Campaign;
 pub use run::RunBundle;
@@ -59,10 +59,13 @@ pub enum SynthError {
     Cancelled,
 }
 
+/// An error of a [`GreenSource`] (a cache may fail in its own ways).
+pub type GreenSourceError = Box<dyn std::error::Error + Send + Sync>;
+
 /// Where Green's functions come from (the CLI's disk cache, or a plain computation).
 pub trait GreenSource {
     /// The Green's functions of `inputs`.
-    fn green(&self, inputs: &GreenInputs) -> Result<GreenFunctions, WeranError>;
+    fn green(&self, inputs: &GreenInputs) -> Result<GreenFunctions, GreenSourceError>;
 }
 
 /// Computes every request.
@@ -70,8 +73,8 @@ pub trait GreenSource {
 pub struct ComputeGreen;
 
 impl GreenSource for ComputeGreen {
-    fn green(&self, inputs: &GreenInputs) -> Result<GreenFunctions, WeranError> {
-        GreenFunctions::compute(inputs)
+    fn green(&self, inputs: &GreenInputs) -> Result<GreenFunctions, GreenSourceError> {
+        Ok(GreenFunctions::compute(inputs)?)
     }
 }
 

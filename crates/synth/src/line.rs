@@ -5,7 +5,7 @@
 use bundle::Rail;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use weran::surface::ISO3095_LIMIT;
+use weran::surface::{ISO3095_LIMIT, wheel_filter};
 use weran::track::TrackParams;
 
 use crate::campaign::Campaign;
@@ -125,8 +125,11 @@ pub struct Line {
     pub sections: Vec<Section>,
     /// Sleeper positions, ascending, m.
     pub sleepers_m: Vec<f64>,
-    /// Roughness of the left and right rail.
+    /// Roughness of the left and right rail (the ground truth).
     pub roughness: [RoughnessProfile; 2],
+    /// The same after the geometric wheel filter (what a point contact on the wheel-centre
+    /// path meets: the input of the linear model, as the Hertz passages filter theirs).
+    pub effective_roughness: [RoughnessProfile; 2],
     /// Defects, sorted by position.
     pub defects: Vec<Defect>,
 }
@@ -194,11 +197,24 @@ impl Line {
                 Some(&env),
             )
         });
+        let radius = weran::scenario::WheelsetSpec::default().radius_m;
+        let effective_roughness = [0, 1].map(|r: usize| {
+            let p = &roughness[r];
+            let z: Vec<f64> = p.z_m.iter().map(|&v| f64::from(v)).collect();
+            RoughnessProfile {
+                z_m: wheel_filter(&z, p.dx_m, radius)
+                    .into_iter()
+                    .map(|v| v as f32)
+                    .collect(),
+                ..p.clone()
+            }
+        });
         Ok(Self {
             length_m: c.length_m,
             sections,
             sleepers_m,
             roughness,
+            effective_roughness,
             defects: place_defects(c)?,
         })
     }

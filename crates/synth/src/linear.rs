@@ -25,10 +25,10 @@
 //! anti-alias filter ([`weran::sim::resample`]'s taps, taken from its impulse response)
 //! and decimated by two.
 //!
-//! What the linearisation leaves out: the Hertz non-linearity (second order in z/δ_Q,
-//! small for roughness of micrometres against δ_Q ≈ 70 µm), the modulation of the roughness
-//! response by the bay phase, the wheel's geometric filter (it bridges nothing at
-//! roughness curvatures far below the wheel's). The test
+//! The input is the wheel-filtered roughness (`Line::effective_roughness`), as the Hertz
+//! passages' is. What the linearisation leaves out: the Hertz non-linearity (second order
+//! in z/δ_Q, small for roughness of micrometres against δ_Q ≈ 70 µm) and the modulation of
+//! the roughness response by the bay phase. The test
 //! `linear_model_matches_the_nonlinear_model_on_roughness_only_track` states the agreement.
 
 use std::f64::consts::PI;

@@ -363,7 +363,7 @@ fn linear_channel(
     n_frames: usize,
     fs: f64,
 ) -> Vec<f64> {
-    let rough = &line.roughness[rail_index(rail)];
+    let rough = &line.effective_roughness[rail_index(rail)];
     let forward = motion.travel_sign > 0.0;
     let n_in = 2 * n_frames;
     let rate = 2.0 * fs;

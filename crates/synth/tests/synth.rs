@@ -319,13 +319,14 @@ fn roughness_re_measured_from_the_rail_matches_the_requested_spectrum() {
     }
 }
 
-/// Truth: the full non-linear WERAN model (Hertz, moving discrete supports) over the same
-/// roughness-only rail at constant speed (60 and 120 km/h). Stated tolerance of the
-/// linearisation (`synth::linear`): one-third-octave ABA levels from 100 Hz to 5 kHz within
-/// 1.5 dB, except the band at the pinned-pinned frequency (1 kHz), where the response
-/// varies most along the bay and a time-invariant model can only match on average, within
-/// 3.5 dB; waveform correlation ≥ 0.9 — so a cross-fade between the two models dips by at
-/// most 10·log10((1 + 0.9)/2) = −0.22 dB at its middle (no audible or visible seam).
+/// Truth: the full non-linear WERAN model (Hertz on the wheel-filtered centre line, moving
+/// discrete supports) over the same roughness-only rail at constant speed (60 and
+/// 120 km/h). Stated tolerance of the linearisation (`synth::linear`): one-third-octave
+/// ABA levels from 100 Hz to 5 kHz within 1 dB, except the band at the pinned-pinned
+/// frequency (1 kHz), where the response varies most along the bay and a time-invariant
+/// model can only match on average, within 2 dB; waveform correlation ≥ 0.95 — so a
+/// cross-fade between the two models dips by at most 10·log10((1 + 0.95)/2) = −0.11 dB at
+/// its middle (no seam).
 #[test]
 fn linear_model_matches_the_nonlinear_model_on_roughness_only_track() {
     let c = Campaign {
@@ -338,6 +339,7 @@ fn linear_model_matches_the_nonlinear_model_on_roughness_only_track() {
     };
     let g = Generator::new(c).expect("valid");
     let rough = &g.line().roughness[0];
+    let effective = &g.line().effective_roughness[0];
     for speed in [60.0, 120.0] {
         let mut sc = Scenario {
             speed_kmh: speed,
@@ -381,7 +383,7 @@ fn linear_model_matches_the_nonlinear_model_on_roughness_only_track() {
         let x: Vec<f64> = (0..2 * (warm + n_out))
             .map(|j| {
                 let xj = x_in0 + v * j as f64 / (2.0 * fs);
-                rough.at(xj) + lin.sleeper_roughness_at((xj / ls).rem_euclid(1.0))
+                effective.at(xj) + lin.sleeper_roughness_at((xj / ls).rem_euclid(1.0))
             })
             .collect();
         let y = lin.apply_decimated(&x);
@@ -420,7 +422,7 @@ fn linear_model_matches_the_nonlinear_model_on_roughness_only_track() {
             eprintln!("  {fc:7.0} Hz: linear − non-linear {d:+.2} dB");
             let pinned_pinned = (lo..hi).contains(&1067.0);
             assert!(
-                d.abs() <= if pinned_pinned { 3.5 } else { 1.5 },
+                d.abs() <= if pinned_pinned { 2.0 } else { 1.0 },
                 "{speed} km/h, {fc:.0} Hz band: linear − non-linear = {d:+.2} dB"
             );
             if !pinned_pinned {
@@ -432,7 +434,7 @@ fn linear_model_matches_the_nonlinear_model_on_roughness_only_track() {
             "{speed} km/h: bands within {worst:.2} dB (pinned-pinned band excepted), correlation {rho:.3}, rms difference {:.1} %",
             100.0 * rel
         );
-        assert!(rho >= 0.9, "{speed} km/h: correlation {rho:.3}");
+        assert!(rho >= 0.95, "{speed} km/h: correlation {rho:.3}");
     }
 }
 
@@ -481,4 +483,35 @@ fn a_bad_campaign_is_refused_naming_every_field() {
     for field in ["length_m", "runs[0].cruise_speed_kmh", "sample_rate_hz"] {
         assert!(s.contains(field), "{field} not named in {s}");
     }
+}
+
+/// Truth: the Hertz campaign of the same line. With the 3D contact selected the bundle is
+/// still valid and its impact sits at the same place (±0.01 m) — the contact model changes
+/// the impact's shape and size, not where the wheel meets the squat.
+#[test]
+fn the_3d_contact_can_be_selected_for_the_passages() {
+    let mut c = impact_campaign();
+    c.length_m = 80.0;
+    c.squats.truncate(1);
+    c.joints.clear();
+    c.runs.truncate(1);
+    c.runs[0].speed_spread_kmh = 0.0;
+    let hertz = generate(&c, 0);
+    c.contact = weran::scenario::ContactModelKind::Kalker3d;
+    let k3d = generate(&c, 0);
+    validated(&k3d);
+    let peak = |b: &RunBundle| {
+        let y = &b.channels[0];
+        (0..y.len())
+            .max_by(|&i, &j| y[i].abs().total_cmp(&y[j].abs()))
+            .expect("samples")
+    };
+    let (ph, pk) = (peak(&hertz), peak(&k3d));
+    let v = c.runs[0].cruise_speed_kmh / 3.6;
+    let dx = (ph as f64 - pk as f64).abs() / f64::from(c.sample_rate_hz) * v;
+    assert!(dx <= 0.01, "impact {dx:.3} m apart");
+    assert_ne!(
+        hertz.channels[0], k3d.channels[0],
+        "the contact model made no difference"
+    );
 }
