@@ -11,6 +11,7 @@ pub mod error;
 mod jobs;
 mod metrics;
 mod tiles;
+mod trips;
 mod uploads;
 mod web;
 
@@ -69,6 +70,7 @@ impl AppState {
         uploads::delete,
         uploads::create_bundle,
         uploads::get_bundle,
+        trips::list_trips,
         tiles::get_trip,
         tiles::tile,
         tiles::trace
@@ -80,6 +82,8 @@ impl AppState {
         jobs::CancelView,
         uploads::NewBundle,
         uploads::BundleView,
+        trips::TripList,
+        trips::TripListItem,
         tiles::TripView,
         tiles::TileGeometry,
         tiles::TraceView,
@@ -112,6 +116,7 @@ pub fn router(state: AppState) -> Router {
         )
         .route("/bundles", axum::routing::post(uploads::create_bundle))
         .route("/bundles/{id}", get(uploads::get_bundle))
+        .route("/trips", get(trips::list_trips))
         .route("/trips/{trip}", get(tiles::get_trip))
         .route(
             "/trips/{trip}/channels/{ch}/tiles/{z}/{x}",

@@ -24,6 +24,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Db(a) => block_on(db_command(a)),
         Command::Enqueue(a) => block_on(enqueue(a)),
         Command::Upload(a) => block_on(crate::upload::run(a)),
+        Command::Synth(a) => crate::synth::synth(&a),
     }
 }
 
@@ -80,6 +81,21 @@ pub async fn shutdown_signal() {
     }
 }
 
+/// Completes when `parent` is no longer our parent (it died, even by SIGKILL, and we
+/// were re-parented); never without one. Without this a killed `up` would leave its
+/// workers running on a database that is gone.
+async fn parent_gone(parent: Option<i32>) {
+    let Some(parent) = parent else {
+        return std::future::pending().await;
+    };
+    loop {
+        if nix::unistd::getppid().as_raw() != parent {
+            return;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+    }
+}
+
 async fn stop_cluster(pg: Option<EmbeddedPostgres>) -> anyhow::Result<()> {
     if let Some(pg) = pg {
         tokio::task::spawn_blocking(move || pg.stop()).await??;
@@ -113,7 +129,10 @@ async fn work(a: WorkArgs) -> anyhow::Result<()> {
     let (pool, blobs) = open_stores(&url, &a.store, conns).await?;
     let w = worker::Worker::start(pool, Some(blobs), worker::Registry::standard(), config).await?;
     tracing::info!(worker_id = w.worker_id(), "worker started");
-    shutdown_signal().await;
+    tokio::select! {
+        () = shutdown_signal() => {}
+        () = parent_gone(a.parent_pid) => tracing::warn!("the supervising `up` process is gone; stopping"),
+    }
     tracing::info!("worker stopping");
     w.shutdown().await;
     stop_cluster(pg).await

@@ -52,6 +52,30 @@ pub enum Command {
     Contact(ContactArgs),
     /// Upload a trip bundle (folder or .tar) with resumable tus uploads.
     Upload(UploadArgs),
+    /// Generate synthetic trip bundles from a campaign file (docs/synthetic-campaigns.md).
+    Synth(SynthArgs),
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct SynthArgs {
+    /// Campaign file (JSON; see docs/synthetic-campaigns.md).
+    pub campaign: PathBuf,
+    /// Output folder (created); one bundle per run.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Write each bundle as one uncompressed .tar instead of a folder.
+    #[arg(long)]
+    pub tar: bool,
+    /// Only these runs (1-based; repeatable). Default: all.
+    #[arg(long)]
+    pub run: Vec<usize>,
+    /// Green's function cache folder (shared with `simulate`).
+    #[arg(
+        long,
+        env = "SQUATWATCH_GREEN_CACHE",
+        default_value = "data/green-cache"
+    )]
+    pub cache_dir: PathBuf,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -136,6 +160,9 @@ pub struct UpArgs {
     /// Number of worker processes.
     #[arg(long, env = "SQUATWATCH_WORKERS", default_value_t = 2)]
     pub workers: usize,
+    /// Do not load the demo campaign (loaded by default on the first start).
+    #[arg(long, env = "SQUATWATCH_NO_DEMO")]
+    pub no_demo: bool,
     #[command(flatten)]
     pub work: WorkerTuning,
 }
@@ -154,6 +181,9 @@ pub struct WorkArgs {
     pub store: StoreArgs,
     #[command(flatten)]
     pub work: WorkerTuning,
+    /// Stop when this process is no longer the parent (set by `up` for its workers).
+    #[arg(long, env = "SQUATWATCH_PARENT_PID", hide = true)]
+    pub parent_pid: Option<i32>,
 }
 
 #[derive(Debug, Clone, Args)]

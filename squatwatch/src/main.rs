@@ -3,10 +3,12 @@
 //! `up` runs everything on one machine (embedded Postgres unless `DATABASE_URL` is
 //! set, local blob folder, the HTTP server, and worker *processes*); `serve` and `work`
 //! are the two halves for a real deployment; `db` manages the embedded cluster;
-//! `simulate` and `contact` run the WERAN model and the 3D contact solver from files.
+//! `simulate` and `contact` run the WERAN model and the 3D contact solver from files;
+//! `synth` writes synthetic trip bundles; `upload` sends a bundle to a server.
 
 mod commands;
 mod config;
+mod synth;
 mod up;
 mod upload;
 

@@ -5,6 +5,10 @@
 //! queue is exercised exactly as in production. A worker that dies is restarted. On
 //! Ctrl-C or SIGTERM: the server stops accepting, workers get SIGTERM (they finish or
 //! hand back their jobs), then the embedded cluster is stopped.
+//!
+//! Unless `--no-demo`, the demo campaign (`docs/examples/demo-campaign.json`) is
+//! generated once into `<data>/demo/`, uploaded through the public upload API like any
+//! depot's bundle and ingested by the workers, so a new user sees trips at once.
 
 use std::time::Duration;
 
@@ -38,6 +42,9 @@ pub async fn up(a: UpArgs) -> anyhow::Result<()> {
     }
 
     println!("squatwatch is up: http://{addr}  (API browser: http://{addr}/api/docs)");
+    if !a.no_demo {
+        tokio::spawn(load_demo(addr, a.store.data_dir.clone()));
+    }
     let server = tokio::spawn(server::serve(
         listener,
         server::AppState::new(pool, blobs),
@@ -57,6 +64,48 @@ pub async fn up(a: UpArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Generates (first start only) and uploads the demo campaign; a marker file records
+/// that it was ingested. Failures are logged: the system runs without demo data.
+async fn load_demo(addr: std::net::SocketAddr, data_dir: std::path::PathBuf) {
+    let dir = data_dir.clone();
+    let bundles = match tokio::task::spawn_blocking(move || crate::synth::demo_bundles(&dir)).await
+    {
+        Ok(Ok(b)) => b,
+        Ok(Err(e)) => {
+            tracing::warn!(error = format!("{e:#}"), "demo campaign not generated");
+            return;
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "demo campaign generation failed");
+            return;
+        }
+    };
+    let Some(marker) = crate::synth::demo_marker(&bundles) else {
+        return;
+    };
+    if marker.is_file() {
+        return;
+    }
+    tracing::info!(bundles = bundles.len(), "loading the demo campaign");
+    for b in &bundles {
+        let args = crate::config::UploadArgs {
+            bundle: b.clone(),
+            server: format!("http://{addr}"),
+            token: None,
+            chunk_mb: 16,
+            state_dir: Some(data_dir.join("demo").join("upload-state")),
+        };
+        if let Err(e) = crate::upload::run(args).await {
+            tracing::warn!(bundle = %b.display(), error = format!("{e:#}"), "demo bundle not loaded");
+            return;
+        }
+    }
+    if let Err(e) = std::fs::write(&marker, b"ingested\n") {
+        tracing::warn!(error = %e, "cannot write the demo marker");
+    }
+    tracing::info!("demo campaign loaded");
+}
+
 fn spawn_worker(url: &str, a: &UpArgs) -> anyhow::Result<Child> {
     let exe = std::env::current_exe().context("cannot locate the squatwatch binary")?;
     let mut cmd = Command::new(exe);
@@ -65,6 +114,7 @@ fn spawn_worker(url: &str, a: &UpArgs) -> anyhow::Result<Child> {
         .arg(&a.store.data_dir)
         .args(a.work.to_args())
         .env("DATABASE_URL", url)
+        .arg(format!("--parent-pid={}", std::process::id()))
         .kill_on_drop(true);
     if let Some(dir) = &a.store.blob_dir {
         cmd.arg("--blob-dir").arg(dir);

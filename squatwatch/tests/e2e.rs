@@ -172,8 +172,10 @@ fn http_get(addr: &str, path: &str) -> std::io::Result<(u16, String)> {
         s,
         "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
     )?;
-    let mut raw = String::new();
-    s.read_to_string(&mut raw)?;
+    let mut bytes = Vec::new();
+    s.read_to_end(&mut bytes)?;
+    // Binary bodies (PNG tiles) are returned lossily; tests check their magic bytes.
+    let raw = String::from_utf8_lossy(&bytes).into_owned();
     let status = raw
         .split_whitespace()
         .nth(1)
@@ -201,7 +203,7 @@ async fn up_starts_the_whole_system_on_its_embedded_defaults_and_stops_cleanly()
         .arg("up")
         .arg("--data-dir")
         .arg(data.path())
-        .args(["--bind", &addr, "--workers", "2"])
+        .args(["--bind", &addr, "--workers", "2", "--no-demo"])
         .env_remove("DATABASE_URL")
         .env("SQUATWATCH_LOG", "warn")
         .stdout(Stdio::piped())
@@ -277,4 +279,115 @@ async fn up_starts_the_whole_system_on_its_embedded_defaults_and_stops_cleanly()
         "embedded PostgreSQL still running ({})",
         pg_pid.display()
     );
+}
+
+fn start_up(data: &Path, addr: &str) -> Proc {
+    let child = Command::new(BIN)
+        .arg("up")
+        .arg("--data-dir")
+        .arg(data)
+        .args(["--bind", addr, "--workers", "2"])
+        .env_remove("DATABASE_URL")
+        .env("SQUATWATCH_LOG", "warn")
+        .stdout(Stdio::null())
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("spawn up");
+    Proc(child)
+}
+
+async fn stop(up: Proc) {
+    let pid = nix::unistd::Pid::from_raw(i32::try_from(up.0.id()).expect("pid"));
+    nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).expect("sigterm");
+    let status = tokio::task::spawn_blocking(move || {
+        let mut up = up;
+        (up.0.wait(), up)
+    })
+    .await
+    .expect("join")
+    .0
+    .expect("wait");
+    assert!(status.success(), "up exit status {status}");
+}
+
+fn trips(addr: &str) -> Vec<serde_json::Value> {
+    http_get(addr, "/api/v1/trips")
+        .ok()
+        .filter(|(s, _)| *s == 200)
+        .and_then(|(_, b)| serde_json::from_str::<serde_json::Value>(&b).ok())
+        .and_then(|v| v["trips"].as_array().cloned())
+        .unwrap_or_default()
+}
+
+/// Truth: the demo campaign file (3 runs) and the trip API. One `up` on an empty data
+/// folder ends with the three demo trips ingested — 6 channels, ground-truth defects,
+/// tiles served; a second start reuses the cached bundles and creates no second copy.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn up_loads_the_demo_campaign_on_the_first_start_and_not_again() {
+    let demo: serde_json::Value =
+        serde_json::from_str(include_str!("../../docs/examples/demo-campaign.json"))
+            .expect("demo JSON");
+    let runs = demo["runs"].as_array().expect("runs").len();
+    let len = |k: &str| demo[k].as_array().map_or(0, Vec::len) as u64;
+    // defects.csv: every squat, each joint in both rails, every weld.
+    let n_defects = len("squats")
+        + demo["random_squats"]["count"].as_u64().unwrap_or(0)
+        + 2 * len("joints")
+        + len("welds");
+    let data = tempfile::tempdir().expect("tmp");
+    let addr = format!("127.0.0.1:{}", free_port());
+    let started = Instant::now();
+    let up = start_up(data.path(), &addr);
+    let a = addr.clone();
+    wait_until("the demo trips", Duration::from_secs(600), || {
+        let a = a.clone();
+        async move { trips(&a).len() >= runs }
+    })
+    .await;
+    eprintln!(
+        "demo campaign loaded {:.1} s after the start",
+        started.elapsed().as_secs_f64()
+    );
+    let list = trips(&addr);
+    assert_eq!(list.len(), runs);
+    for t in &list {
+        assert_eq!(t["n_channels"], 6, "{t}");
+        assert_eq!(t["line"], "5510", "{t}");
+        assert_eq!(t["n_defects"].as_u64(), Some(n_defects), "{t}");
+        assert_eq!(t["n_warnings"], 0, "{t}");
+    }
+    let id = list[0]["id"].as_i64().expect("id");
+    let (status, body) = http_get(&addr, &format!("/api/v1/trips/{id}")).expect("trip");
+    assert_eq!(status, 200, "{body}");
+    let (status, png) = http_get(
+        &addr,
+        &format!("/api/v1/trips/{id}/channels/0/tiles/0/0.png"),
+    )
+    .expect("tile");
+    assert_eq!(status, 200);
+    assert!(png.contains("PNG"), "not a PNG");
+    // The uploader writes its marker once it has seen the last verdict.
+    let demo_dir = data.path().join("demo");
+    wait_until("the demo marker", Duration::from_secs(30), || {
+        let d = demo_dir.clone();
+        async move {
+            std::fs::read_dir(&d).is_ok_and(|r| {
+                r.filter_map(Result::ok)
+                    .any(|e| e.path().join("loaded").is_file())
+            })
+        }
+    })
+    .await;
+    stop(up).await;
+
+    let up = start_up(data.path(), &addr);
+    let a = addr.clone();
+    wait_until("the server again", Duration::from_secs(120), || {
+        let a = a.clone();
+        async move { matches!(http_get(&a, "/readyz"), Ok((200, _))) }
+    })
+    .await;
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    assert_eq!(trips(&addr).len(), runs, "a second start made new trips");
+    stop(up).await;
 }

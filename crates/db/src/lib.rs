@@ -3,9 +3,11 @@
 //! - [`connect`] opens a pool and applies the migrations of `migrations/` (embedded at
 //!   compile time; applied ones are never edited);
 //! - [`queue`] is the job queue;
+//! - [`trips`] writes uploads, bundles and trips; [`catalog`] lists trips;
 //! - [`embedded`] starts a private PostgreSQL cluster when no `DATABASE_URL` is given;
 //! - [`testing`] gives each test a fresh database on a real server.
 
+pub mod catalog;
 pub mod embedded;
 pub mod queue;
 pub mod testing;
