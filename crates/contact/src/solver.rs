@@ -233,7 +233,16 @@ impl Convolver {
         let (nx, ny, px, nh) = (self.nx, self.ny, self.px, self.nh);
         let zero = Complex::new(0.0, 0.0);
         for i in 0..nx {
-            self.row[..ny].copy_from_slice(&input[i * ny..(i + 1) * ny]);
+            let src = &input[i * ny..(i + 1) * ny];
+            if src.iter().all(|&v| v == 0.0) {
+                // CG directions vanish off the contact set: most rows are zero, and so
+                // are their transforms.
+                for j in 0..nh {
+                    self.cols[j * px + i] = zero;
+                }
+                continue;
+            }
+            self.row[..ny].copy_from_slice(src);
             self.row[ny..].fill(0.0);
             self.forward_row_into_cols(i);
         }
