@@ -318,8 +318,9 @@ pub struct NormalContactSolver {
 }
 
 /// Up to this many off-step pressure changes, `C p` is updated by direct
-/// summation (n operations each) instead of a full FFT product.
-const MAX_SPARSE_UPDATES: usize = 24;
+/// summation (n operations each) instead of a full FFT product (some hundred
+/// times dearer on the bench grids, so 64 is still well below break-even).
+const MAX_SPARSE_UPDATES: usize = 64;
 
 impl fmt::Debug for NormalContactSolver {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
@@ -557,10 +558,11 @@ impl NormalContactSolver {
             since_refresh += 1;
             // Deformed gap, its mean and squared norm over the current contact set.
             let (mut n_c, mut sum_g, mut g_norm) = (0usize, 0.0, 0.0);
-            for k in 0..n {
-                let g = self.u[k] + self.h[k];
-                self.g[k] = g;
-                if self.p[k] > 0.0 {
+            // Zipped slices (no bounds checks in the hot loops).
+            for (((gk, &u), &h), &p) in self.g.iter_mut().zip(&self.u).zip(&self.h).zip(&self.p) {
+                let g = u + h;
+                *gk = g;
+                if p > 0.0 {
                     n_c += 1;
                     sum_g += g;
                     g_norm += g * g;
@@ -590,10 +592,10 @@ impl NormalContactSolver {
                 g_norm / g_old
             };
             let mut num = 0.0;
-            for k in 0..n {
-                self.t[k] = if self.p[k] > 0.0 {
-                    let t = self.g[k] + beta * self.t[k];
-                    num += self.g[k] * t;
+            for ((tk, &g), &p) in self.t.iter_mut().zip(&self.g).zip(&self.p) {
+                *tk = if p > 0.0 {
+                    let t = g + beta * *tk;
+                    num += g * t;
                     t
                 } else {
                     0.0
@@ -614,9 +616,9 @@ impl NormalContactSolver {
                 0.0
             };
             let mut den = 0.0;
-            for k in 0..n {
-                if self.p[k] > 0.0 {
-                    den += (self.r[k] - mean_r) * self.t[k];
+            for ((&r, &t), &p) in self.r.iter().zip(&self.t).zip(&self.p) {
+                if p > 0.0 {
+                    den += (r - mean_r) * t;
                 }
             }
             let tau = if den > 0.0 { num / den } else { 0.0 };
@@ -626,29 +628,31 @@ impl NormalContactSolver {
             reset = false;
             self.changes.clear();
             let (mut change, mut total) = (0.0, 0.0);
-            for k in 0..n {
-                let old = self.p[k];
-                self.p_old[k] = old;
-                self.u[k] -= tau * self.r[k];
+            for (u, &r) in self.u.iter_mut().zip(&self.r) {
+                *u -= tau * r;
+            }
+            self.p_old.copy_from_slice(&self.p);
+            for (k, ((pk, &t), &g)) in self.p.iter_mut().zip(&self.t).zip(&self.g).enumerate() {
+                let old = *pk;
                 if old > 0.0 {
-                    let next = old - tau * self.t[k];
+                    let next = old - tau * t;
                     if next < 0.0 {
                         self.changes.push((k, -next));
                     }
-                    self.p[k] = next.max(0.0);
-                } else if self.g[k] < 0.0 {
+                    *pk = next.max(0.0);
+                } else if g < 0.0 {
                     // Overlap outside the contact set: add it (PK step 9), restart CG.
-                    self.p[k] = -tau.max(0.0) * self.g[k];
-                    if self.p[k] <= 0.0 {
+                    *pk = -tau.max(0.0) * g;
+                    if *pk <= 0.0 {
                         // τ = 0 (e.g. empty set): seed with the overlap itself, scaled by
                         // a typical element compliance.
-                        self.p[k] = -self.g[k] / self_compliance;
+                        *pk = -g / self_compliance;
                     }
-                    self.changes.push((k, self.p[k]));
+                    self.changes.push((k, *pk));
                     reset = true;
                 }
-                change += (self.p[k] - old).abs();
-                total += self.p[k];
+                change += (*pk - old).abs();
+                total += *pk;
             }
             u_current = self.changes.len() <= MAX_SPARSE_UPDATES;
             if u_current {
