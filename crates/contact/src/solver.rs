@@ -127,6 +127,8 @@ struct Convolver {
     /// Transposed spectra `[j][i]`, `nh × px`.
     cols: Vec<Complex<f64>>,
     scratch: Vec<Complex<f64>>,
+    /// Output rows `apply` computes (the others are set to 0), length nx.
+    rows_out: Vec<bool>,
 }
 
 impl Convolver {
@@ -165,6 +167,7 @@ impl Convolver {
             spec: vec![zero; nh],
             cols: vec![zero; nh * px],
             scratch: vec![zero; scratch_len],
+            rows_out: vec![true; nx],
         };
         // Kernel in wrap-around order: offset d in -(n-1)..=(n-1) at index d mod p;
         // indices n..=p-n stay 0 (never reached by a product of two n-long arrays).
@@ -257,8 +260,12 @@ impl Convolver {
         }
         self.col_inv
             .process_with_scratch(&mut self.cols, &mut self.scratch);
-        // Only output rows i < nx are needed.
+        // Only output rows i < nx are needed, and of those the selected ones.
         for i in 0..nx {
+            if !self.rows_out[i] {
+                out[i * ny..(i + 1) * ny].fill(0.0);
+                continue;
+            }
             for (j, s) in self.spec.iter_mut().enumerate() {
                 *s = self.cols[j * px + i];
             }
@@ -396,6 +403,7 @@ impl NormalContactSolver {
     pub fn displacement(&mut self, pressure_pa: &[f64]) -> Result<Vec<f64>, ContactError> {
         self.check_len("pressure_pa", pressure_pa.len())?;
         let mut out = vec![0.0; self.grid.len()];
+        self.conv.rows_out.fill(true);
         self.conv.apply(pressure_pa, &mut out);
         Ok(out)
     }
@@ -516,6 +524,16 @@ impl NormalContactSolver {
             }
             // Degenerate gap (constant): start from uniform pressure.
             self.p.fill(1.0);
+        }
+        // Approach control: only rows that hold an element with h - δ < 0 or p > 0 need
+        // `u = C p`; elsewhere p = 0 and g = h - δ + u >= 0 (u >= 0), so no element there
+        // can enter the contact set, and its u is never read. Skipping their inverse
+        // transforms (u set to 0, still g >= 0) leaves the iteration unchanged. (Force
+        // control does not know δ in advance: all rows.)
+        let ny = self.grid.ny();
+        for (i, need) in self.conv.rows_out.iter_mut().enumerate() {
+            let (h, p) = (&self.h[i * ny..(i + 1) * ny], &self.p[i * ny..(i + 1) * ny]);
+            *need = force_control || h.iter().zip(p).any(|(&h, &p)| h < 0.0 || p > 0.0);
         }
         // Optimal initial amplitude: for approach control minimise the energy
         // along p (α = -pᵀh / pᵀCp); for force control match the load.
