@@ -1,4 +1,4 @@
-//! `cargo run --release -p synth --example bench [length_km]`: one run of a synthetic
+//! `cargo run --release -p synth --example synth_bench [length_km]`: one run of a synthetic
 //! campaign (default 10 km at 80 km/h cruise, 4 vertical channels, 20 random squats,
 //! 3 joints, 5 welds, Hertz windows), timed stage by stage, beside the target
 //! (10 km in ≤ 60 s on 2 cores, Green's functions computed from parameters included).
