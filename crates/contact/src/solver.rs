@@ -313,6 +313,10 @@ pub struct NormalContactSolver {
     e_star: f64,
     options: SolverOptions,
     conv: Convolver,
+    /// Convolvers for windows of fewer rows (see `solve`), planned on first use.
+    windows: Vec<Convolver>,
+    /// Rows of the full grid that need `u = C p` in the current solve.
+    rows_need: Vec<bool>,
     h: Vec<f64>,
     p: Vec<f64>,
     p_old: Vec<f64>,
@@ -328,6 +332,9 @@ pub struct NormalContactSolver {
 /// summation (n operations each) instead of a full FFT product (some hundred
 /// times dearer on the bench grids, so 64 is still well below break-even).
 const MAX_SPARSE_UPDATES: usize = 64;
+
+/// Solve windows are whole multiples of this many rows (fewer FFT plans).
+const WINDOW_STEP: usize = 8;
 
 impl fmt::Debug for NormalContactSolver {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
@@ -369,6 +376,8 @@ impl NormalContactSolver {
         let n = grid.len();
         Ok(Self {
             conv: Convolver::new(&grid, contact_modulus_pa),
+            windows: Vec::new(),
+            rows_need: vec![true; grid.nx()],
             grid,
             e_star: contact_modulus_pa,
             options,
@@ -530,34 +539,93 @@ impl NormalContactSolver {
         // can enter the contact set, and its u is never read. Skipping their inverse
         // transforms (u set to 0, still g >= 0) leaves the iteration unchanged. (Force
         // control does not know δ in advance: all rows.)
-        let ny = self.grid.ny();
-        for (i, need) in self.conv.rows_out.iter_mut().enumerate() {
+        // Those rows alone then make up the problem: it is solved on the smallest window
+        // of whole rows that holds them (a multiple of WINDOW_STEP rows, so few plans),
+        // whose zero-padded transforms are shorter.
+        let (nx, ny) = (self.grid.nx(), self.grid.ny());
+        for (i, need) in self.rows_need.iter_mut().enumerate() {
             let (h, p) = (&self.h[i * ny..(i + 1) * ny], &self.p[i * ny..(i + 1) * ny]);
             *need = force_control || h.iter().zip(p).any(|(&h, &p)| h < 0.0 || p > 0.0);
         }
+        let first = self.rows_need.iter().position(|&b| b).unwrap_or(0);
+        let last = self.rows_need.iter().rposition(|&b| b).unwrap_or(nx - 1);
+        let len = (last + 1 - first).max(WINDOW_STEP).div_ceil(WINDOW_STEP) * WINDOW_STEP;
+        let (r0, len) = if len >= nx {
+            (0, nx)
+        } else {
+            // Centred on the needed rows, inside the grid.
+            (
+                ((first + last + 1).saturating_sub(len) / 2).min(nx - len),
+                len,
+            )
+        };
+        // Displacement per unit pressure of an element on itself [m/Pa].
+        let self_compliance =
+            influence_coefficient(0.0, 0.0, self.grid.dx(), self.grid.dy(), self.e_star);
+        let (max_iterations, tolerance) = (self.options.max_iterations, self.options.tolerance);
+        let window = match self.windows.iter().position(|c| c.nx == len) {
+            _ if len == nx => None,
+            Some(k) => Some(k),
+            None => {
+                let sub = crate::grid::GridParams {
+                    dx_m: self.grid.dx(),
+                    dy_m: self.grid.dy(),
+                    nx: len,
+                    ny,
+                }
+                .validate()?;
+                self.windows.push(Convolver::new(&sub, self.e_star));
+                Some(self.windows.len() - 1)
+            }
+        };
+        let Self {
+            conv: full_conv,
+            windows,
+            rows_need,
+            h: hs,
+            p: ps,
+            p_old: pos,
+            u: us,
+            g: gs,
+            t: ts,
+            r: rs,
+            changes,
+            ..
+        } = self;
+        let conv: &mut Convolver = match window {
+            Some(k) => &mut windows[k],
+            None => full_conv,
+        };
+        conv.rows_out.copy_from_slice(&rows_need[r0..r0 + len]);
+        let (lo, hi) = (r0 * ny, (r0 + len) * ny);
+        let n = hi - lo;
+        let (hs, ps, pos) = (&mut hs[lo..hi], &mut ps[lo..hi], &mut pos[lo..hi]);
+        let (us, gs, ts, rs) = (
+            &mut us[lo..hi],
+            &mut gs[lo..hi],
+            &mut ts[lo..hi],
+            &mut rs[lo..hi],
+        );
         // Optimal initial amplitude: for approach control minimise the energy
         // along p (α = -pᵀh / pᵀCp); for force control match the load.
-        self.conv.apply(&self.p, &mut self.u);
+        conv.apply(ps, us);
         let alpha = match target {
             Target::Approach(_) => {
-                let num: f64 = self.p.iter().zip(&self.h).map(|(p, h)| p * h).sum();
-                let den: f64 = self.p.iter().zip(&self.u).map(|(p, u)| p * u).sum();
+                let num: f64 = ps.iter().zip(hs.iter()).map(|(p, h)| p * h).sum();
+                let den: f64 = ps.iter().zip(us.iter()).map(|(p, u)| p * u).sum();
                 if den > 0.0 && num < 0.0 {
                     -num / den
                 } else {
                     1.0
                 }
             }
-            Target::Force(w) => w / (self.p.iter().sum::<f64>() * area),
+            Target::Force(w) => w / (ps.iter().sum::<f64>() * area),
         };
-        for (p, u) in self.p.iter_mut().zip(self.u.iter_mut()) {
+        for (p, u) in ps.iter_mut().zip(us.iter_mut()) {
             *p *= alpha;
             *u *= alpha;
         }
 
-        // Displacement per unit pressure of an element on itself [m/Pa].
-        let self_compliance =
-            influence_coefficient(0.0, 0.0, self.grid.dx(), self.grid.dy(), self.e_star);
         let mut g_old = 1.0_f64;
         let mut reset = true;
         let mut mean_gap = 0.0_f64;
@@ -568,16 +636,16 @@ impl NormalContactSolver {
         // fresh product, and a periodic refresh bounds round-off drift.
         let mut u_current = true;
         let mut since_refresh = 0usize;
-        for iteration in 1..=self.options.max_iterations {
+        for iteration in 1..=max_iterations {
             if !u_current || since_refresh >= 20 {
-                self.conv.apply(&self.p, &mut self.u);
+                conv.apply(ps, us);
                 since_refresh = 0;
             }
             since_refresh += 1;
             // Deformed gap, its mean and squared norm over the current contact set.
             let (mut n_c, mut sum_g, mut g_norm) = (0usize, 0.0, 0.0);
             // Zipped slices (no bounds checks in the hot loops).
-            for (((gk, &u), &h), &p) in self.g.iter_mut().zip(&self.u).zip(&self.h).zip(&self.p) {
+            for (((gk, &u), &h), &p) in gs.iter_mut().zip(us.iter()).zip(hs.iter()).zip(ps.iter()) {
                 let g = u + h;
                 *gk = g;
                 if p > 0.0 {
@@ -589,7 +657,7 @@ impl NormalContactSolver {
             if n_c == 0 {
                 // Everything separated: only possible in approach control.
                 if let Target::Approach(delta) = target {
-                    self.p.fill(0.0);
+                    ps.fill(0.0);
                     return Ok(self.solution(delta, iteration));
                 }
             }
@@ -597,9 +665,9 @@ impl NormalContactSolver {
                 mean_gap = sum_g / n_c as f64;
                 g_norm = 0.0;
                 for k in 0..n {
-                    self.g[k] -= mean_gap;
-                    if self.p[k] > 0.0 {
-                        g_norm += self.g[k] * self.g[k];
+                    gs[k] -= mean_gap;
+                    if ps[k] > 0.0 {
+                        g_norm += gs[k] * gs[k];
                     }
                 }
             }
@@ -610,7 +678,7 @@ impl NormalContactSolver {
                 g_norm / g_old
             };
             let mut num = 0.0;
-            for ((tk, &g), &p) in self.t.iter_mut().zip(&self.g).zip(&self.p) {
+            for ((tk, &g), &p) in ts.iter_mut().zip(gs.iter()).zip(ps.iter()) {
                 *tk = if p > 0.0 {
                     let t = g + beta * *tk;
                     num += g * t;
@@ -620,13 +688,13 @@ impl NormalContactSolver {
                 };
             }
             g_old = g_norm;
-            self.conv.apply(&self.t, &mut self.r);
+            conv.apply(ts, rs);
             // Force control projects C t onto zero mean over the contact set.
             let mean_r = if force_control {
                 let mut sum_r = 0.0;
                 for k in 0..n {
-                    if self.p[k] > 0.0 {
-                        sum_r += self.r[k];
+                    if ps[k] > 0.0 {
+                        sum_r += rs[k];
                     }
                 }
                 sum_r / n_c.max(1) as f64
@@ -634,7 +702,7 @@ impl NormalContactSolver {
                 0.0
             };
             let mut den = 0.0;
-            for ((&r, &t), &p) in self.r.iter().zip(&self.t).zip(&self.p) {
+            for ((&r, &t), &p) in rs.iter().zip(ts.iter()).zip(ps.iter()) {
                 if p > 0.0 {
                     den += (r - mean_r) * t;
                 }
@@ -644,18 +712,18 @@ impl NormalContactSolver {
             // displacement follows the step (u -= τ C t; stale, and refreshed, if too many
             // off-step changes), and the pressure change is summed on the way.
             reset = false;
-            self.changes.clear();
+            changes.clear();
             let (mut change, mut total) = (0.0, 0.0);
-            for (u, &r) in self.u.iter_mut().zip(&self.r) {
+            for (u, &r) in us.iter_mut().zip(rs.iter()) {
                 *u -= tau * r;
             }
-            self.p_old.copy_from_slice(&self.p);
-            for (k, ((pk, &t), &g)) in self.p.iter_mut().zip(&self.t).zip(&self.g).enumerate() {
+            pos.copy_from_slice(ps);
+            for (k, ((pk, &t), &g)) in ps.iter_mut().zip(ts.iter()).zip(gs.iter()).enumerate() {
                 let old = *pk;
                 if old > 0.0 {
                     let next = old - tau * t;
                     if next < 0.0 {
-                        self.changes.push((k, -next));
+                        changes.push((k, -next));
                     }
                     *pk = next.max(0.0);
                 } else if g < 0.0 {
@@ -666,27 +734,27 @@ impl NormalContactSolver {
                         // a typical element compliance.
                         *pk = -g / self_compliance;
                     }
-                    self.changes.push((k, *pk));
+                    changes.push((k, *pk));
                     reset = true;
                 }
                 change += (*pk - old).abs();
                 total += *pk;
             }
-            u_current = self.changes.len() <= MAX_SPARSE_UPDATES;
+            u_current = changes.len() <= MAX_SPARSE_UPDATES;
             if u_current {
-                for &(k, dp) in &self.changes {
-                    self.conv.add_point(k, dp, &mut self.u);
+                for &(k, dp) in changes.iter() {
+                    conv.add_point(k, dp, us);
                 }
             }
             if let Target::Force(w) = target {
                 // Load control rescales p (and u = C p) to the target force.
                 if total > 0.0 {
                     let scale = w / (total * area);
-                    for p in &mut self.p {
+                    for p in ps.iter_mut() {
                         *p *= scale;
                     }
                     if u_current {
-                        for u in &mut self.u {
+                        for u in us.iter_mut() {
                             *u *= scale;
                         }
                     }
@@ -694,12 +762,12 @@ impl NormalContactSolver {
                 change = 0.0;
                 total = 0.0;
                 for k in 0..n {
-                    change += (self.p[k] - self.p_old[k]).abs();
-                    total += self.p[k];
+                    change += (ps[k] - pos[k]).abs();
+                    total += ps[k];
                 }
             }
             residual = if total > 0.0 { change / total } else { 0.0 };
-            if residual < self.options.tolerance {
+            if residual < tolerance {
                 let approach = match target {
                     Target::Approach(delta) => delta,
                     Target::Force(_) => mean_gap,
@@ -798,6 +866,47 @@ mod tests {
                 r /= 3;
             }
             assert!(m % 2 == 0 && m >= 2 * n - 1 && r == 1, "n = {n}: {m}");
+        }
+    }
+
+    // Truth: approach control solves on a window of rows, force control on the whole
+    // grid (see `solve`); on a sphere-on-plane gap touching a few central rows both
+    // must give the same pressures and approach within the solver tolerance.
+    #[test]
+    fn row_window_solve_matches_full_grid_force_solve() {
+        let grid = GridParams {
+            dx_m: 0.5e-3,
+            dy_m: 0.5e-3,
+            nx: 48,
+            ny: 20,
+        }
+        .validate()
+        .expect("grid");
+        let gap: Vec<f64> = (0..grid.len())
+            .map(|k| {
+                let (x, y) = (grid.x_of(k / grid.ny()), grid.y_of(k % grid.ny()));
+                (x * x + y * y) / (2.0 * 0.05)
+            })
+            .collect();
+        let options = SolverOptions {
+            tolerance: 1e-10,
+            ..SolverOptions::default()
+        };
+        let mut solver = NormalContactSolver::new(grid, 1.15e11, options).expect("solver");
+        let by_approach = solver
+            .solve_for_approach(&gap, 20e-6, None)
+            .expect("approach");
+        assert!(
+            solver.windows.iter().any(|c| c.nx < grid.nx()),
+            "no window used"
+        );
+        let by_force = solver
+            .solve_for_force(&gap, by_approach.force_n, None)
+            .expect("force");
+        assert!((by_force.approach_m / 20e-6 - 1.0).abs() < 1e-6);
+        let peak = by_approach.peak_pressure_pa;
+        for (a, b) in by_approach.pressure_pa.iter().zip(&by_force.pressure_pa) {
+            assert!((a - b).abs() < 1e-6 * peak, "{a} vs {b}");
         }
     }
 }
