@@ -234,3 +234,57 @@ async fn the_frontend_is_served_from_the_binary() {
         "no external assets"
     );
 }
+
+/// Truth: rows written independently with SQL. The catalogue lists them newest first,
+/// pages by `before` without gaps or repeats, and names every bad parameter.
+#[tokio::test]
+async fn trips_are_listed_newest_first_in_pages_and_bad_parameters_are_problems() {
+    let f = fixture().await;
+    for i in 0..3 {
+        sqlx::query(
+            "INSERT INTO trip (digest, bundle_id, vehicle, sample_rate_hz, orientation, n_frames,
+                               duration_s, blob_prefix, trip_json, file_sha256)
+             VALUES ($1, 1, 'SMW', 20000, 'forward', 20000, 1.0, 'p', '{}', '[]')",
+        )
+        .bind(format!("digest-{i}"))
+        .execute(&f.db.pool)
+        .await
+        .expect("insert trip");
+    }
+    let ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM trip ORDER BY id DESC")
+        .fetch_all(&f.db.pool)
+        .await
+        .expect("ids");
+    let (s, _, b) = call(&f.state, "GET", "/api/v1/trips?limit=2").await;
+    assert_eq!(s, StatusCode::OK);
+    let page = json_of(&b);
+    let got: Vec<i64> = page["trips"]
+        .as_array()
+        .expect("trips")
+        .iter()
+        .filter_map(|t| t["id"].as_i64())
+        .collect();
+    assert_eq!(got, ids[..2]);
+    assert_eq!(page["next_before"].as_i64(), Some(ids[1]));
+    let (s, _, b) = call(
+        &f.state,
+        "GET",
+        &format!("/api/v1/trips?limit=2&before={}", ids[1]),
+    )
+    .await;
+    assert_eq!(s, StatusCode::OK);
+    let page = json_of(&b);
+    assert_eq!(page["trips"][0]["id"].as_i64(), Some(ids[2]));
+    assert_eq!(page["trips"].as_array().map(Vec::len), Some(1));
+    assert!(page["next_before"].is_null());
+
+    let (s, h, b) = call(&f.state, "GET", "/api/v1/trips?limit=0&colour=red").await;
+    let p = assert_problem(s, &h, &b, StatusCode::UNPROCESSABLE_ENTITY);
+    let locations: Vec<&str> = p["errors"]
+        .as_array()
+        .expect("errors")
+        .iter()
+        .filter_map(|e| e["location"].as_str())
+        .collect();
+    assert_eq!(locations, ["query.limit", "query.colour"]);
+}
