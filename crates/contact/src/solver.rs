@@ -299,6 +299,53 @@ fn padded_len(n: usize) -> usize {
     best
 }
 
+/// The window `[r0, r0 + wx) × [c0, c0 + wy)` of a grid with `ny` columns that a solve
+/// runs on, its values compacted row-major to the front of the full-grid vectors.
+#[derive(Debug, Clone, Copy)]
+struct Window {
+    r0: usize,
+    c0: usize,
+    wx: usize,
+    wy: usize,
+    ny: usize,
+}
+
+impl Window {
+    /// Moves the compacted window values back to their full-grid places, zero
+    /// elsewhere (in reverse order: every destination is at or after its source).
+    fn expand(&self, v: &mut [f64]) {
+        let Window { r0, c0, wx, wy, ny } = *self;
+        for a in (0..wx).rev() {
+            for b in (0..wy).rev() {
+                v[(r0 + a) * ny + c0 + b] = v[a * wy + b];
+            }
+        }
+        for (k, x) in v.iter_mut().enumerate() {
+            let (i, j) = (k / ny, k % ny);
+            if !(r0..r0 + wx).contains(&i) || !(c0..c0 + wy).contains(&j) {
+                *x = 0.0;
+            }
+        }
+    }
+}
+
+/// Start and length of the smallest run of `WINDOW_STEP`-multiple length (or all) that
+/// holds every `true` of `need`, centred on them and inside `0..need.len()`.
+fn window_of(need: &[bool]) -> (usize, usize) {
+    let n = need.len();
+    let first = need.iter().position(|&b| b).unwrap_or(0);
+    let last = need.iter().rposition(|&b| b).unwrap_or(n - 1);
+    let len = (last + 1 - first).max(WINDOW_STEP).div_ceil(WINDOW_STEP) * WINDOW_STEP;
+    if len >= n {
+        (0, n)
+    } else {
+        (
+            ((first + last + 1).saturating_sub(len) / 2).min(n - len),
+            len,
+        )
+    }
+}
+
 /// What the solve holds fixed.
 #[derive(Debug, Clone, Copy)]
 enum Target {
@@ -315,8 +362,9 @@ pub struct NormalContactSolver {
     conv: Convolver,
     /// Convolvers for windows of fewer rows (see `solve`), planned on first use.
     windows: Vec<Convolver>,
-    /// Rows of the full grid that need `u = C p` in the current solve.
+    /// Rows and columns of the full grid that need `u = C p` in the current solve.
     rows_need: Vec<bool>,
+    cols_need: Vec<bool>,
     h: Vec<f64>,
     p: Vec<f64>,
     p_old: Vec<f64>,
@@ -378,6 +426,7 @@ impl NormalContactSolver {
             conv: Convolver::new(&grid, contact_modulus_pa),
             windows: Vec::new(),
             rows_need: vec![true; grid.nx()],
+            cols_need: vec![true; grid.ny()],
             grid,
             e_star: contact_modulus_pa,
             options,
@@ -539,45 +588,55 @@ impl NormalContactSolver {
         // can enter the contact set, and its u is never read. Skipping their inverse
         // transforms (u set to 0, still g >= 0) leaves the iteration unchanged. (Force
         // control does not know δ in advance: all rows.)
-        // Those rows alone then make up the problem: it is solved on the smallest window
-        // of whole rows that holds them (a multiple of WINDOW_STEP rows, so few plans),
-        // whose zero-padded transforms are shorter.
+        // Those elements alone then make up the problem: it is solved on the smallest
+        // window of rows and columns that holds them (multiples of WINDOW_STEP, so few
+        // plans), whose zero-padded transforms are shorter.
         let (nx, ny) = (self.grid.nx(), self.grid.ny());
         for (i, need) in self.rows_need.iter_mut().enumerate() {
             let (h, p) = (&self.h[i * ny..(i + 1) * ny], &self.p[i * ny..(i + 1) * ny]);
             *need = force_control || h.iter().zip(p).any(|(&h, &p)| h < 0.0 || p > 0.0);
         }
-        let first = self.rows_need.iter().position(|&b| b).unwrap_or(0);
-        let last = self.rows_need.iter().rposition(|&b| b).unwrap_or(nx - 1);
-        let len = (last + 1 - first).max(WINDOW_STEP).div_ceil(WINDOW_STEP) * WINDOW_STEP;
-        let (r0, len) = if len >= nx {
-            (0, nx)
-        } else {
-            // Centred on the needed rows, inside the grid.
-            (
-                ((first + last + 1).saturating_sub(len) / 2).min(nx - len),
-                len,
-            )
-        };
+        // Columns likewise (a window of whole columns of those rows).
+        self.cols_need.fill(force_control);
+        for (i, &need) in self.rows_need.iter().enumerate() {
+            if need && !force_control {
+                let (h, p) = (&self.h[i * ny..(i + 1) * ny], &self.p[i * ny..(i + 1) * ny]);
+                for ((c, &h), &p) in self.cols_need.iter_mut().zip(h).zip(p) {
+                    *c |= h < 0.0 || p > 0.0;
+                }
+            }
+        }
+        let (r0, wx) = window_of(&self.rows_need);
+        let (c0, wy) = window_of(&self.cols_need);
         // Displacement per unit pressure of an element on itself [m/Pa].
         let self_compliance =
             influence_coefficient(0.0, 0.0, self.grid.dx(), self.grid.dy(), self.e_star);
         let (max_iterations, tolerance) = (self.options.max_iterations, self.options.tolerance);
-        let window = match self.windows.iter().position(|c| c.nx == len) {
-            _ if len == nx => None,
+        let window = match self.windows.iter().position(|c| (c.nx, c.ny) == (wx, wy)) {
+            _ if (wx, wy) == (nx, ny) => None,
             Some(k) => Some(k),
             None => {
                 let sub = crate::grid::GridParams {
                     dx_m: self.grid.dx(),
                     dy_m: self.grid.dy(),
-                    nx: len,
-                    ny,
+                    nx: wx,
+                    ny: wy,
                 }
                 .validate()?;
                 self.windows.push(Convolver::new(&sub, self.e_star));
                 Some(self.windows.len() - 1)
             }
         };
+        // Compact h and p of the window to the front (row-major, wy per row); every
+        // destination index is at most its source index, so in place, in order.
+        for a in 0..wx {
+            for b in 0..wy {
+                let (dst, src) = (a * wy + b, (r0 + a) * ny + c0 + b);
+                self.h[dst] = self.h[src];
+                self.p[dst] = self.p[src];
+            }
+        }
+        let win = Window { r0, c0, wx, wy, ny };
         let Self {
             conv: full_conv,
             windows,
@@ -596,16 +655,10 @@ impl NormalContactSolver {
             Some(k) => &mut windows[k],
             None => full_conv,
         };
-        conv.rows_out.copy_from_slice(&rows_need[r0..r0 + len]);
-        let (lo, hi) = (r0 * ny, (r0 + len) * ny);
-        let n = hi - lo;
-        let (hs, ps, pos) = (&mut hs[lo..hi], &mut ps[lo..hi], &mut pos[lo..hi]);
-        let (us, gs, ts, rs) = (
-            &mut us[lo..hi],
-            &mut gs[lo..hi],
-            &mut ts[lo..hi],
-            &mut rs[lo..hi],
-        );
+        conv.rows_out.copy_from_slice(&rows_need[r0..r0 + wx]);
+        let n = wx * wy;
+        let (hs, ps, pos) = (&mut hs[..n], &mut ps[..n], &mut pos[..n]);
+        let (us, gs, ts, rs) = (&mut us[..n], &mut gs[..n], &mut ts[..n], &mut rs[..n]);
         // Optimal initial amplitude: for approach control minimise the energy
         // along p (α = -pᵀh / pᵀCp); for force control match the load.
         conv.apply(ps, us);
@@ -657,7 +710,7 @@ impl NormalContactSolver {
             if n_c == 0 {
                 // Everything separated: only possible in approach control.
                 if let Target::Approach(delta) = target {
-                    ps.fill(0.0);
+                    self.p.fill(0.0);
                     return Ok(self.solution(delta, iteration));
                 }
             }
@@ -772,6 +825,7 @@ impl NormalContactSolver {
                     Target::Approach(delta) => delta,
                     Target::Force(_) => mean_gap,
                 };
+                win.expand(&mut self.p);
                 return Ok(self.solution(approach, iteration));
             }
         }
@@ -869,11 +923,11 @@ mod tests {
         }
     }
 
-    // Truth: approach control solves on a window of rows, force control on the whole
-    // grid (see `solve`); on a sphere-on-plane gap touching a few central rows both
+    // Truth: approach control solves on a window of the grid, force control on the whole
+    // grid (see `solve`); on a sphere-on-plane gap touching a few central elements both
     // must give the same pressures and approach within the solver tolerance.
     #[test]
-    fn row_window_solve_matches_full_grid_force_solve() {
+    fn window_solve_matches_full_grid_force_solve() {
         let grid = GridParams {
             dx_m: 0.5e-3,
             dy_m: 0.5e-3,
@@ -897,7 +951,10 @@ mod tests {
             .solve_for_approach(&gap, 20e-6, None)
             .expect("approach");
         assert!(
-            solver.windows.iter().any(|c| c.nx < grid.nx()),
+            solver
+                .windows
+                .iter()
+                .any(|c| c.nx < grid.nx() && c.ny < grid.ny()),
             "no window used"
         );
         let by_force = solver
