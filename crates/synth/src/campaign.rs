@@ -606,14 +606,16 @@ impl Campaign {
             10.0,
             1e4,
         );
-        let within = |v: f64| if length_ok { v <= self.length_m } else { true };
+        // A defect's centre: within [0, MAX_LENGTH_M] and on the section.
+        let on_section = |c: &mut Checker, p: &str, v: f64| {
+            let path = format!("{p}.position_m");
+            if c.range(path.clone(), v, 0.0, MAX_LENGTH_M) && length_ok && v > self.length_m {
+                c.push(path, "beyond the section's length_m");
+            }
+        };
         for (i, s) in self.squats.iter().enumerate() {
             let p = format!("squats[{i}]");
-            if c.range(format!("{p}.position_m"), s.position_m, 0.0, MAX_LENGTH_M)
-                && !within(s.position_m)
-            {
-                c.push(format!("{p}.position_m"), "beyond the section's length_m");
-            }
+            on_section(&mut c, &p, s.position_m);
             c.positive(format!("{p}.depth_mm"), s.depth_mm, 0.0, 5.0);
             c.range(format!("{p}.length_mm"), s.length_mm, 5.0, 200.0);
             c.range(format!("{p}.width_mm"), s.width_mm, 5.0, 80.0);
@@ -669,22 +671,14 @@ impl Campaign {
         }
         for (i, j) in self.joints.iter().enumerate() {
             let p = format!("joints[{i}]");
-            if c.range(format!("{p}.position_m"), j.position_m, 0.0, MAX_LENGTH_M)
-                && !within(j.position_m)
-            {
-                c.push(format!("{p}.position_m"), "beyond the section's length_m");
-            }
+            on_section(&mut c, &p, j.position_m);
             c.range(format!("{p}.gap_mm"), j.gap_mm, 0.0, 20.0);
             c.range(format!("{p}.dip_angle_mrad"), j.dip_angle_mrad, 0.0, 20.0);
             c.positive(format!("{p}.dip_length_m"), j.dip_length_m, 0.0, 1.0);
         }
         for (i, w) in self.welds.iter().enumerate() {
             let p = format!("welds[{i}]");
-            if c.range(format!("{p}.position_m"), w.position_m, 0.0, MAX_LENGTH_M)
-                && !within(w.position_m)
-            {
-                c.push(format!("{p}.position_m"), "beyond the section's length_m");
-            }
+            on_section(&mut c, &p, w.position_m);
             if !(w.height_mm.is_finite() && w.height_mm != 0.0 && w.height_mm.abs() <= 2.0) {
                 c.push(
                     format!("{p}.height_mm"),
@@ -791,6 +785,10 @@ mod tests {
             start_m: 0.0,
             ..TrackSectionSpec::default()
         });
+        c.welds.push(WeldPlacement {
+            position_m: 5000.0,
+            ..WeldPlacement::default()
+        });
         let Err(SynthError::Invalid(errors)) = c.validate() else {
             panic!("accepted a bad campaign");
         };
@@ -802,6 +800,15 @@ mod tests {
             "squats[0].depth_mm",
             "track_sections[1].start_m",
         ] {
+            assert!(paths.contains(&p), "{p} not named in {paths:?}");
+        }
+        // With a valid length, a weld beyond it is named.
+        c.length_m = 1000.0;
+        let Err(SynthError::Invalid(errors)) = c.validate() else {
+            panic!("accepted a bad campaign");
+        };
+        let paths: Vec<&str> = errors.iter().map(|e| e.path.as_str()).collect();
+        for p in ["welds[0].position_m", "runs[0].cruise_speed_kmh"] {
             assert!(paths.contains(&p), "{p} not named in {paths:?}");
         }
     }
