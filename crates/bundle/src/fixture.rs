@@ -18,6 +18,49 @@ pub const SMW_CHANNELS: [(&str, u32, &str, &str, f64); 6] = [
     ("ab2r_h", 2, "right", "lateral", -1.25),
 ];
 
+/// The fields of an SMW `trip.json` with the first `n_channels` of [`SMW_CHANNELS`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SmwTrip<'a> {
+    /// Channels (first `n` of [`SMW_CHANNELS`]), 1..=6.
+    pub n_channels: usize,
+    /// `scale` of every channel, m/s² per WAV unit.
+    pub scale: f64,
+    /// Sample rate, Hz.
+    pub sample_rate_hz: u32,
+    /// `recorded_at` (RFC 3339).
+    pub recorded_at: &'a str,
+    /// Vehicle orientation.
+    pub orientation: Orientation,
+    /// Free text.
+    pub notes: &'a str,
+}
+
+/// `trip.json` text of an SMW recording (used by the fixtures and the synthetic
+/// campaigns, so both write the layout of the spec's example).
+pub fn smw_trip_json(t: &SmwTrip<'_>) -> String {
+    let channels: Vec<serde_json::Value> = SMW_CHANNELS[..t.n_channels.min(SMW_CHANNELS.len())]
+        .iter()
+        .map(|(name, axle, side, axis, offset)| {
+            serde_json::json!({"name": name, "axle": axle, "side": side, "axis": axis,
+                "offset_m": offset, "unit": "m/s^2", "scale": t.scale})
+        })
+        .collect();
+    let orientation = match t.orientation {
+        Orientation::Forward => "forward",
+        Orientation::Reverse => "reverse",
+    };
+    serde_json::to_string_pretty(&serde_json::json!({
+        "format": crate::FORMAT,
+        "vehicle": "SMW",
+        "recorded_at": t.recorded_at,
+        "sample_rate_hz": t.sample_rate_hz,
+        "orientation": orientation,
+        "channels": channels,
+        "notes": t.notes,
+    }))
+    .unwrap_or_default()
+}
+
 /// What to generate. `Default` is a 3 s, 4-channel, 2 kHz float bundle at
 /// 80 km/h with km increasing and 10 Hz fixes.
 #[derive(Debug, Clone, PartialEq)]
@@ -93,27 +136,14 @@ impl FixtureSpec {
 
     /// trip.json text.
     pub fn trip_json(&self) -> String {
-        let channels: Vec<serde_json::Value> = SMW_CHANNELS[..self.channels]
-            .iter()
-            .map(|(name, axle, side, axis, offset)| {
-                serde_json::json!({"name": name, "axle": axle, "side": side, "axis": axis,
-                    "offset_m": offset, "unit": "m/s^2", "scale": self.scale()})
-            })
-            .collect();
-        let orientation = match self.orientation {
-            Orientation::Forward => "forward",
-            Orientation::Reverse => "reverse",
-        };
-        serde_json::to_string_pretty(&serde_json::json!({
-            "format": "smw-trip/1",
-            "vehicle": "SMW",
-            "recorded_at": "2026-03-14T09:12:00Z",
-            "sample_rate_hz": self.sample_rate_hz,
-            "orientation": orientation,
-            "channels": channels,
-            "notes": "fixture",
-        }))
-        .unwrap_or_default()
+        smw_trip_json(&SmwTrip {
+            n_channels: self.channels,
+            scale: self.scale(),
+            sample_rate_hz: self.sample_rate_hz,
+            recorded_at: "2026-03-14T09:12:00Z",
+            orientation: self.orientation,
+            notes: "fixture",
+        })
     }
 
     /// position.csv text: fixes from t = 0 to the end of the recording.

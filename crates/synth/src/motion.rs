@@ -2,7 +2,6 @@
 //! drawn around the cruise speed, reached with a bounded acceleration, never stopping),
 //! integrated to distance; axle positions; the position log with odometry errors.
 
-use bundle::Orientation;
 use bundle::trajectory::{KmDirection, forward_end_towards_increasing_km};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -185,14 +184,6 @@ pub fn position_csv(c: &Campaign, run: &RunSpec, m: &Motion, seed: u64) -> Strin
         ));
     }
     out
-}
-
-/// `orientation` text of `trip.json`.
-pub fn orientation_name(o: Orientation) -> &'static str {
-    match o {
-        Orientation::Forward => "forward",
-        Orientation::Reverse => "reverse",
-    }
 }
 
 #[cfg(test)]

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::io::{self, Write};
 
-use bundle::fixture::{SMW_CHANNELS, write_wav};
+use bundle::fixture::{SMW_CHANNELS, SmwTrip, smw_trip_json, write_wav};
 use bundle::trajectory::rail_side;
 use bundle::{Rail, SampleFormat, Side};
 use rand::SeedableRng;
@@ -16,7 +16,7 @@ use weran::GreenFunctions;
 use crate::campaign::{Campaign, WavEncoding};
 use crate::line::{Line, Shape, gauss, rail_index, squat_severity};
 use crate::linear::LinearResponse;
-use crate::motion::{Motion, orientation_name, position_csv};
+use crate::motion::{Motion, position_csv};
 use crate::windows::{
     Placed, Window, blend, frame, plan_windows, simulate_window, window_scenario,
 };
@@ -370,7 +370,6 @@ fn linear_channel(
     let s_in: Vec<f64> = (0..n_in)
         .map(|j| motion.axle_at(j as f64 / rate, offset_m))
         .collect();
-    let z: Vec<f64> = s_in.iter().map(|&s| rough.at(s)).collect();
     let mut y = vec![0.0; n_frames];
     let n_sec = line.sections.len();
     for (si, lin) in linear.iter().enumerate() {
@@ -403,7 +402,7 @@ fn linear_channel(
         };
         let ja = ja.saturating_sub(lin.taps.len()) & !1; // even: decimation phase
         let x: Vec<f64> = (ja..=jb)
-            .map(|j| z[j] + lin.sleeper_roughness_at(line.bay_phase(s_in[j], forward)))
+            .map(|j| rough.at(s_in[j]) + lin.sleeper_roughness_at(line.bay_phase(s_in[j], forward)))
             .collect();
         let yk = lin.apply_decimated(&x);
         for (m, v) in yk.iter().enumerate() {
@@ -418,13 +417,6 @@ fn linear_channel(
 
 fn trip_json(c: &Campaign, k: usize, n_channels: usize, scale: f64) -> String {
     let run = &c.runs[k];
-    let channels: Vec<serde_json::Value> = SMW_CHANNELS[..n_channels]
-        .iter()
-        .map(|(name, axle, side, axis, offset)| {
-            serde_json::json!({"name": name, "axle": axle, "side": side, "axis": axis,
-                "offset_m": offset, "unit": "m/s^2", "scale": scale})
-        })
-        .collect();
     let notes = format!(
         "synthetic: campaign {} run {} of {}, seed {}, squatwatch-synth {}",
         c.name,
@@ -433,16 +425,14 @@ fn trip_json(c: &Campaign, k: usize, n_channels: usize, scale: f64) -> String {
         c.seed,
         env!("CARGO_PKG_VERSION")
     );
-    let mut s = serde_json::to_string_pretty(&serde_json::json!({
-        "format": bundle::FORMAT,
-        "vehicle": "SMW",
-        "recorded_at": run.recorded_at,
-        "sample_rate_hz": c.sample_rate_hz,
-        "orientation": orientation_name(run.orientation),
-        "channels": channels,
-        "notes": notes,
-    }))
-    .unwrap_or_default();
+    let mut s = smw_trip_json(&SmwTrip {
+        n_channels,
+        scale,
+        sample_rate_hz: c.sample_rate_hz,
+        recorded_at: &run.recorded_at,
+        orientation: run.orientation,
+        notes: &notes,
+    });
     s.push('\n');
     s
 }
