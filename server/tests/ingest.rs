@@ -241,12 +241,16 @@ mod support {
         .expect("blob store")
     }
 
-    /// The `squatwatch` binary of this test's profile, built first.
+    /// The `squatwatch` binary of this test's profile, built first. It is built by the
+    /// same invocation that `cargo nextest run --workspace` makes, so that the features
+    /// unify as they did for this test and nothing is compiled a second time (a
+    /// `cargo build -p squatwatch` would rebuild sqlx, reqwest and the rest with
+    /// another feature set: twice the disk, which a CI machine may not have).
     pub fn squatwatch() -> std::path::PathBuf {
         let status = std::process::Command::new(env!("CARGO"))
-            .args(["build", "-p", "squatwatch", "--bin", "squatwatch"])
+            .args(["test", "--workspace", "--no-run", "--quiet"])
             .status()
-            .expect("cargo build squatwatch");
+            .expect("cargo test --no-run");
         assert!(status.success());
         let exe = std::env::current_exe().expect("test exe");
         // target/<profile>/deps/ingest-… → target/<profile>/squatwatch
