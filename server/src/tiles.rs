@@ -5,8 +5,9 @@
 //! * `GET /api/v1/trips/{trip}/channels/{ch}/tiles/{z}/{x}.png?band=lo-hi&cmap=viridis`
 //!   — a [`layout::TILE_WIDTH_PX`] × [`TILE_HEIGHT_PX`] PNG. At zoom `z` a pixel column
 //!   is `2^(zmax − z)` STFT frames ([`StftParams::tiles`]: hop 256 samples), reduced by
-//!   max over dB; from the stored pyramid when a column is ≥ 16 frames, otherwise
-//!   computed from the samples with the shared STFT (`crates/signal`).
+//!   max over dB; from the stored pyramid when a column spans at least the channel's
+//!   base (2 frames for new ingests), otherwise computed from the samples with the
+//!   shared STFT (`crates/signal`).
 //! * `GET /api/v1/trips/{trip}/channels/{ch}/trace?t0_s=&t1_s=&px=` — min/max envelope
 //!   per point when zoomed out, raw samples when zoomed in, plus the position fixes
 //!   (km, speed) of the same window.
@@ -326,6 +327,8 @@ struct TileSpec {
     ch: usize,
     prefix: String,
     spectro_levels: u32,
+    /// Frames per row of the channel's spectrogram level 0.
+    spectro_base_frames: u64,
     stft: Arc<Stft<f32>>,
     digest: String,
 }
@@ -507,6 +510,7 @@ pub async fn tile(
                     ch: usize::try_from(c.idx).unwrap_or(0),
                     prefix: t.blob_prefix.clone(),
                     spectro_levels: u32::try_from(c.spectro_levels).unwrap_or(0),
+                    spectro_base_frames: u64::try_from(c.spectro_base_frames).unwrap_or(0),
                     stft: state.tiles.plan(fs)?,
                     digest: t.digest.clone(),
                 };
@@ -531,53 +535,6 @@ pub async fn tile(
     Ok(immutable(r, &etag))
 }
 
-/// `layout::quantize_db(DbScale::to_db(p))` for PSD `p` re 1 (m/s²)²/Hz, by table: level
-/// `k` starts at `p_k = 10^((DB_MIN + (k − ½)·DB_STEP)/10)` (round half up, as
-/// `quantize_db`; equal but for rounding exactly at a boundary). The fine-zoom blocks
-/// quantise every row of every frame, so the level is found in O(1) instead of by
-/// `log10`: the top 16 bits of a positive `f32` (exponent and 7 mantissa bits) name a
-/// bucket 2^-7 wide (0.034 dB), narrower than a level (0.5 dB), so a bucket holds at
-/// most one level start and one comparison with it finishes the lookup.
-struct Quantizer {
-    /// `starts[k - 1]` = `p_k`, k = 1..=255.
-    starts: Vec<f64>,
-    /// Level of the smallest value of each bucket.
-    bucket_level: Vec<u8>,
-}
-
-impl Quantizer {
-    #[allow(clippy::cast_possible_truncation)]
-    fn new() -> Self {
-        let starts: Vec<f64> = (1..=255)
-            .map(|k| 10f64.powf((layout::DB_MIN + (f64::from(k) - 0.5) * layout::DB_STEP) / 10.0))
-            .collect();
-        let bucket_level = (0u32..1 << 15)
-            .map(|b| {
-                let lo = f64::from(f32::from_bits(b << 16));
-                starts.partition_point(|&t| t <= lo) as u8
-            })
-            .collect();
-        Self {
-            starts,
-            bucket_level,
-        }
-    }
-
-    fn level(&self, p: f32) -> u8 {
-        // NaN, zero and negative powers sit at the floor, as in quantize_db.
-        if p.is_nan() || p <= 0.0 {
-            return 0;
-        }
-        let q = self.bucket_level[(p.to_bits() >> 16) as usize];
-        match self.starts.get(usize::from(q)) {
-            Some(&next) if f64::from(p) >= next => q + 1,
-            _ => q,
-        }
-    }
-}
-
-static QUANTIZER: LazyLock<Quantizer> = LazyLock::new(Quantizer::new);
-
 /// Per pixel column, the quantised level of each image row (`rows[r]` = the bin range
 /// row `r` shows, maximum over it); `None` beyond the recording. Levels are monotone
 /// in power, so the maximum is taken before quantising (over power) or after (over
@@ -595,13 +552,14 @@ async fn columns(
     let cols_total = s.n_frames.div_ceil(g);
     let n_cols = (cols_total - col0).min(w);
     let mut out: Vec<Option<Vec<u8>>> = vec![None; usize::try_from(w).unwrap_or(256)];
-    if g >= layout::BASE_FRAMES && s.spectro_levels > 0 {
+    let base = s.spectro_base_frames;
+    if base > 0 && g >= base && s.spectro_levels > 0 {
         // Stored pyramid: level k has exactly g frames per row.
-        let k = (g / layout::BASE_FRAMES).trailing_zeros();
+        let k = (g / base).trailing_zeros();
         if k < s.spectro_levels {
             let key = layout::spectro_key(&s.prefix, s.ch, k);
             let row_bytes = n_bins as u64;
-            let n_rows = layout::rows(s.n_frames, k);
+            let n_rows = layout::rows(s.n_frames, base, k);
             let end = (col0 + n_cols).min(n_rows);
             let bytes = blobs
                 .get_range(&key, col0 * row_bytes..end * row_bytes)
@@ -643,7 +601,7 @@ async fn columns(
             .map_err(|e| ApiError::Unavailable(format!("recording store: {e}")))?;
         let (stft, todo, n_frames) = (s.stft.clone(), missing.clone(), s.n_frames);
         let computed = tokio::task::spawn_blocking(move || -> Result<Vec<Bytes>, String> {
-            let quant = &*QUANTIZER;
+            let quant = layout::quantizer();
             let mut scratch = stft.make_scratch();
             let mut power = vec![0f32; n_bins];
             todo.iter()
@@ -952,34 +910,4 @@ pub async fn trace(
         })
         .collect();
     Ok(immutable(Json(view).into_response(), &etag))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The table gives the levels of the definition (`log10`, then round), over the
-    /// whole range and beyond, wherever the dB value is not within 1e-9 of a boundary.
-    #[test]
-    fn quantizer_matches_the_log_definition() {
-        let db = signal::DbScale::new(1.0, layout::DB_MIN).expect("scale");
-        let q = Quantizer::new();
-        let mut checked = 0;
-        for i in 0..200_000 {
-            // -100 dB .. +50 dB in irregular steps.
-            let level_db = -100.0 + 150.0 * (f64::from(i) * 0.618_033_988_75).fract();
-            let p = 10f64.powf(level_db / 10.0) as f32;
-            let d = db.to_db(f64::from(p));
-            let frac = ((d - layout::DB_MIN) / layout::DB_STEP).fract();
-            if (frac - 0.5).abs() < 1e-9 {
-                continue;
-            }
-            assert_eq!(q.level(p), layout::quantize_db(d), "p = {p:e} ({d} dB)");
-            checked += 1;
-        }
-        assert!(checked > 199_000);
-        assert_eq!(q.level(0.0), 0);
-        assert_eq!(q.level(f32::NAN), layout::quantize_db(f64::NAN));
-        assert_eq!(q.level(f32::INFINITY), 255);
-    }
 }

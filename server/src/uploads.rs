@@ -6,18 +6,22 @@
 //!   `filename`, `role` (trip, position, defects, wav, tar) and optionally `sha256`
 //!   (hex, whole file; checked when the last byte arrives).
 //! * `HEAD|PATCH|DELETE /api/v1/uploads/{id}` — offset, append, terminate. Each PATCH
-//!   body is streamed to its own blob (`uploads/<id>/<offset>`), hashed as it streams;
-//!   `Upload-Checksum: sha256 <base64>` verifies the chunk. An interrupted PATCH without
+//!   body is streamed to its own blob (`uploads/<id>/<offset>`);
+//!   `Upload-Checksum: sha256 <base64>` verifies the chunk (hashed as it streams). An interrupted PATCH without
 //!   a chunk checksum keeps the bytes that arrived (tus core).
 //! * `POST /api/v1/bundles`, `GET /api/v1/bundles/{id}` — a bundle from complete
-//!   uploads; validated by the `ingest` job; the verdict as problem+json.
+//!   uploads (optionally with the client's whole-file SHA-256s, checked); validated by
+//!   the `ingest` job; the verdict as problem+json.
 //!
 //! Whole-file SHA-256: the running hasher of each upload is kept in memory beside its
 //! offset; when the last chunk arrives and the cached state matches the stored offset,
 //! it is finalised at no cost; otherwise (server restart, another instance took earlier
-//! chunks) the parts are read back once from the blob store and hashed.
+//! chunks) the parts are read back once from the blob store and hashed. The digest is
+//! checked against a declared one and recorded with the upload's completion, so every
+//! complete upload carries the server's own digest: bundle creation compares the
+//! client's with it, and the ingest takes it instead of hashing the file again.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::{LazyLock, Mutex};
 
 use axum::Json;
@@ -336,11 +340,22 @@ pub async fn create(
             format!("role {role:?} does not fit file name {filename:?}"),
         ));
     }
-    let sha256 = meta.get("sha256").map(|s| s.to_ascii_lowercase());
+    let mut sha256 = meta.get("sha256").map(|s| s.to_ascii_lowercase());
     if let Some(s) = &sha256
         && (s.len() != 64 || !s.bytes().all(|b| b.is_ascii_hexdigit()))
     {
         errors.push(("metadata.sha256", "must be 64 hex digits".to_owned()));
+    }
+    if length == Some(0) {
+        // Complete at creation: the digest is known, and a declared one must be it.
+        let empty = hex::encode(Sha256::digest(b""));
+        if sha256.as_ref().is_some_and(|s| *s != empty) {
+            errors.push((
+                "metadata.sha256",
+                format!("an empty file's SHA-256 is {empty}"),
+            ));
+        }
+        sha256 = Some(empty);
     }
     if !errors.is_empty() {
         return Err(UploadError::Api(ApiError::BadRequest {
@@ -467,9 +482,12 @@ pub async fn patch(
     }
     let room = u.length - u.offset;
     let key = part_key(id, offset);
-    // Both hashes run on their own threads beside the receive loop and the blob writes.
+    // The hashes run on their own threads beside the receive loop and the blob writes:
+    // the whole file's always, the chunk's only when the client sent one to check.
     let whole = take_hasher(id, offset).map(BackgroundHash::start);
-    let part_hash = BackgroundHash::start(Sha256::new());
+    let part_hash = checksum
+        .is_some()
+        .then(|| BackgroundHash::start(Sha256::new()));
     let mut writer = state.blobs.writer(&key).await?;
     let mut received: i64 = 0;
     let mut stream = body.into_data_stream();
@@ -488,27 +506,32 @@ pub async fn patch(
                 "body exceeds the {room} bytes left of Upload-Length"
             )));
         }
-        part_hash.update(chunk.clone()).await;
+        if let Some(h) = &part_hash {
+            h.update(chunk.clone()).await;
+        }
         if let Some(h) = &whole {
             h.update(chunk.clone()).await;
         }
         writer.write(&chunk).await?;
     }
-    let digest: [u8; 32] = match part_hash.finish().await {
-        Some(h) => h.finalize().into(),
-        None => {
-            let _ = writer.abort().await;
-            return Err(UploadError::Api(ApiError::Unavailable(
-                "hashing the chunk failed".into(),
-            )));
-        }
+    let digest: Option<[u8; 32]> = match part_hash {
+        None => None,
+        Some(h) => match h.finish().await {
+            Some(h) => Some(h.finalize().into()),
+            None => {
+                let _ = writer.abort().await;
+                return Err(UploadError::Api(ApiError::Unavailable(
+                    "hashing the chunk failed".into(),
+                )));
+            }
+        },
     };
     let whole = match whole {
         Some(h) => h.finish().await,
         None => None,
     };
     let keep = received > 0 && !(interrupted && checksum.is_some());
-    if let Some(expected) = &checksum
+    if let (Some(expected), Some(digest)) = (&checksum, &digest)
         && !interrupted
         && expected.as_slice() != digest
     {
@@ -532,21 +555,32 @@ pub async fn patch(
         offset,
         length: received,
         blob_key: key.clone(),
-        sha256: hex::encode(digest),
+        sha256: digest.map(hex::encode),
     };
-    let new_offset = match trips::append_part(&state.pool, id, &part).await? {
-        AppendOutcome::Appended { offset } => offset,
-        AppendOutcome::Conflict => {
-            state.blobs.delete(&key).await?;
-            drop_hasher(id);
-            return Err(UploadError::Offset(format!(
-                "upload {id} changed during this PATCH (concurrent request)"
-            )));
+    let completes = offset + received == u.length;
+    let (file_sha256, running) = if completes {
+        match whole_digest(&state, &u, whole, &part).await {
+            Ok(d) => (Some(d), None),
+            Err(e) => {
+                state.blobs.delete(&key).await?;
+                return Err(e);
+            }
         }
+    } else {
+        (None, whole)
     };
-    if new_offset == u.length {
-        verify_whole(&state, &u, whole).await?;
-    } else if let Some(h) = whole {
+    let new_offset =
+        match trips::append_part(&state.pool, id, &part, file_sha256.as_deref()).await? {
+            AppendOutcome::Appended { offset } => offset,
+            AppendOutcome::Conflict => {
+                state.blobs.delete(&key).await?;
+                drop_hasher(id);
+                return Err(UploadError::Offset(format!(
+                    "upload {id} changed during this PATCH (concurrent request)"
+                )));
+            }
+        };
+    if let Some(h) = running {
         put_hasher(id, new_offset, h);
     }
     Ok(patched(new_offset, u.expires_at))
@@ -559,21 +593,23 @@ fn patched(offset: i64, expires: DateTime<Utc>) -> Response {
     with_tus(r)
 }
 
-/// Checks the completed upload against the client's whole-file SHA-256; on a
-/// mismatch the data is dropped and the offset set back to 0.
-async fn verify_whole(
+/// The SHA-256 of the whole file, whose last part `last` is stored but not yet
+/// recorded: from the running hasher, or (after a server restart lost it) re-read
+/// from the stored parts. Checked against the client's declared digest; on a mismatch
+/// the data is dropped and the offset set back to 0.
+async fn whole_digest(
     state: &AppState,
     u: &trips::UploadRecord,
     cached: Option<Sha256>,
-) -> Result<(), UploadError> {
-    let Some(expected) = &u.sha256 else {
-        return Ok(());
-    };
+    last: &UploadPart,
+) -> Result<String, UploadError> {
     let digest: [u8; 32] = match cached {
         Some(h) => h.finalize().into(),
         None => {
             let mut h = Sha256::new();
-            for p in trips::upload_parts(&state.pool, u.id).await? {
+            let mut parts = trips::upload_parts(&state.pool, u.id).await?;
+            parts.push(last.clone());
+            for p in parts {
                 let mut at = 0u64;
                 let len = u64::try_from(p.length).unwrap_or(0);
                 while at < len {
@@ -586,7 +622,9 @@ async fn verify_whole(
         }
     };
     let got = hex::encode(digest);
-    if &got != expected {
+    if let Some(expected) = &u.sha256
+        && &got != expected
+    {
         for k in trips::reset_upload(&state.pool, u.id).await? {
             state.blobs.delete(&k).await?;
         }
@@ -595,7 +633,7 @@ async fn verify_whole(
             "file SHA-256 {got} does not match metadata sha256 {expected}; the upload was reset to offset 0"
         )));
     }
-    Ok(())
+    Ok(got)
 }
 
 /// Terminates an upload (tus termination).
@@ -654,6 +692,11 @@ pub struct NewBundle {
     /// Upload ids of the bundle's files (trip.json, position.csv, defects.csv,
     /// aba*.wav), or of one `.tar` of the bundle folder.
     pub uploads: Vec<String>,
+    /// The client's whole-file SHA-256 (hex) of any of these uploads, by upload id,
+    /// for a client that hashed while sending instead of declaring the digest at
+    /// creation: each must equal the digest the server computed over the stored bytes.
+    #[serde(default)]
+    pub sha256: BTreeMap<String, String>,
 }
 
 /// A bundle as clients see it.
@@ -849,6 +892,20 @@ pub async fn create_bundle(
                 reason: format!("upload {id} already belongs to a bundle"),
             }),
             Some(u) => {
+                if let Some(claimed) = req.sha256.get(raw) {
+                    let claimed = claimed.to_ascii_lowercase();
+                    if u.sha256.as_deref() != Some(claimed.as_str()) {
+                        errors.push(ProblemItem {
+                            location: format!("sha256.{raw}"),
+                            reason: format!(
+                                "{}: the server received bytes with SHA-256 {}, not {claimed}: \
+                                 the file changed or was damaged in transit; upload it again",
+                                u.filename,
+                                u.sha256.as_deref().unwrap_or("(none)")
+                            ),
+                        });
+                    }
+                }
                 shas.push(u.sha256.clone());
                 parts.push(BundlePart {
                     upload_id: u.id,
@@ -858,6 +915,12 @@ pub async fn create_bundle(
                 });
             }
         }
+    }
+    for raw in req.sha256.keys().filter(|k| !req.uploads.contains(k)) {
+        errors.push(ProblemItem {
+            location: format!("sha256.{raw}"),
+            reason: "not one of the bundle's uploads".into(),
+        });
     }
     let tars = parts.iter().filter(|p| p.role == "tar").count();
     if req.uploads.is_empty() {

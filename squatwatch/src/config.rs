@@ -95,6 +95,11 @@ pub struct UploadArgs {
     /// PATCH size, MiB.
     #[arg(long, default_value_t = 16)]
     pub chunk_mb: u64,
+    /// Send every chunk with a tus `Upload-Checksum` (SHA-256): a chunk damaged in
+    /// transit is refused and sent again, instead of failing the whole file's digest
+    /// check at the end. Costs a second hash of every byte on both sides.
+    #[arg(long)]
+    pub chunk_checksum: bool,
     /// Where resumable upload state is kept (default `$XDG_STATE_HOME/squatwatch/uploads`).
     #[arg(long)]
     pub state_dir: Option<PathBuf>,

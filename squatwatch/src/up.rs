@@ -93,6 +93,7 @@ async fn load_demo(addr: std::net::SocketAddr, data_dir: std::path::PathBuf) {
             server: format!("http://{addr}"),
             token: None,
             chunk_mb: 16,
+            chunk_checksum: false,
             state_dir: Some(data_dir.join("demo").join("upload-state")),
         };
         if let Err(e) = crate::upload::run(args).await {

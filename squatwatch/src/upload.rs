@@ -1,22 +1,27 @@
 //! `squatwatch upload <bundle-folder|bundle.tar> --server URL --token T`: a tus 1.0
 //! client for the depot link (protocol: `docs/upload.md`).
 //!
-//! Each file is hashed (SHA-256) first; its upload URL is saved in a state file keyed
-//! by the bundle's absolute path before any byte is sent, so a rerun after an
-//! interruption — also after the CLI was killed — asks the server for the offset
-//! (`HEAD`) and continues from there. Every PATCH carries `Upload-Checksum: sha256`;
-//! failures are retried with exponential backoff (1 s doubling to 60 s, 10 tries),
-//! re-reading the server's offset before each retry. At the end the bundle is
-//! created and polled until its verdict: the trip id, or the server's list of errors.
+//! Each file's upload URL is saved in a state file keyed by the bundle's absolute path
+//! (with the file's length and modification time) before any byte is sent, so a rerun
+//! after an interruption — also after the CLI was killed — asks the server for the
+//! offset (`HEAD`) and continues from there. A reader thread reads ahead of the
+//! sender and computes the file's SHA-256 as the bytes go (re-reading the part already
+//! sent when resuming), so no pass over the file precedes the upload; the digests go
+//! with the bundle creation, where the server compares them with its own. With
+//! `--chunk-checksum` every PATCH carries `Upload-Checksum: sha256` as well.
+//! Failures are retried with exponential backoff (1 s doubling to 60 s, 10 tries),
+//! re-reading the server's offset before each retry. At the end the bundle is created
+//! and polled until its verdict: the trip id, or the server's list of errors.
 
 use std::collections::BTreeMap;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
-use std::time::Duration;
+use std::time::{Duration, Instant, UNIX_EPOCH};
 
 use anyhow::{Context, bail};
 use base64::Engine;
 use base64::engine::general_purpose::STANDARD as B64;
+use bytes::Bytes;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -28,9 +33,22 @@ const MAX_TRIES: u32 = 10;
 
 #[derive(Debug, Default, Serialize, Deserialize)]
 struct State {
-    /// file name → (sha256, upload URL).
+    /// file name → (stamp, upload URL); see [`stamp`].
     uploads: BTreeMap<String, (String, String)>,
     bundle_id: Option<i64>,
+}
+
+/// What tells, without reading it, that a file is still the one being uploaded: its
+/// length and modification time. (A file rewritten in place under the same stamp
+/// is caught by the server's digest check at bundle creation.)
+fn stamp(path: &Path) -> anyhow::Result<String> {
+    let m = std::fs::metadata(path).with_context(|| format!("cannot stat {}", path.display()))?;
+    let mtime_ns = m
+        .modified()
+        .ok()
+        .and_then(|t| t.duration_since(UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_nanos());
+    Ok(format!("{}:{mtime_ns}", m.len()))
 }
 
 /// The files to send: (name in the bundle, path).
@@ -70,20 +88,72 @@ fn files_of(path: &Path) -> anyhow::Result<Vec<(String, PathBuf)>> {
     Ok(out)
 }
 
-fn sha256_file(path: &Path, bar: &ProgressBar) -> anyhow::Result<String> {
-    let mut f =
-        std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf)?;
-        if n == 0 {
-            break;
+/// A chunk read ahead of the sender.
+struct Chunk {
+    offset: u64,
+    bytes: Bytes,
+    /// Its SHA-256, base64, when chunks are sent with `Upload-Checksum`.
+    sha256_b64: Option<String>,
+}
+
+enum ReadAhead {
+    Chunk(Chunk),
+    /// Every byte read: the whole file's SHA-256, hex.
+    Done(String),
+}
+
+/// Reads `path` from `from` in chunks of `chunk_bytes` on its own thread, two chunks
+/// ahead of the sender, hashing the whole file as it goes (the bytes before `from`
+/// are read and hashed first, not sent).
+fn read_ahead(
+    path: &Path,
+    from: u64,
+    len: u64,
+    chunk_bytes: u64,
+    chunk_checksum: bool,
+) -> tokio::sync::mpsc::Receiver<anyhow::Result<ReadAhead>> {
+    let (tx, rx) = tokio::sync::mpsc::channel(2);
+    let path = path.to_path_buf();
+    std::thread::spawn(move || {
+        let run = || -> anyhow::Result<()> {
+            let mut f = std::fs::File::open(&path)
+                .with_context(|| format!("cannot open {}", path.display()))?;
+            let mut whole = Sha256::new();
+            let mut buf = vec![0u8; 1 << 20];
+            let mut at = 0u64;
+            while at < from {
+                let n = usize::try_from((from - at).min(buf.len() as u64))?;
+                f.read_exact(&mut buf[..n])
+                    .with_context(|| format!("reading {}", path.display()))?;
+                whole.update(&buf[..n]);
+                at += n as u64;
+            }
+            f.seek(SeekFrom::Start(from))?;
+            while at < len {
+                let n = chunk_bytes.min(len - at);
+                let mut chunk = vec![0u8; usize::try_from(n)?];
+                f.read_exact(&mut chunk)
+                    .with_context(|| format!("reading {} at {at}", path.display()))?;
+                whole.update(&chunk);
+                let sha256_b64 = chunk_checksum.then(|| B64.encode(Sha256::digest(&chunk)));
+                let c = Chunk {
+                    offset: at,
+                    bytes: Bytes::from(chunk),
+                    sha256_b64,
+                };
+                if tx.blocking_send(Ok(ReadAhead::Chunk(c))).is_err() {
+                    return Ok(()); // the sender stopped
+                }
+                at += n;
+            }
+            let _ = tx.blocking_send(Ok(ReadAhead::Done(hex::encode(whole.finalize()))));
+            Ok(())
+        };
+        if let Err(e) = run() {
+            let _ = tx.blocking_send(Err(e));
         }
-        h.update(&buf[..n]);
-        bar.inc(n as u64);
-    }
-    Ok(hex::encode(h.finalize()))
+    });
+    rx
 }
 
 fn state_path(args: &UploadArgs, bundle: &Path) -> anyhow::Result<PathBuf> {
@@ -131,8 +201,8 @@ impl Client {
         }
     }
 
-    async fn create(&self, name: &str, len: u64, sha: &str) -> anyhow::Result<String> {
-        let meta = format!("filename {},sha256 {}", B64.encode(name), B64.encode(sha));
+    async fn create(&self, name: &str, len: u64) -> anyhow::Result<String> {
+        let meta = format!("filename {}", B64.encode(name));
         let r = self
             .req(
                 reqwest::Method::POST,
@@ -168,24 +238,28 @@ impl Client {
             .and_then(|v| v.parse().ok()))
     }
 
-    async fn patch(&self, url: &str, offset: u64, chunk: Vec<u8>) -> anyhow::Result<u64> {
-        let sum = B64.encode(Sha256::digest(&chunk));
-        let r = self
+    async fn patch(&self, url: &str, c: &Chunk) -> anyhow::Result<u64> {
+        let mut r = self
             .req(reqwest::Method::PATCH, url)
-            .header("upload-offset", offset.to_string())
-            .header("content-type", "application/offset+octet-stream")
-            .header("upload-checksum", format!("sha256 {sum}"))
-            .body(chunk)
-            .send()
-            .await?;
+            .header("upload-offset", c.offset.to_string())
+            .header("content-type", "application/offset+octet-stream");
+        if let Some(sum) = &c.sha256_b64 {
+            r = r.header("upload-checksum", format!("sha256 {sum}"));
+        }
+        let r = r.body(c.bytes.clone()).send().await?;
         if r.status() != reqwest::StatusCode::NO_CONTENT {
-            bail!("PATCH at {offset}: {}", problem_text(r).await);
+            bail!("PATCH at {}: {}", c.offset, problem_text(r).await);
         }
         r.headers()
             .get("upload-offset")
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.parse().ok())
             .context("no Upload-Offset in the PATCH response")
+    }
+
+    /// Terminates an upload (best effort: it expires anyway).
+    async fn terminate(&self, url: &str) {
+        let _ = self.req(reqwest::Method::DELETE, url).send().await;
     }
 }
 
@@ -207,47 +281,65 @@ fn backoff(attempt: u32) -> Duration {
     Duration::from_secs((1u64 << attempt.min(6)).min(60))
 }
 
+/// Sends the file from the server's offset to its end; returns the file's SHA-256.
 async fn send_file(
     c: &Client,
     url: &str,
     path: &Path,
     len: u64,
     chunk_bytes: u64,
+    chunk_checksum: bool,
     bar: &ProgressBar,
-) -> anyhow::Result<()> {
-    let mut f = std::fs::File::open(path)?;
+) -> anyhow::Result<String> {
     let mut tries = 0;
     let mut offset = c.offset(url).await?.context("upload vanished")?;
     bar.inc(offset);
-    while offset < len {
-        let n = chunk_bytes.min(len - offset);
-        let mut chunk = vec![0u8; usize::try_from(n)?];
-        f.seek(SeekFrom::Start(offset))?;
-        f.read_exact(&mut chunk)?;
-        match c.patch(url, offset, chunk).await {
-            Ok(new) => {
-                bar.inc(new - offset);
-                offset = new;
-                tries = 0;
-            }
-            Err(e) => {
-                tries += 1;
-                if tries > MAX_TRIES {
-                    return Err(e.context(format!("giving up after {MAX_TRIES} retries")));
-                }
-                let wait = backoff(tries);
-                bar.println(format!("{}: {e:#}; retrying in {wait:?}", path.display()));
-                tokio::time::sleep(wait).await;
-                if let Ok(Some(o)) = c.offset(url).await {
-                    if o != offset {
-                        bar.set_position(bar.position() + o - offset.min(o));
+    'restart: loop {
+        let mut chunks = read_ahead(path, offset, len, chunk_bytes, chunk_checksum);
+        while let Some(next) = chunks.recv().await {
+            let chunk = match next? {
+                ReadAhead::Done(sha256) => return Ok(sha256),
+                ReadAhead::Chunk(chunk) => chunk,
+            };
+            loop {
+                match c.patch(url, &chunk).await {
+                    Ok(new) => {
+                        bar.inc(new.saturating_sub(offset));
+                        offset = new;
+                        tries = 0;
+                        if offset != chunk.offset + chunk.bytes.len() as u64 {
+                            // The server kept another amount: read on from its offset.
+                            continue 'restart;
+                        }
+                        break;
                     }
-                    offset = o;
+                    Err(e) => {
+                        tries += 1;
+                        if tries > MAX_TRIES {
+                            return Err(e.context(format!("giving up after {MAX_TRIES} retries")));
+                        }
+                        let wait = backoff(tries);
+                        bar.println(format!("{}: {e:#}; retrying in {wait:?}", path.display()));
+                        tokio::time::sleep(wait).await;
+                        if let Ok(Some(o)) = c.offset(url).await
+                            && o != offset
+                        {
+                            bar.set_position(bar.position() + o - offset.min(o));
+                            offset = o;
+                            continue 'restart;
+                        }
+                    }
                 }
             }
         }
+        bail!("{}: the reader stopped early", path.display());
     }
-    Ok(())
+}
+
+/// The wait before asking for the verdict again: a twentieth of the time waited so
+/// far, between 10 ms and 1 s, so the polling delays a verdict by at most ~5 %.
+fn poll_interval(waited: Duration) -> Duration {
+    (waited / 20).clamp(Duration::from_millis(10), Duration::from_secs(1))
 }
 
 /// Runs the upload; returns the trip id.
@@ -274,35 +366,33 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
     )
     .unwrap_or_else(|_| ProgressStyle::default_bar());
     let bar = ProgressBar::new(total)
-        .with_style(style.clone())
-        .with_message("hashing");
-    let mut shas = Vec::new();
-    for (_, p) in &files {
-        shas.push(sha256_file(p, &bar)?);
-    }
-    bar.finish_and_clear();
-
-    let bar = ProgressBar::new(total)
         .with_style(style)
         .with_message("uploading");
     let mut urls = Vec::new();
-    for (((name, path), len), sha) in files.iter().zip(&sizes).zip(&shas) {
+    let mut digests = serde_json::Map::new();
+    for ((name, path), len) in files.iter().zip(&sizes) {
+        let st = stamp(path)?;
         let known = state
             .uploads
             .get(name)
-            .filter(|(s, _)| s == sha)
+            .filter(|(s, _)| *s == st)
             .map(|(_, u)| u.clone());
         let url = match known {
             Some(u) if c.offset(&u).await.ok().flatten().is_some() => u,
             _ => {
-                let u = c.create(name, *len, sha).await?;
-                state.uploads.insert(name.clone(), (sha.clone(), u.clone()));
+                let u = c.create(name, *len).await?;
+                state.uploads.insert(name.clone(), (st, u.clone()));
                 state.bundle_id = None;
                 save(&state_file, &state)?;
                 u
             }
         };
-        send_file(&c, &url, path, *len, args.chunk_mb.max(1) << 20, &bar).await?;
+        let chunk_bytes = args.chunk_mb.max(1) << 20;
+        let sha256 =
+            send_file(&c, &url, path, *len, chunk_bytes, args.chunk_checksum, &bar).await?;
+        if let Some(id) = url.rsplit('/').next() {
+            digests.insert(id.to_owned(), sha256.into());
+        }
         urls.push(url);
     }
     bar.finish_with_message("uploaded");
@@ -314,11 +404,21 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
             let mut r = c
                 .http
                 .post(format!("{}/api/v1/bundles", c.base))
-                .json(&serde_json::json!({ "uploads": ids }));
+                .json(&serde_json::json!({ "uploads": ids, "sha256": digests }));
             if let Some(t) = &c.token {
                 r = r.bearer_auth(t);
             }
             let r = r.send().await?;
+            if r.status().is_client_error() {
+                // Refused as sent (a digest mismatch, an expired upload): start afresh
+                // on the next run.
+                let msg = problem_text(r).await;
+                for u in &urls {
+                    c.terminate(u).await;
+                }
+                let _ = std::fs::remove_file(&state_file);
+                bail!("creating the bundle: {msg}");
+            }
             if r.status() != reqwest::StatusCode::ACCEPTED {
                 bail!("creating the bundle: {}", problem_text(r).await);
             }
@@ -330,6 +430,7 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
         }
     };
     eprintln!("bundle {bundle_id}: validating");
+    let asked = Instant::now();
     loop {
         let mut r = c.http.get(format!("{}/api/v1/bundles/{bundle_id}", c.base));
         if let Some(t) = &c.token {
@@ -359,7 +460,7 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
                 }
                 bail!(msg);
             }
-            _ => tokio::time::sleep(Duration::from_millis(500)).await,
+            _ => tokio::time::sleep(poll_interval(asked.elapsed())).await,
         }
     }
 }

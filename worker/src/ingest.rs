@@ -28,7 +28,7 @@ use db::{DbError, PgConnection};
 use futures_util::future::BoxFuture;
 use serde::Deserialize;
 use serde_json::{Value, json};
-use signal::{DbScale, Stft, StftParams, StftScratch};
+use signal::{Stft, StftParams, StftScratch};
 use tokio::runtime::Handle;
 
 use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler, Registry};
@@ -65,7 +65,9 @@ const READ_CHUNK: u64 = 8 << 20;
 /// Bytes buffered per output blob before a write.
 const WRITE_CHUNK: usize = 1 << 20;
 
-/// One uploaded file, readable and seekable across its stored parts.
+/// One uploaded file, readable and seekable across its stored parts. Sequential
+/// reads are served one ranged read ahead: the next range is already being fetched
+/// while the current one is decoded, so the conversion threads do not wait on I/O.
 struct PartsReader {
     rt: Handle,
     blobs: BlobStore,
@@ -74,6 +76,11 @@ struct PartsReader {
     pos: u64,
     buf: bytes::Bytes,
     buf_start: u64,
+    /// The fetch of the range starting at `.0`, in flight.
+    ahead: Option<(
+        u64,
+        tokio::task::JoinHandle<Result<bytes::Bytes, blob::BlobError>>,
+    )>,
 }
 
 impl PartsReader {
@@ -87,28 +94,56 @@ impl PartsReader {
             pos: 0,
             buf: bytes::Bytes::new(),
             buf_start: 0,
+            ahead: None,
         }
     }
 
-    fn fill(&mut self) -> io::Result<()> {
+    /// The ranged read that starts at file offset `at`: (blob key, byte range in it).
+    fn range_at(&self, at: u64) -> io::Result<(String, std::ops::Range<u64>)> {
         let part = self
             .parts
             .iter()
             .find(|p| {
                 let a = p.offset as u64;
-                self.pos >= a && self.pos < a + p.length as u64
+                at >= a && at < a + p.length as u64
             })
             .ok_or_else(|| io::Error::new(io::ErrorKind::UnexpectedEof, "no part at offset"))?;
-        let a = part.offset as u64;
-        let within = self.pos - a;
+        let within = at - part.offset as u64;
         let end = (within + READ_CHUNK).min(part.length as u64);
-        let key = part.blob_key.clone();
+        Ok((part.blob_key.clone(), within..end))
+    }
+
+    fn fetch(
+        &self,
+        at: u64,
+    ) -> io::Result<tokio::task::JoinHandle<Result<bytes::Bytes, blob::BlobError>>> {
+        let (key, range) = self.range_at(at)?;
+        let blobs = self.blobs.clone();
+        Ok(self
+            .rt
+            .spawn(async move { blobs.get_range(&key, range).await }))
+    }
+
+    fn fill(&mut self) -> io::Result<()> {
+        let pending = match self.ahead.take() {
+            Some((at, h)) if at == self.pos => h,
+            Some((_, h)) => {
+                h.abort();
+                self.fetch(self.pos)?
+            }
+            None => self.fetch(self.pos)?,
+        };
         let bytes = self
             .rt
-            .block_on(self.blobs.get_range(&key, within..end))
+            .block_on(pending)
+            .map_err(io::Error::other)?
             .map_err(io::Error::other)?;
         self.buf = bytes;
         self.buf_start = self.pos;
+        let next = self.pos + self.buf.len() as u64;
+        if next < self.len && !self.buf.is_empty() {
+            self.ahead = Some((next, self.fetch(next)?));
+        }
         Ok(())
     }
 }
@@ -148,11 +183,18 @@ impl Seek for PartsReader {
     }
 }
 
+/// A bundle file: its upload's parts and the whole-file SHA-256 the server verified
+/// when the upload completed.
+struct UploadedFile {
+    parts: Vec<UploadPart>,
+    sha256: Option<[u8; 32]>,
+}
+
 /// The bundle's files, each read from its upload's parts.
 struct UploadSource {
     rt: Handle,
     blobs: BlobStore,
-    files: BTreeMap<String, Vec<UploadPart>>,
+    files: BTreeMap<String, UploadedFile>,
 }
 
 impl BundleSource for UploadSource {
@@ -160,22 +202,27 @@ impl BundleSource for UploadSource {
         self.files.keys().cloned().collect()
     }
     fn open(&mut self, name: &str) -> io::Result<Box<dyn Read + '_>> {
-        let parts =
-            self.files.get(name).cloned().ok_or_else(|| {
-                io::Error::new(io::ErrorKind::NotFound, format!("{name}: no upload"))
-            })?;
+        let parts = self
+            .files
+            .get(name)
+            .map(|f| f.parts.clone())
+            .ok_or_else(|| io::Error::new(io::ErrorKind::NotFound, format!("{name}: no upload")))?;
         Ok(Box::new(PartsReader::new(
             self.rt.clone(),
             self.blobs.clone(),
             parts,
         )))
     }
+    fn verified_sha256(&self, name: &str) -> Option<[u8; 32]> {
+        self.files.get(name)?.sha256
+    }
 }
 
-/// An output blob written in [`WRITE_CHUNK`] pieces.
+/// An output blob written in pieces of `chunk` bytes.
 struct Out {
     writer: Option<BlobWriter>,
     buf: Vec<u8>,
+    chunk: usize,
 }
 
 impl Out {
@@ -190,7 +237,7 @@ impl Out {
     }
     fn push(&mut self, rt: &Handle, bytes: &[u8]) -> io::Result<()> {
         self.buf.extend_from_slice(bytes);
-        if self.buf.len() >= WRITE_CHUNK {
+        if self.buf.len() >= self.chunk {
             self.flush(rt)?;
         }
         Ok(())
@@ -204,7 +251,6 @@ struct SpectroStream {
     power: Vec<f32>,
     group_max: Vec<f32>,
     in_group: u64,
-    rows: u64,
 }
 
 /// Samples handed to a channel thread per message.
@@ -221,7 +267,6 @@ struct ChannelConv {
     ch: usize,
     stft: Arc<Stft<f32>>,
     scratch: StftScratch<f32>,
-    db: DbScale,
     samples: Out,
     env1: Out,
     /// Levels >= 2 are small (1/256 of the samples and less): kept in memory.
@@ -239,13 +284,32 @@ enum ChannelMsg {
     Finish,
 }
 
-fn open_out(rt: &Handle, blobs: &BlobStore, key: &str) -> io::Result<Out> {
+fn open_out(rt: &Handle, blobs: &BlobStore, key: &str, chunk: usize) -> io::Result<Out> {
     let w = rt.block_on(blobs.writer(key)).map_err(io::Error::other)?;
     Ok(Out {
         writer: Some(w),
-        buf: Vec::with_capacity(WRITE_CHUNK),
+        buf: Vec::with_capacity(chunk),
+        chunk,
     })
 }
+
+impl Out {
+    fn commit(&mut self, rt: &Handle) -> io::Result<()> {
+        self.flush(rt)?;
+        if let Some(w) = self.writer.take() {
+            rt.block_on(w.finish()).map_err(io::Error::other)?;
+        }
+        Ok(())
+    }
+    fn abort(self, rt: &Handle) {
+        if let Some(w) = self.writer {
+            let _ = rt.block_on(w.abort());
+        }
+    }
+}
+
+/// Bytes of a level read per ranged GET while building the next one.
+const LEVEL_READ_CHUNK: usize = 4 << 20;
 
 /// Stores one envelope entry: level 1 streams to its blob, higher levels (small)
 /// accumulate in memory until the channel is finished.
@@ -274,13 +338,22 @@ impl ChannelConv {
         prefix: String,
         ch: usize,
         stft: Arc<Stft<f32>>,
-        db: DbScale,
     ) -> io::Result<Self> {
         let n_bins = stft.n_bins();
         Ok(Self {
-            samples: open_out(&rt, &blobs, &layout::sample_key(&prefix, ch))?,
-            env1: open_out(&rt, &blobs, &layout::envelope_key(&prefix, ch, 1))?,
-            spec0: open_out(&rt, &blobs, &layout::spectro_key(&prefix, ch, 0))?,
+            samples: open_out(&rt, &blobs, &layout::sample_key(&prefix, ch), WRITE_CHUNK)?,
+            env1: open_out(
+                &rt,
+                &blobs,
+                &layout::envelope_key(&prefix, ch, 1),
+                WRITE_CHUNK,
+            )?,
+            spec0: open_out(
+                &rt,
+                &blobs,
+                &layout::spectro_key(&prefix, ch, 0),
+                WRITE_CHUNK,
+            )?,
             env_high: Vec::new(),
             envelope: EnvelopeBuilder::new(),
             spectro: SpectroStream {
@@ -288,7 +361,6 @@ impl ChannelConv {
                 power: vec![0.0; n_bins],
                 group_max: vec![0.0; n_bins],
                 in_group: 0,
-                rows: 0,
             },
             scratch: stft.make_scratch(),
             rt,
@@ -296,7 +368,6 @@ impl ChannelConv {
             prefix,
             ch,
             stft,
-            db,
         })
     }
 
@@ -323,10 +394,15 @@ impl ChannelConv {
     fn push(&mut self, samples: &[f32]) -> io::Result<()> {
         let rt = &self.rt;
         let out = &mut self.samples;
+        // The blob is little-endian f32: on a little-endian machine the samples' own
+        // bytes (one memcpy), elsewhere converted one by one.
+        #[cfg(target_endian = "little")]
+        out.buf.extend_from_slice(bytemuck::cast_slice(samples));
+        #[cfg(not(target_endian = "little"))]
         for s in samples {
             out.buf.extend_from_slice(&s.to_le_bytes());
         }
-        if out.buf.len() >= WRITE_CHUNK {
+        if out.buf.len() >= out.chunk {
             out.flush(rt)?;
         }
         let (env1, env_high) = (&mut self.env1, &mut self.env_high);
@@ -335,7 +411,6 @@ impl ChannelConv {
         spectro_push(
             &self.stft,
             &mut self.scratch,
-            &self.db,
             &mut self.spectro,
             &mut self.spec0,
             rt,
@@ -351,53 +426,63 @@ impl ChannelConv {
         let n = std::mem::take(&mut self.envelope).finish(&mut emit)?;
         let s = &mut self.spectro;
         if s.in_group > 0 {
-            self.spec0
-                .push(&rt, &quantize_row(&self.db, &s.group_max))?;
-            s.rows += 1;
+            self.spec0.push(&rt, &quantize_row(&s.group_max))?;
             s.in_group = 0;
         }
-        let rows0 = s.rows;
         for out in [&mut self.samples, &mut self.env1, &mut self.spec0] {
-            out.flush(&rt)?;
-            if let Some(w) = out.writer.take() {
-                rt.block_on(w.finish()).map_err(io::Error::other)?;
-            }
+            out.commit(&rt)?;
         }
         for (j, blob) in std::mem::take(&mut self.env_high).into_iter().enumerate() {
             let key = layout::envelope_key(&self.prefix, self.ch, j as u32 + 2);
             rt.block_on(self.blobs.put(&key, bytes::Bytes::from(blob)))
                 .map_err(io::Error::other)?;
         }
-        let spec_levels = self.build_spectro_levels(rows0, stft_frames(&self.stft, n))?;
+        let spec_levels = self.build_spectro_levels(stft_frames(&self.stft, n))?;
         Ok((bundle::store::n_levels(n), spec_levels))
     }
 
-    /// Levels 1.. from level 0 by pairwise max of rows, one level in memory at a time.
-    fn build_spectro_levels(&self, rows0: u64, n_frames: u64) -> io::Result<u32> {
-        let want = layout::n_levels(n_frames);
-        if want <= 1 || rows0 <= 1 {
-            return Ok(1);
-        }
-        let n_bins = self.stft.n_bins();
-        let key0 = layout::spectro_key(&self.prefix, self.ch, 0);
-        let mut prev = self
-            .rt
-            .block_on(self.blobs.get(&key0))
-            .map_err(io::Error::other)?
-            .to_vec();
+    /// Levels 1.. of the spectrogram pyramid, each from the one below: row `j` of level
+    /// `k` is the maximum of rows `2j` and `2j + 1` of level `k − 1` (the last alone when
+    /// unpaired). One level is built at a time, read in ranges and written through one
+    /// writer, so memory stays bounded whatever the recording's length.
+    fn build_spectro_levels(&self, n_frames: u64) -> io::Result<u32> {
+        let want = layout::n_levels(n_frames, layout::BASE_FRAMES).max(1);
+        let row = self.stft.n_bins();
+        let pair = 2 * row;
+        let step = (LEVEL_READ_CHUNK / pair).max(1) * pair;
+        let mut below_rows = layout::rows(n_frames, layout::BASE_FRAMES, 0);
         for k in 1..want {
-            let next: Vec<u8> = prev
-                .chunks(2 * n_bins)
-                .flat_map(|pair| {
-                    let (a, b) = pair.split_at(n_bins.min(pair.len()));
-                    (0..n_bins).map(move |j| a[j].max(b.get(j).copied().unwrap_or(0)))
-                })
-                .collect();
+            let below = layout::spectro_key(&self.prefix, self.ch, k - 1);
             let key = layout::spectro_key(&self.prefix, self.ch, k);
-            self.rt
-                .block_on(self.blobs.put(&key, bytes::Bytes::from(next.clone())))
-                .map_err(io::Error::other)?;
-            prev = next;
+            let mut out = open_out(&self.rt, &self.blobs, &key, WRITE_CHUNK)?;
+            let len = below_rows * row as u64;
+            let mut at = 0u64;
+            let built = (|| -> io::Result<()> {
+                while at < len {
+                    let end = (at + step as u64).min(len);
+                    let bytes = self
+                        .rt
+                        .block_on(self.blobs.get_range(&below, at..end))
+                        .map_err(io::Error::other)?;
+                    let mut next = Vec::with_capacity(bytes.len().div_ceil(2));
+                    for rows in bytes.chunks(pair) {
+                        let (a, b) = rows.split_at(row.min(rows.len()));
+                        if b.is_empty() {
+                            next.extend_from_slice(a); // the clipped last row
+                        } else {
+                            next.extend(a.iter().zip(b).map(|(x, y)| *x.max(y)));
+                        }
+                    }
+                    out.push(&self.rt, &next)?;
+                    at = end;
+                }
+                out.commit(&self.rt)
+            })();
+            if let Err(e) = built {
+                out.abort(&self.rt);
+                return Err(e);
+            }
+            below_rows = below_rows.div_ceil(2);
         }
         Ok(want)
     }
@@ -405,9 +490,7 @@ impl ChannelConv {
     /// Leaves nothing of the open writers in the store.
     fn abort(self) {
         for out in [self.samples, self.env1, self.spec0] {
-            if let Some(w) = out.writer {
-                let _ = self.rt.block_on(w.abort());
-            }
+            out.abort(&self.rt);
         }
     }
 }
@@ -442,7 +525,6 @@ struct Converter {
     blobs: BlobStore,
     prefix: String,
     stft: Arc<Stft<f32>>,
-    db: DbScale,
     lanes: Vec<Lane>,
 }
 
@@ -450,14 +532,11 @@ impl Converter {
     fn new(rt: Handle, blobs: BlobStore, prefix: String, sample_rate_hz: f64) -> io::Result<Self> {
         let stft = Stft::new(StftParams::tiles(sample_rate_hz))
             .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e.to_string()))?;
-        let db = DbScale::new(1.0, layout::DB_MIN)
-            .map_err(|e| io::Error::new(io::ErrorKind::InvalidInput, e.to_string()))?;
         Ok(Self {
             rt,
             blobs,
             prefix,
             stft: Arc::new(stft),
-            db,
             lanes: Vec::new(),
         })
     }
@@ -471,7 +550,6 @@ impl Converter {
                 self.prefix.clone(),
                 i,
                 self.stft.clone(),
-                self.db,
             )?;
             // Two batches in flight per channel bound the memory.
             let (tx, rx) = mpsc::sync_channel(2);
@@ -543,11 +621,9 @@ impl Converter {
     }
 }
 
-fn quantize_row(db: &DbScale, power: &[f32]) -> Vec<u8> {
-    power
-        .iter()
-        .map(|&p| layout::quantize_db(db.to_db(f64::from(p))))
-        .collect()
+fn quantize_row(power: &[f32]) -> Vec<u8> {
+    let q = layout::quantizer();
+    power.iter().map(|&p| q.level(p)).collect()
 }
 
 /// Frames the pending samples, folds each frame's power into the current row's
@@ -555,7 +631,6 @@ fn quantize_row(db: &DbScale, power: &[f32]) -> Vec<u8> {
 fn spectro_push(
     stft: &Stft<f32>,
     scratch: &mut StftScratch<f32>,
-    db: &DbScale,
     s: &mut SpectroStream,
     out: &mut Out,
     rt: &Handle,
@@ -577,8 +652,7 @@ fn spectro_push(
         }
         s.in_group += 1;
         if s.in_group == layout::BASE_FRAMES {
-            out.push(rt, &quantize_row(db, &s.group_max))?;
-            s.rows += 1;
+            out.push(rt, &quantize_row(&s.group_max))?;
             s.in_group = 0;
         }
         at += hop;
@@ -601,7 +675,7 @@ enum Verdict {
 fn validate_and_convert(
     rt: Handle,
     blobs: BlobStore,
-    files: BTreeMap<String, Vec<UploadPart>>,
+    files: BTreeMap<String, UploadedFile>,
     tar: Option<Vec<UploadPart>>,
     prefix: String,
     cancel: crate::CancelFlag,
@@ -731,6 +805,7 @@ fn new_trip(
                     scale: c.scale,
                     envelope_levels: i32::try_from(env).unwrap_or(0),
                     spectro_levels: i32::try_from(spec).unwrap_or(0),
+                    spectro_base_frames: i32::try_from(layout::BASE_FRAMES).unwrap_or(i32::MAX),
                 }
             })
             .collect(),
@@ -881,7 +956,20 @@ impl JobHandler for Ingest {
                 if p.role == "tar" {
                     tar = Some(stored);
                 } else {
-                    files.insert(p.filename.clone(), stored);
+                    let upload = trips::get_upload(&ctx.pool, p.upload_id)
+                        .await
+                        .map_err(retry)?;
+                    let sha256 = upload
+                        .and_then(|u| u.sha256)
+                        .and_then(|h| hex::decode(h).ok())
+                        .and_then(|b| <[u8; 32]>::try_from(b).ok());
+                    files.insert(
+                        p.filename.clone(),
+                        UploadedFile {
+                            parts: stored,
+                            sha256,
+                        },
+                    );
                 }
             }
             ctx.set_progress(json!({ "phase": "validating" }));
@@ -892,11 +980,20 @@ impl JobHandler for Ingest {
             let rt = Handle::current();
             let cancel = ctx.cancel.clone();
             let (blobs2, prefix2) = (blobs.clone(), prefix.clone());
+            let started = std::time::Instant::now();
             let verdict = tokio::task::spawn_blocking(move || {
                 validate_and_convert(rt, blobs2, files, tar, prefix2, cancel)
             })
             .await
             .map_err(retry)??;
+            let bytes: i64 = parts.iter().map(|p| p.length).sum();
+            tracing::info!(
+                bundle = b.id,
+                bytes,
+                seconds = started.elapsed().as_secs_f64(),
+                accepted = matches!(verdict, Verdict::Accepted { .. }),
+                "bundle validated and converted"
+            );
             let record = match verdict {
                 Verdict::Rejected { errors } => Record::Rejected {
                     bundle_id: b.id,

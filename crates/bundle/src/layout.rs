@@ -5,11 +5,17 @@
 //! PSD in (m/s²)²/Hz, converted to dB re 1 (m/s²)²/Hz and quantised to one byte:
 //! `q = clamp(round((dB − DB_MIN) / DB_STEP), 0, 255)`, i.e. −90 dB … +37.5 dB in
 //! 0.5 dB steps. Level `k` (blob `ch<i>.spec<k>`) has one row of `n_bins` bytes per
-//! `BASE_FRAMES · 2^k` consecutive frames, holding the *maximum* over those frames
-//! (max of power = max of dB, so a short impact survives every level). Row `j` of
-//! level `k` covers frames `[j·g, (j+1)·g)`, `g = BASE_FRAMES·2^k`, clipped.
-/// Frames per row of spectrogram level 0.
-pub const BASE_FRAMES: u64 = 16;
+//! `b · 2^k` consecutive frames, `b` the channel's base (frames per row of level 0,
+//! recorded with the channel), holding the *maximum* over those frames (max of power =
+//! max of dB, so a short impact survives every level). Row `j` of level `k` covers
+//! frames `[j·g, (j+1)·g)`, `g = b·2^k`, clipped.
+//!
+//! New ingests use `b =` [`BASE_FRAMES`] `= 2`: every zoom but the finest (one frame per
+//! pixel) is read from the store, and the finest computes 256 frames per tile. The
+//! pyramid then holds about half as many bytes as the f32 samples.
+
+/// Frames per row of spectrogram level 0 for new ingests (a power of two).
+pub const BASE_FRAMES: u64 = 2;
 /// Lowest level represented (q = 0), dB re 1 (m/s²)²/Hz.
 pub const DB_MIN: f64 = -90.0;
 /// Quantisation step, dB.
@@ -28,19 +34,96 @@ pub fn quantize_db(db: f64) -> u8 {
     ((db - DB_MIN) / DB_STEP).round().clamp(0.0, 255.0) as u8
 }
 
+/// [`quantize_db`]`(10·log10(p))` for PSD `p` re 1 (m/s²)²/Hz, by table: level
+/// `k` starts at `p_k = 10^((DB_MIN + (k − ½)·DB_STEP)/10)` (round half up, as
+/// [`quantize_db`]; equal but for rounding exactly at a boundary). The ingest and the
+/// fine-zoom tiles quantise every bin of every frame, so the level is found in O(1) instead of by
+/// `log10`: the top 16 bits of a positive `f32` (exponent and 7 mantissa bits) name a
+/// bucket 2^-7 wide (0.034 dB), narrower than a level (0.5 dB), so a bucket holds at
+/// most one level start and one comparison with it finishes the lookup.
+#[derive(Debug)]
+pub struct Quantizer {
+    /// Level of the smallest value of each bucket.
+    bucket_level: Vec<u8>,
+    /// Bits of the smallest `f32` at or above the level start inside each bucket
+    /// (`u32::MAX` when none starts there): comparing bits of positive `f32`s is
+    /// comparing the values, and `p >= p_k` in `f64` is `p >= ` that `f32`.
+    bucket_cut: Vec<u32>,
+}
+
+impl Quantizer {
+    #[allow(clippy::cast_possible_truncation)]
+    fn new() -> Self {
+        let starts: Vec<f64> = (1..=255)
+            .map(|k| 10f64.powf((DB_MIN + (f64::from(k) - 0.5) * DB_STEP) / 10.0))
+            .collect();
+        let n = 1usize << 15;
+        let mut bucket_level = Vec::with_capacity(n);
+        let mut bucket_cut = Vec::with_capacity(n);
+        for b in 0..n as u32 {
+            let lo = f32::from_bits(b << 16);
+            if lo.is_nan() {
+                // NaN sits at the floor, as in quantize_db.
+                bucket_level.push(0);
+                bucket_cut.push(u32::MAX);
+                continue;
+            }
+            let q = starts.partition_point(|&t| t <= f64::from(lo));
+            bucket_level.push(q as u8);
+            // The next level start, if it falls inside this bucket.
+            let cut = starts.get(q).map(|&t| {
+                // The smallest f32 >= t: the nearest one, or the next above it.
+                let near = t as f32;
+                if f64::from(near) >= t {
+                    near.to_bits()
+                } else {
+                    near.to_bits() + 1
+                }
+            });
+            bucket_cut.push(cut.filter(|c| c >> 16 == b).unwrap_or(u32::MAX));
+        }
+        Self {
+            bucket_level,
+            bucket_cut,
+        }
+    }
+
+    /// The level of power `p`.
+    #[inline]
+    pub fn level(&self, p: f32) -> u8 {
+        let bits = p.to_bits();
+        // Negative powers (sign bit set: past the tables) sit at the floor, as do zero
+        // and NaN (their buckets hold level 0 and no cut).
+        match (
+            self.bucket_level.get((bits >> 16) as usize),
+            self.bucket_cut.get((bits >> 16) as usize),
+        ) {
+            (Some(&q), Some(&cut)) => q + u8::from(bits >= cut),
+            _ => 0,
+        }
+    }
+}
+
+static QUANTIZER: std::sync::LazyLock<Quantizer> = std::sync::LazyLock::new(Quantizer::new);
+
+/// The shared [`Quantizer`] (its tables are built on first use).
+pub fn quantizer() -> &'static Quantizer {
+    &QUANTIZER
+}
+
 /// The level in dB a byte stands for.
 pub fn dequantize(q: u8) -> f64 {
     DB_MIN + f64::from(q) * DB_STEP
 }
 
-/// Frames per row of level `k`.
-pub fn frames_per_row(level: u32) -> u64 {
-    BASE_FRAMES.saturating_mul(1u64 << level.min(40))
+/// Frames per row of level `k` of a pyramid with base `base_frames`.
+pub fn frames_per_row(base_frames: u64, level: u32) -> u64 {
+    base_frames.saturating_mul(1u64 << level.min(40))
 }
 
 /// Rows of level `k` for `n_frames` frames.
-pub fn rows(n_frames: u64, level: u32) -> u64 {
-    n_frames.div_ceil(frames_per_row(level))
+pub fn rows(n_frames: u64, base_frames: u64, level: u32) -> u64 {
+    n_frames.div_ceil(frames_per_row(base_frames, level))
 }
 
 /// Highest zoom level: at `z = zmax` one pixel is one frame; at `z = 0` one
@@ -61,10 +144,10 @@ pub fn frames_per_px(n_frames: u64, z: u32) -> u64 {
 
 /// Stored spectrogram levels: those with `frames_per_row(k) <= 2^zmax`
 /// (coarser ones would never be read).
-pub fn n_levels(n_frames: u64) -> u32 {
+pub fn n_levels(n_frames: u64, base_frames: u64) -> u32 {
     let top = 1u64 << zmax(n_frames);
     let mut k = 0;
-    while frames_per_row(k) <= top {
+    while frames_per_row(base_frames, k) <= top {
         k += 1;
     }
     k
@@ -82,4 +165,33 @@ pub fn spectro_key(prefix: &str, ch: usize, level: u32) -> String {
 /// The recording-store prefix of a bundle.
 pub fn prefix(bundle_id: i64) -> String {
     format!("recordings/{bundle_id}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The table gives the levels of the definition (`log10`, then round), over the
+    /// whole range and beyond, wherever the dB value is not within 1e-9 of a boundary.
+    #[test]
+    fn quantizer_matches_the_log_definition() {
+        let q = Quantizer::new();
+        let mut checked = 0;
+        for i in 0..200_000 {
+            // -100 dB .. +50 dB in irregular steps.
+            let level_db = -100.0 + 150.0 * (f64::from(i) * 0.618_033_988_75).fract();
+            let p = 10f64.powf(level_db / 10.0) as f32;
+            let d = 10.0 * f64::from(p).log10();
+            let frac = ((d - DB_MIN) / DB_STEP).fract();
+            if (frac - 0.5).abs() < 1e-9 {
+                continue;
+            }
+            assert_eq!(q.level(p), quantize_db(d), "p = {p:e} ({d} dB)");
+            checked += 1;
+        }
+        assert!(checked > 199_000);
+        assert_eq!(q.level(0.0), 0);
+        assert_eq!(q.level(f32::NAN), quantize_db(f64::NAN));
+        assert_eq!(q.level(f32::INFINITY), 255);
+    }
 }

@@ -190,6 +190,7 @@ fn read_text<S: BundleSource + ?Sized>(
             },
         )
     };
+    let known = src.verified_sha256(name);
     let mut r = src.open(name).map_err(unreadable)?;
     let mut buf = Vec::new();
     (&mut r)
@@ -206,7 +207,7 @@ fn read_text<S: BundleSource + ?Sized>(
             },
         ));
     }
-    let h: [u8; 32] = Sha256::digest(&buf).into();
+    let h: [u8; 32] = known.unwrap_or_else(|| Sha256::digest(&buf).into());
     Ok((buf, h))
 }
 
@@ -289,6 +290,7 @@ where
         Ok(segs) => {
             for seg in segs {
                 let mut seg_issues = Vec::new();
+                let known_sha256 = src.verified_sha256(&seg);
                 let reader = match src.open(&seg) {
                     Ok(r) => r,
                     Err(e) => {
@@ -368,7 +370,7 @@ where
                 } else {
                     None
                 };
-                match wav::read_segment(&seg, reader, feed, &check, &mut sink) {
+                match wav::read_segment(&seg, reader, known_sha256, feed, &check, &mut sink) {
                     Ok((summary, mut fmt_issues)) => {
                         seg_issues.append(&mut fmt_issues);
                         hashes.push((seg.clone(), summary.sha256));

@@ -16,6 +16,12 @@ pub trait BundleSource {
     fn list(&self) -> Vec<String>;
     /// A reader positioned at the start of the file's content.
     fn open(&mut self, name: &str) -> io::Result<Box<dyn Read + '_>>;
+    /// The SHA-256 of the file's content when the source has already verified it
+    /// over the very bytes `open` returns (an upload's whole-file digest): validation
+    /// then takes it instead of hashing the file a second time.
+    fn verified_sha256(&self, _name: &str) -> Option<[u8; 32]> {
+        None
+    }
 }
 
 /// Files held in memory (tests, small uploads).

@@ -179,6 +179,28 @@ pub struct EnvelopeBuilder {
     n_samples: u64,
 }
 
+/// Minimum and maximum of one level-1 block, by a tree of pairwise comparisons so
+/// that it compiles to a few vector min/max (`f32::min` is NaN-aware and would make a
+/// serial chain of 16). A NaN sample gives an arbitrary result here; a recording with
+/// one is rejected by validation anyway.
+fn block_min_max(block: &[f32; ENVELOPE_FACTOR as usize]) -> MinMax {
+    fn halve<const N: usize>(v: &[f32], pick: fn(f32, f32) -> f32) -> [f32; N] {
+        std::array::from_fn(|i| pick(v[i], v[i + N]))
+    }
+    let lo_of = |a: f32, b: f32| if b < a { b } else { a };
+    let hi_of = |a: f32, b: f32| if b > a { b } else { a };
+    let lo: [f32; 8] = halve(block, lo_of);
+    let lo: [f32; 4] = halve(&lo, lo_of);
+    let lo: [f32; 2] = halve(&lo, lo_of);
+    let hi: [f32; 8] = halve(block, hi_of);
+    let hi: [f32; 4] = halve(&hi, hi_of);
+    let hi: [f32; 2] = halve(&hi, hi_of);
+    MinMax {
+        min: lo_of(lo[0], lo[1]),
+        max: hi_of(hi[0], hi[1]),
+    }
+}
+
 impl EnvelopeBuilder {
     /// An empty builder.
     pub fn new() -> Self {
@@ -226,10 +248,7 @@ impl EnvelopeBuilder {
             if partial == 0 && rest.len() >= per {
                 // Fast path: a whole level-1 entry at once.
                 let (block, tail) = rest.split_at(per);
-                let mm = block.iter().fold(MinMax::EMPTY, |m, &v| MinMax {
-                    min: m.min.min(v),
-                    max: m.max.max(v),
-                });
+                let mm = block_min_max(block.try_into().map_err(io::Error::other)?);
                 if self.acc.is_empty() {
                     self.acc.push((MinMax::EMPTY, 0));
                 }

@@ -54,27 +54,41 @@ pub struct WavFormat {
     pub sample_format: SampleFormat,
 }
 
-/// A reader that hashes and counts every byte passing through it.
+/// Where a [`HashingReader`]'s digest comes from.
+#[derive(Debug)]
+enum FileDigest {
+    /// Hashed from the bytes read.
+    Hashing(Sha256),
+    /// Already verified by the source over these bytes.
+    Known([u8; 32]),
+}
+
+/// A reader that counts, and unless the digest is known hashes, every byte passing
+/// through it.
 #[derive(Debug)]
 pub(crate) struct HashingReader<R> {
     inner: R,
-    hasher: Sha256,
+    digest: FileDigest,
     pos: u64,
 }
 
 impl<R: Read> HashingReader<R> {
-    pub(crate) fn new(inner: R) -> Self {
+    /// Hashes the bytes, unless `known` is their already verified SHA-256.
+    pub(crate) fn new(inner: R, known: Option<[u8; 32]>) -> Self {
         Self {
             inner,
-            hasher: Sha256::new(),
+            digest: known.map_or_else(|| FileDigest::Hashing(Sha256::new()), FileDigest::Known),
             pos: 0,
         }
     }
 
-    /// Read to the end (hashing) and return the SHA-256 of all bytes.
+    /// Read to the end and return the SHA-256 of all bytes.
     pub(crate) fn finish(mut self) -> io::Result<[u8; 32]> {
         io::copy(&mut self, &mut io::sink())?;
-        Ok(self.hasher.finalize().into())
+        Ok(match self.digest {
+            FileDigest::Hashing(h) => h.finalize().into(),
+            FileDigest::Known(k) => k,
+        })
     }
 
     pub(crate) fn pos(&self) -> u64 {
@@ -85,7 +99,9 @@ impl<R: Read> HashingReader<R> {
 impl<R: Read> Read for HashingReader<R> {
     fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
         let n = self.inner.read(buf)?;
-        self.hasher.update(&buf[..n]);
+        if let FileDigest::Hashing(h) = &mut self.digest {
+            h.update(&buf[..n]);
+        }
         self.pos += n as u64;
         Ok(n)
     }
@@ -338,11 +354,12 @@ fn split<const B: usize>(raw: &[u8], bufs: &mut [Vec<f32>], decode: impl Fn([u8;
 pub(crate) fn read_segment<R: Read>(
     file: &str,
     reader: R,
+    known_sha256: Option<[u8; 32]>,
     scales: Option<&[f32]>,
     check: &dyn Fn(&WavFormat) -> Vec<Issue>,
     sink: &mut dyn FnMut(usize, &[f32]) -> SinkResult,
 ) -> Result<(SegmentSummary, Vec<Issue>), SegmentError> {
-    let mut r = HashingReader::new(reader);
+    let mut r = HashingReader::new(reader, known_sha256);
     let (format, declared) =
         read_header(file, &mut r).map_err(|i| SegmentError::Issues(vec![i]))?;
     // Findings against trip.json / the first segment; decoding still runs to
@@ -460,7 +477,8 @@ pub(crate) fn read_segment<R: Read>(
 /// Read just the header of a WAV (format and frame count from the declared
 /// data length), e.g. to plan storage before streaming.
 pub fn read_wav_format(file: &str, reader: impl Read) -> Result<(WavFormat, u64), Issue> {
-    let mut r = HashingReader::new(reader);
+    // The header only: nothing to hash.
+    let mut r = HashingReader::new(reader, Some([0; 32]));
     let (f, declared) = read_header(file, &mut r)?;
     Ok((
         f,

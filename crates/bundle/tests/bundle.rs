@@ -949,3 +949,68 @@ fn wav_header_alone_gives_format_and_frames() {
     );
     assert_eq!(frames as usize, spec.n_frames());
 }
+
+// ---------------------------------------------------------------- verified digests
+
+/// A source that vouches for its files' SHA-256s (as an upload store does).
+struct Vouching {
+    inner: MemorySource,
+    sha256: std::collections::BTreeMap<String, [u8; 32]>,
+}
+
+impl bundle::BundleSource for Vouching {
+    fn list(&self) -> Vec<String> {
+        self.inner.list()
+    }
+    fn open(&mut self, name: &str) -> std::io::Result<Box<dyn std::io::Read + '_>> {
+        self.inner.open(name)
+    }
+    fn verified_sha256(&self, name: &str) -> Option<[u8; 32]> {
+        self.sha256.get(name).copied()
+    }
+}
+
+/// A source's verified digests are taken instead of hashing: the true ones give the
+/// same validated bundle as hashing the bytes (independent: `sha2` over each file),
+/// and a different one shows up in the digest, so it really was not recomputed.
+#[test]
+fn verified_digests_replace_hashing_and_give_the_same_bundle() {
+    use sha2::{Digest, Sha256};
+    let src = FixtureSpec {
+        segments: 2,
+        ..Default::default()
+    }
+    .build();
+    let (hashed, _) = accepted(&mut src.clone());
+    let truth: std::collections::BTreeMap<String, [u8; 32]> = src
+        .files
+        .iter()
+        .map(|(n, b)| (n.clone(), Sha256::digest(b).into()))
+        .collect();
+    for (name, sha) in &hashed.file_sha256 {
+        assert_eq!(sha, &hex::encode(truth[name]), "{name}");
+    }
+    let mut vouched = Vouching {
+        inner: src.clone(),
+        sha256: truth.clone(),
+    };
+    let (taken, _) = accepted(&mut vouched);
+    assert_eq!(taken, hashed);
+    // Every file's digest, text or WAV, comes from the source when it has one.
+    for name in truth.keys() {
+        let mut other = truth.clone();
+        other.insert(name.clone(), [7; 32]);
+        let mut src2 = Vouching {
+            inner: src.clone(),
+            sha256: other,
+        };
+        let (b, _) = accepted(&mut src2);
+        let got = b
+            .file_sha256
+            .iter()
+            .find(|(n, _)| n == name)
+            .expect("listed");
+        assert_eq!(got.1, hex::encode([7u8; 32]), "{name}");
+        assert_ne!(b.digest, hashed.digest, "{name}");
+    }
+}

@@ -44,8 +44,8 @@ pub struct UploadPart {
     pub offset: i64,
     pub length: i64,
     pub blob_key: String,
-    /// SHA-256 of the part, hex.
-    pub sha256: String,
+    /// SHA-256 of the part, hex: computed when the PATCH carried `Upload-Checksum`.
+    pub sha256: Option<String>,
 }
 
 const UPLOAD_COLUMNS: &str = r#"id, length, "offset", filename, role, sha256, metadata,
@@ -104,23 +104,31 @@ pub enum AppendOutcome {
 }
 
 /// Records `part` at `part.offset`, which must be the upload's current offset
-/// (optimistic concurrency: a concurrent PATCH that got there first wins).
+/// (optimistic concurrency: a concurrent PATCH that got there first wins). When the
+/// part completes the upload, `file_sha256` (the server's digest of the whole file,
+/// already checked against a declared one) becomes the upload's `sha256` in the same
+/// statement, so a complete upload always carries a verified digest; a completing part
+/// without one is not recorded (`Conflict`).
 pub async fn append_part(
     pool: &PgPool,
     id: Uuid,
     part: &UploadPart,
+    file_sha256: Option<&str>,
 ) -> Result<AppendOutcome, DbError> {
     let mut tx = pool.begin().await?;
     let row: Option<(i64,)> = sqlx::query_as(
         r#"UPDATE upload SET "offset" = "offset" + $3,
-                  completed_at = CASE WHEN "offset" + $3 = length THEN now() END
+                  completed_at = CASE WHEN "offset" + $3 = length THEN now() END,
+                  sha256 = CASE WHEN "offset" + $3 = length THEN $4 ELSE sha256 END
             WHERE id = $1 AND "offset" = $2 AND "offset" + $3 <= length
               AND bundle_id IS NULL AND expires_at > now()
+              AND ("offset" + $3 < length OR $4 IS NOT NULL)
            RETURNING "offset""#,
     )
     .bind(id)
     .bind(part.offset)
     .bind(part.length)
+    .bind(file_sha256)
     .fetch_optional(&mut *tx)
     .await?;
     let Some((offset,)) = row else {
@@ -385,6 +393,8 @@ pub struct NewChannel {
     pub scale: f64,
     pub envelope_levels: i32,
     pub spectro_levels: i32,
+    /// Frames per row of spectrogram level 0 (`bundle::layout`).
+    pub spectro_base_frames: i32,
 }
 
 /// A position fix, SI.
@@ -501,8 +511,8 @@ pub async fn insert_trip(tx: &mut PgConnection, t: &NewTrip) -> Result<Option<i6
     for (i, c) in t.channels.iter().enumerate() {
         sqlx::query(
             "INSERT INTO trip_channel (trip_id, idx, name, axle, side, axis, offset_m, scale,
-                                       envelope_levels, spectro_levels)
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10)",
+                                       envelope_levels, spectro_levels, spectro_base_frames)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)",
         )
         .bind(trip_id)
         .bind(i32::try_from(i).unwrap_or(i32::MAX))
@@ -514,6 +524,7 @@ pub async fn insert_trip(tx: &mut PgConnection, t: &NewTrip) -> Result<Option<i6
         .bind(c.scale)
         .bind(c.envelope_levels)
         .bind(c.spectro_levels)
+        .bind(c.spectro_base_frames)
         .execute(&mut *tx)
         .await?;
     }
@@ -641,6 +652,8 @@ pub struct ChannelRecord {
     pub scale: f64,
     pub envelope_levels: i32,
     pub spectro_levels: i32,
+    /// Frames per row of spectrogram level 0 (`bundle::layout`).
+    pub spectro_base_frames: i32,
 }
 
 pub async fn get_trip(conn: impl PgExecutor<'_>, id: i64) -> Result<Option<TripRecord>, DbError> {
@@ -659,7 +672,8 @@ pub async fn trip_channels(
     trip_id: i64,
 ) -> Result<Vec<ChannelRecord>, DbError> {
     Ok(sqlx::query_as::<_, ChannelRecord>(
-        "SELECT idx, name, axle, side, axis, offset_m, scale, envelope_levels, spectro_levels
+        "SELECT idx, name, axle, side, axis, offset_m, scale, envelope_levels, spectro_levels,
+                spectro_base_frames
            FROM trip_channel WHERE trip_id = $1 ORDER BY idx",
     )
     .bind(trip_id)

@@ -274,9 +274,19 @@ impl<T: Sample> Stft<T> {
         let mean = match self.params.detrend {
             Detrend::None => T::zero(),
             Detrend::Constant => {
-                // f64 accumulation keeps the mean exact enough for f32 frames.
+                // f64 accumulation keeps the mean exact enough for f32 frames; eight
+                // independent partial sums let it vectorise (one serial chain of
+                // dependent adds cost as much as the FFT).
+                let mut acc = [0f64; 8];
+                let chunks = frame.chunks_exact(8);
+                let tail: f64 = chunks.remainder().iter().map(|v| v.widen()).sum();
+                for c in chunks {
+                    for (a, v) in acc.iter_mut().zip(c) {
+                        *a += v.widen();
+                    }
+                }
                 #[allow(clippy::cast_precision_loss)]
-                let m = frame.iter().map(|v| v.widen()).sum::<f64>() / n as f64;
+                let m = (acc.iter().sum::<f64>() + tail) / n as f64;
                 T::narrow(m)
             }
         };

@@ -103,7 +103,10 @@ async fn a_killed_ingest_leaves_nothing_behind() {
     for ch in 0..spec.channels {
         want.push(layout::sample_key(&key, ch));
         want.extend((1..=bundle::store::n_levels(n)).map(|l| layout::envelope_key(&key, ch, l)));
-        want.extend((0..layout::n_levels(n_stft)).map(|k| layout::spectro_key(&key, ch, k)));
+        want.extend(
+            (0..layout::n_levels(n_stft, layout::BASE_FRAMES))
+                .map(|k| layout::spectro_key(&key, ch, k)),
+        );
     }
     let mut want: Vec<String> = want
         .into_iter()

@@ -143,6 +143,39 @@ async fn tiles_show_the_chirp_on_its_rows_and_the_impulse_at_every_zoom() {
         assert!(dark < -50.0, "z={z}: background at 500 Hz reads {dark} dB");
     }
 
+    // The stored pyramid against the samples: a tile at g frames per pixel, read from
+    // a stored level, equals the maximum over each g columns of the finest tiles,
+    // which are computed from the samples by the STFT on demand (levels are monotone
+    // in power, so max-then-quantise = quantise-then-max, exactly).
+    for z in [zmax - 1, zmax - 3] {
+        let g = 1usize << (zmax - z);
+        let r = app
+            .get(
+                &format!("/api/v1/trips/{trip}/channels/0/tiles/{z}/1.png"),
+                None,
+            )
+            .await;
+        let (_, _, coarse) = decode(&bytes(r).await);
+        let mut fine: Vec<Vec<Option<u8>>> = Vec::new();
+        for xf in g..2 * g {
+            let r = app
+                .get(
+                    &format!("/api/v1/trips/{trip}/channels/0/tiles/{zmax}/{xf}.png"),
+                    None,
+                )
+                .await;
+            fine.push(decode(&bytes(r).await).2);
+        }
+        for row in 0..256 {
+            for c in 0..256 {
+                let want = (c * g..(c + 1) * g)
+                    .filter_map(|f| fine[f / 256][row * 256 + f % 256])
+                    .max();
+                assert_eq!(coarse[row * 256 + c], want, "z={z} row {row} col {c}");
+            }
+        }
+    }
+
     // Chirp rows at full zoom: the brightest row of a column is the row of the
     // instantaneous frequency at the frame centre, ±1 row (Hann main lobe ±2 bins).
     let x = 20u64;

@@ -218,3 +218,134 @@ async fn creation_lists_every_bad_parameter() {
     }
     app.stop().await;
 }
+
+/// Without a declared digest, the server records its own SHA-256 of the stored bytes
+/// when the upload completes (also when the running hash was lost and the parts are
+/// re-read), and bundle creation compares a client's digest, sent afterwards, with it:
+/// a wrong one is named and nothing is created; the right one is accepted.
+#[tokio::test]
+async fn the_server_records_each_files_digest_and_checks_the_clients_at_bundle_creation() {
+    let app = App::new().await;
+    let src = FixtureSpec::default().build();
+    let mut ids = Vec::new();
+    let mut truth = serde_json::Map::new();
+    for (i, (name, data)) in src.files.iter().enumerate() {
+        let path = app.create_upload(name, data.len(), None).await;
+        let id = path.rsplit('/').next().expect("id").to_owned();
+        // Two PATCHes. For every other file a refused chunk (wrong Upload-Checksum)
+        // comes between them, which drops the running hash as a server restart
+        // would: that file's digest is re-read from the stored parts.
+        let half = data.len() / 2;
+        let r = app.patch(&path, 0, Body::from(data[..half].to_vec())).await;
+        assert_eq!(r.status(), StatusCode::NO_CONTENT);
+        if i % 2 == 1 {
+            let wrong = B64.encode(Sha256::digest(b"not this chunk"));
+            let r = app
+                .call(
+                    Request::patch(&path)
+                        .header("tus-resumable", "1.0.0")
+                        .header("upload-offset", half.to_string())
+                        .header("content-type", "application/offset+octet-stream")
+                        .header("upload-checksum", format!("sha256 {wrong}"))
+                        .body(Body::from(data[half..].to_vec()))
+                        .expect("request"),
+                )
+                .await;
+            assert_eq!(r.status().as_u16(), 460);
+        }
+        let r = app
+            .patch(&path, half, Body::from(data[half..].to_vec()))
+            .await;
+        assert_eq!(r.status(), StatusCode::NO_CONTENT);
+        let rec = db::trips::get_upload(&app.db.pool, uuid::Uuid::parse_str(&id).expect("uuid"))
+            .await
+            .expect("db")
+            .expect("upload");
+        let sha = hex::encode(Sha256::digest(data));
+        assert_eq!(rec.sha256.as_deref(), Some(sha.as_str()), "{name}");
+        truth.insert(id.clone(), sha.into());
+        ids.push(id);
+    }
+    let post = |body: serde_json::Value| {
+        Request::post("/api/v1/bundles")
+            .header("content-type", "application/json")
+            .body(Body::from(body.to_string()))
+            .expect("request")
+    };
+    // One wrong digest, one for an upload that is not in the bundle.
+    let mut wrong = truth.clone();
+    wrong.insert(
+        ids[0].clone(),
+        hex::encode(Sha256::digest(b"other bytes")).into(),
+    );
+    let stranger = uuid::Uuid::new_v4().to_string();
+    wrong.insert(stranger.clone(), hex::encode([0u8; 32]).into());
+    let (status, v) = app
+        .json(post(serde_json::json!({ "uploads": ids, "sha256": wrong })))
+        .await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    let mut locs: Vec<String> = v["errors"]
+        .as_array()
+        .expect("errors")
+        .iter()
+        .filter_map(|e| e["location"].as_str().map(str::to_owned))
+        .collect();
+    locs.sort();
+    let mut want = vec![format!("sha256.{}", ids[0]), format!("sha256.{stranger}")];
+    want.sort();
+    assert_eq!(locs, want, "{v}");
+    let bundles: i64 = sqlx::query_scalar("SELECT count(*) FROM bundle")
+        .fetch_one(&app.db.pool)
+        .await
+        .expect("db");
+    assert_eq!(bundles, 0, "a refused bundle leaves no row");
+    // The right digests: accepted, and the ingest takes them as the files' hashes.
+    let (status, v) = app
+        .json(post(serde_json::json!({ "uploads": ids, "sha256": truth })))
+        .await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{v}");
+    let verdict = app.verdict(v["id"].as_i64().expect("id")).await;
+    assert_eq!(verdict["state"], "accepted", "{verdict}");
+    let direct = bundle::validate_bundle(&mut src.clone(), |_, _| Ok(())).expect("valid");
+    let trip = db::trips::trip_by_digest(&app.db.pool, &direct.digest)
+        .await
+        .expect("db");
+    assert!(
+        trip.is_some(),
+        "the trip's digest is the bundle's content digest"
+    );
+    app.stop().await;
+}
+
+/// A 0-byte file is complete at creation: its digest is the empty one, and a wrong
+/// declared digest is refused.
+#[tokio::test]
+async fn an_empty_upload_carries_the_empty_digest() {
+    let app = App::new().await;
+    let path = app.create_upload("defects.csv", 0, None).await;
+    let id = uuid::Uuid::parse_str(path.rsplit('/').next().expect("id")).expect("uuid");
+    let rec = db::trips::get_upload(&app.db.pool, id)
+        .await
+        .expect("db")
+        .expect("upload");
+    assert_eq!(rec.sha256, Some(hex::encode(Sha256::digest(b""))));
+    assert!(rec.completed_at.is_some());
+    let meta = format!(
+        "filename {},sha256 {}",
+        B64.encode("defects.csv"),
+        B64.encode(hex::encode(Sha256::digest(b"x")))
+    );
+    let (status, v) = app
+        .json(
+            Request::post("/api/v1/uploads")
+                .header("tus-resumable", "1.0.0")
+                .header("upload-length", "0")
+                .header("upload-metadata", meta)
+                .body(Body::empty())
+                .expect("request"),
+        )
+        .await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{v}");
+    assert_eq!(v["errors"][0]["location"], "metadata.sha256", "{v}");
+    app.stop().await;
+}
