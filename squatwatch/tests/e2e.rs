@@ -166,11 +166,17 @@ async fn sigterm_lets_a_worker_finish_its_running_job() {
 
 /// A minimal HTTP/1.1 GET (the tests need no client library): status and body.
 fn http_get(addr: &str, path: &str) -> std::io::Result<(u16, String)> {
+    http(addr, "GET", path)
+}
+
+/// One request on a fresh connection: (status, body). tus requests carry
+/// `Tus-Resumable`; for `HEAD` the body is the response's header block.
+fn http(addr: &str, method: &str, path: &str) -> std::io::Result<(u16, String)> {
     let mut s = TcpStream::connect(addr)?;
     s.set_read_timeout(Some(Duration::from_secs(10)))?;
     write!(
         s,
-        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nTus-Resumable: 1.0.0\r\nConnection: close\r\n\r\n"
     )?;
     let mut bytes = Vec::new();
     s.read_to_end(&mut bytes)?;
@@ -181,11 +187,11 @@ fn http_get(addr: &str, path: &str) -> std::io::Result<(u16, String)> {
         .nth(1)
         .and_then(|c| c.parse().ok())
         .unwrap_or(0);
-    let body = raw
-        .split_once("\r\n\r\n")
-        .map(|(_, b)| b.to_string())
-        .unwrap_or_default();
-    Ok((status, body))
+    let (head, body) = raw.split_once("\r\n\r\n").unwrap_or((&raw, ""));
+    Ok((
+        status,
+        if method == "HEAD" { head } else { body }.to_owned(),
+    ))
 }
 
 fn free_port() -> u16 {
@@ -389,5 +395,143 @@ async fn up_loads_the_demo_campaign_on_the_first_start_and_not_again() {
     .await;
     tokio::time::sleep(Duration::from_secs(3)).await;
     assert_eq!(trips(&addr).len(), runs, "a second start made new trips");
+    stop(up).await;
+}
+
+/// The upload URL the CLI saved for `file` in its state folder, if any.
+fn saved_upload(state: &Path, file: &str) -> Option<String> {
+    let entry = std::fs::read_dir(state)
+        .ok()?
+        .filter_map(Result::ok)
+        .find(|e| e.path().extension().is_some_and(|x| x == "json"))?;
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(entry.path()).ok()?).ok()?;
+    v["uploads"][file][1].as_str().map(str::to_owned)
+}
+
+/// The server's offset of an upload (tus `HEAD`); `None` once it is gone.
+fn upload_offset(addr: &str, url: &str) -> Option<u64> {
+    let path = url.split_once(addr).map_or(url, |(_, p)| p);
+    let (status, head) = http(addr, "HEAD", path).ok()?;
+    if status != 200 {
+        return None;
+    }
+    head.lines()
+        .find_map(|l| {
+            l.to_ascii_lowercase()
+                .strip_prefix("upload-offset:")
+                .map(str::to_owned)
+        })
+        .and_then(|v| v.trim().parse().ok())
+}
+
+/// Truth: the bundle's content digest computed here by the `bundle` crate, and the
+/// server's offsets. The depot CLI killed (SIGKILL) in the middle of the WAV resumes
+/// on its next run from the server's offset of the same upload (that upload becomes
+/// the trip's: it is cleaned up with the bundle), and the trip holds exactly the
+/// local files.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_upload_cli_killed_mid_file_resumes_where_it_stopped() {
+    let data = tempfile::tempdir().expect("tmp");
+    let addr = format!("127.0.0.1:{}", free_port());
+    let up = Proc(
+        Command::new(BIN)
+            .arg("up")
+            .arg("--data-dir")
+            .arg(data.path().join("data"))
+            .args(["--bind", &addr, "--workers", "1"])
+            .env_remove("DATABASE_URL")
+            .env("SQUATWATCH_NO_DEMO", "true")
+            .env("SQUATWATCH_LOG", "warn")
+            .stdout(Stdio::null())
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("spawn up"),
+    );
+    let a = addr.clone();
+    wait_until("the server", Duration::from_secs(120), || {
+        let a = a.clone();
+        async move { matches!(http_get(&a, "/readyz"), Ok((200, _))) }
+    })
+    .await;
+    // 200 s of 6 channels at 20 kHz, float32: 96 MB, sent in 1 MiB chunks.
+    let src = bundle::fixture::FixtureSpec {
+        sample_rate_hz: 20_000,
+        duration_s: 200.0,
+        channels: 6,
+        ..Default::default()
+    }
+    .build();
+    let folder = data.path().join("bundle");
+    std::fs::create_dir_all(&folder).expect("mkdir");
+    for (name, bytes) in &src.files {
+        std::fs::write(folder.join(name), bytes).expect("write");
+    }
+    let wav_len = src.files["aba.wav"].len() as u64;
+    let state = data.path().join("state");
+    let cli = || {
+        let mut c = Command::new(BIN);
+        c.arg("upload")
+            .arg(&folder)
+            .args(["--server", &format!("http://{addr}"), "--chunk-mb", "1"])
+            .arg("--state-dir")
+            .arg(&state)
+            .stdin(Stdio::null())
+            .stderr(Stdio::null());
+        c
+    };
+    let mut first = Proc(cli().stdout(Stdio::null()).spawn().expect("upload"));
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let (url, at_kill) = loop {
+        assert!(Instant::now() < deadline, "the upload never got going");
+        if let Some(url) = saved_upload(&state, "aba.wav")
+            && let Some(o) = upload_offset(&addr, &url)
+            && o >= 2 << 20
+        {
+            first.0.kill().expect("SIGKILL");
+            let _ = first.0.wait();
+            let at_kill = upload_offset(&addr, &url).unwrap_or(0);
+            break (url, at_kill);
+        }
+        assert!(
+            first.0.try_wait().expect("wait").is_none(),
+            "the CLI ended before it could be killed"
+        );
+        std::thread::sleep(Duration::from_millis(2));
+    };
+    assert!(
+        at_kill > 0 && at_kill < wav_len,
+        "killed at {at_kill} of {wav_len}"
+    );
+
+    let mut again = cli();
+    let out = tokio::task::spawn_blocking(move || again.output().expect("upload again"))
+        .await
+        .expect("join");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "second run: {stdout}");
+    let trip: i64 = stdout
+        .trim()
+        .strip_prefix("trip ")
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|t| t.parse().ok())
+        .unwrap_or_else(|| panic!("no trip id in {stdout:?}"));
+    let (status, body) = http_get(&addr, &format!("/api/v1/trips/{trip}")).expect("trip");
+    assert_eq!(status, 200, "{body}");
+    let v: serde_json::Value = serde_json::from_str(&body).expect("json");
+    let want = bundle::validate_bundle(&mut src.clone(), |_, _| Ok(())).expect("valid");
+    assert_eq!(v["digest"].as_str(), Some(want.digest.as_str()), "{v}");
+    assert_eq!(trips(&addr).len(), 1);
+    // The killed run's upload was continued, not replaced: it belongs to the bundle
+    // and is removed with its other uploads once the verdict is in.
+    let a = addr.clone();
+    wait_until(
+        "the continued upload's cleanup",
+        Duration::from_secs(30),
+        || {
+            let (a, u) = (a.clone(), url.clone());
+            async move { upload_offset(&a, &u).is_none() }
+        },
+    )
+    .await;
     stop(up).await;
 }
