@@ -438,6 +438,92 @@ mod tests {
         ));
     }
 
+    /// The S3 listing code of `folders` and `delete_prefix` (the local store walks the
+    /// folder instead): folders one level down with their newest modification time,
+    /// and a prefix deleted whole (across more than one listing page of keys) while its
+    /// neighbours, including one whose name extends the prefix, stay.
+    #[tokio::test]
+    #[ignore = "needs an S3-compatible server: run through scripts/test"]
+    async fn s3_store_lists_folders_and_deletes_by_prefix() {
+        let endpoint = std::env::var("SQUATWATCH_TEST_S3_ENDPOINT")
+            .expect("SQUATWATCH_TEST_S3_ENDPOINT (scripts/test sets it)");
+        let bucket =
+            std::env::var("SQUATWATCH_TEST_S3_BUCKET").unwrap_or_else(|_| "squatwatch-test".into());
+        let store = BlobStore::open(&BlobConfig::S3 {
+            bucket,
+            endpoint: Some(endpoint),
+            region: "us-east-1".into(),
+            access_key_id: Some("test".into()),
+            secret_access_key: Some("test".into()),
+            allow_http: true,
+        })
+        .expect("open");
+        // A namespace of this run's own, so earlier runs' keys do not interfere.
+        let root = format!("prefix-test-{}", std::process::id());
+        let before = SystemTime::now() - std::time::Duration::from_secs(5);
+        for k in 0..1005 {
+            store
+                .put(&format!("{root}/rec/7/ch{k}.bin"), Bytes::from_static(b"x"))
+                .await
+                .expect("put");
+        }
+        store
+            .put(&format!("{root}/rec/70/a.bin"), Bytes::from_static(b"y"))
+            .await
+            .expect("put");
+        store
+            .put(
+                &format!("{root}/rec/8/deep/b.bin"),
+                Bytes::from_static(b"z"),
+            )
+            .await
+            .expect("put");
+        let mut f = store
+            .folders(&format!("{root}/rec"))
+            .await
+            .expect("folders");
+        f.sort();
+        let names: Vec<String> = f.iter().map(|(k, _)| k.clone()).collect();
+        assert_eq!(
+            names,
+            [
+                format!("{root}/rec/7"),
+                format!("{root}/rec/70"),
+                format!("{root}/rec/8")
+            ]
+        );
+        for (k, t) in &f {
+            assert!(*t >= before, "{k}: modified {t:?}, before the writes");
+        }
+        store
+            .delete_prefix(&format!("{root}/rec/7"))
+            .await
+            .expect("delete");
+        let mut f = store
+            .folders(&format!("{root}/rec"))
+            .await
+            .expect("folders");
+        f.sort();
+        let names: Vec<String> = f.iter().map(|(k, _)| k.clone()).collect();
+        assert_eq!(names, [format!("{root}/rec/70"), format!("{root}/rec/8")]);
+        assert_eq!(
+            store
+                .size(&format!("{root}/rec/7/ch0.bin"))
+                .await
+                .expect("size"),
+            None
+        );
+        store
+            .delete_prefix(&format!("{root}/rec"))
+            .await
+            .expect("delete");
+        assert!(store.folders(&root).await.expect("folders").is_empty());
+        store
+            .delete_prefix(&format!("{root}/absent"))
+            .await
+            .expect("absent is fine");
+    }
+
     #[test]
     fn keys_escaping_the_store_are_rejected() {
         for bad in ["", "/abs", "a/../b", "a//b", ".."] {
