@@ -67,16 +67,10 @@ pub async fn up(a: UpArgs) -> anyhow::Result<()> {
 /// Generates (first start only) and uploads the demo campaign; a marker file records
 /// that it was ingested. Failures are logged: the system runs without demo data.
 async fn load_demo(addr: std::net::SocketAddr, data_dir: std::path::PathBuf) {
-    let dir = data_dir.clone();
-    let bundles = match tokio::task::spawn_blocking(move || crate::synth::demo_bundles(&dir)).await
-    {
-        Ok(Ok(b)) => b,
-        Ok(Err(e)) => {
-            tracing::warn!(error = format!("{e:#}"), "demo campaign not generated");
-            return;
-        }
+    let bundles = match crate::synth::demo_bundles(&data_dir).await {
+        Ok(b) => b,
         Err(e) => {
-            tracing::warn!(error = %e, "demo campaign generation failed");
+            tracing::warn!(error = format!("{e:#}"), "demo campaign not generated");
             return;
         }
     };
