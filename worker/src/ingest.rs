@@ -247,7 +247,11 @@ impl Out {
 /// Streaming spectrogram of one channel: frames of [`StftParams::tiles`], reduced by
 /// max over [`layout::BASE_FRAMES`] frames into level-0 rows.
 struct SpectroStream {
+    /// The samples after the last frame start that earlier batches could not finish
+    /// (fewer than a window): it begins at the next frame's start.
     pending: Vec<f32>,
+    /// A frame that straddles `pending` and the new batch, assembled.
+    straddle: Vec<f32>,
     power: Vec<f32>,
     group_max: Vec<f32>,
     in_group: u64,
@@ -294,6 +298,16 @@ fn open_out(rt: &Handle, blobs: &BlobStore, key: &str, chunk: usize) -> io::Resu
 }
 
 impl Out {
+    /// Like `push`, but a piece of at least a quarter chunk with nothing buffered
+    /// before it goes to the writer without being copied into the buffer first.
+    fn write_through(&mut self, rt: &Handle, bytes: &[u8]) -> io::Result<()> {
+        match &mut self.writer {
+            Some(w) if self.buf.is_empty() && bytes.len() >= self.chunk / 4 => {
+                rt.block_on(w.write(bytes)).map_err(io::Error::other)
+            }
+            _ => self.push(rt, bytes),
+        }
+    }
     fn commit(&mut self, rt: &Handle) -> io::Result<()> {
         self.flush(rt)?;
         if let Some(w) = self.writer.take() {
@@ -358,6 +372,7 @@ impl ChannelConv {
             envelope: EnvelopeBuilder::new(),
             spectro: SpectroStream {
                 pending: Vec::new(),
+                straddle: Vec::new(),
                 power: vec![0.0; n_bins],
                 group_max: vec![0.0; n_bins],
                 in_group: 0,
@@ -395,15 +410,18 @@ impl ChannelConv {
         let rt = &self.rt;
         let out = &mut self.samples;
         // The blob is little-endian f32: on a little-endian machine the samples' own
-        // bytes (one memcpy), elsewhere converted one by one.
+        // bytes, handed straight to the writer (a batch is a whole write); elsewhere
+        // converted one by one.
         #[cfg(target_endian = "little")]
-        out.buf.extend_from_slice(bytemuck::cast_slice(samples));
+        out.write_through(rt, bytemuck::cast_slice(samples))?;
         #[cfg(not(target_endian = "little"))]
-        for s in samples {
-            out.buf.extend_from_slice(&s.to_le_bytes());
-        }
-        if out.buf.len() >= out.chunk {
-            out.flush(rt)?;
+        {
+            for s in samples {
+                out.buf.extend_from_slice(&s.to_le_bytes());
+            }
+            if out.buf.len() >= out.chunk {
+                out.flush(rt)?;
+            }
         }
         let (env1, env_high) = (&mut self.env1, &mut self.env_high);
         let mut emit = |level: u32, mm: MinMax| emit_envelope(rt, env1, env_high, level, mm);
@@ -638,10 +656,21 @@ fn spectro_push(
 ) -> io::Result<()> {
     let w = stft.params().window_len;
     let hop = stft.params().hop;
-    s.pending.extend_from_slice(samples);
+    // Frames start every `hop` samples of the stream `pending ‖ samples`; only those
+    // that straddle the two are copied together, the rest are read from the batch.
+    let held = s.pending.len();
+    let total = held + samples.len();
     let mut at = 0;
-    while at + w <= s.pending.len() {
-        stft.frame_power(&s.pending[at..at + w], &mut s.power, scratch)
+    while at + w <= total {
+        let frame: &[f32] = if at >= held {
+            &samples[at - held..at - held + w]
+        } else {
+            s.straddle.clear();
+            s.straddle.extend_from_slice(&s.pending[at..]);
+            s.straddle.extend_from_slice(&samples[..w - (held - at)]);
+            &s.straddle
+        };
+        stft.frame_power(frame, &mut s.power, scratch)
             .map_err(|e| io::Error::other(e.to_string()))?;
         if s.in_group == 0 {
             s.group_max.copy_from_slice(&s.power);
@@ -657,7 +686,14 @@ fn spectro_push(
         }
         at += hop;
     }
-    s.pending.drain(..at);
+    if at >= held {
+        s.pending.clear();
+        s.pending
+            .extend_from_slice(&samples[(at - held).min(samples.len())..]);
+    } else {
+        s.pending.drain(..at);
+        s.pending.extend_from_slice(samples);
+    }
     Ok(())
 }
 
