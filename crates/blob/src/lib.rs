@@ -124,11 +124,18 @@ impl BlobStore {
     }
 
     /// Starts a streamed upload of a large blob: parts are sent as they fill, so memory
-    /// stays bounded by the part size and the number of parts in flight.
+    /// stays bounded by the part size and the number of parts in flight (at most
+    /// [`MAX_PARTS_IN_FLIGHT`]). Parts are 5 MiB on S3 (its minimum) and 1 MiB in a
+    /// local folder, where nothing requires more: an ingest holds ~18 writers open.
     pub async fn writer(&self, key: &str) -> Result<BlobWriter, BlobError> {
         let upload = self.inner.put_multipart(&path(key)?).await?;
+        let part_bytes = if self.local_root.is_some() {
+            LOCAL_PART_BYTES
+        } else {
+            S3_PART_BYTES
+        };
         Ok(BlobWriter {
-            inner: WriteMultipart::new(upload),
+            inner: WriteMultipart::new_with_chunk_size(upload, part_bytes),
         })
     }
 
@@ -279,6 +286,13 @@ fn newest_in(dir: &std::path::Path) -> Result<SystemTime, BlobError> {
 
 /// A streamed upload; call [`finish`](BlobWriter::finish) to commit it, or
 /// [`abort`](BlobWriter::abort) to leave nothing behind.
+/// Part size of a streamed write to S3: its minimum for all but the last part.
+const S3_PART_BYTES: usize = 5 << 20;
+/// Part size of a streamed write to a local folder.
+const LOCAL_PART_BYTES: usize = 1 << 20;
+/// Parts a streamed write keeps in flight before `write` waits (backpressure).
+pub const MAX_PARTS_IN_FLIGHT: usize = 4;
+
 #[derive(Debug)]
 pub struct BlobWriter {
     inner: WriteMultipart,
@@ -286,8 +300,7 @@ pub struct BlobWriter {
 
 impl BlobWriter {
     pub async fn write(&mut self, bytes: &[u8]) -> Result<(), BlobError> {
-        // Backpressure: at most 4 parts in flight.
-        self.inner.wait_for_capacity(4).await?;
+        self.inner.wait_for_capacity(MAX_PARTS_IN_FLIGHT).await?;
         self.inner.write(bytes);
         Ok(())
     }
@@ -407,7 +420,7 @@ mod tests {
         let data: Vec<u8> = (0..12_000_000u32)
             .map(|i| (i.wrapping_mul(2_654_435_761) >> 24) as u8)
             .collect();
-        // Streamed: more than one 10 MB multipart part.
+        // Streamed: more than two 5 MiB multipart parts.
         let mut w = store.writer("trips/t1/ch0.f32").await.expect("writer");
         for chunk in data.chunks(1 << 20) {
             w.write(chunk).await.expect("write");
