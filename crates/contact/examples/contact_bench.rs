@@ -1,4 +1,4 @@
-//! Benchmark: `cargo run --release -p contact --example bench`.
+//! Benchmark: `cargo run --release -p contact --example contact_bench`.
 //!
 //! Prints measured figures beside the issue-4 targets:
 //! * one 64 × 64 (0.25 mm) contact solve, cold and warm-started (<= 5 ms warm);

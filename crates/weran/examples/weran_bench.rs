@@ -1,4 +1,4 @@
-//! WERAN benchmarks: `cargo run --release -p weran --example bench`.
+//! WERAN benchmarks: `cargo run --release -p weran --example weran_bench`.
 //!
 //! Prints each measured figure beside its target (issue 3):
 //! 1. Green's functions of the default track and wheelset from parameters: <= 2 s;
