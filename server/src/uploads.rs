@@ -7,8 +7,8 @@
 //!   (hex, whole file; checked when the last byte arrives).
 //! * `HEAD|PATCH|DELETE /api/v1/uploads/{id}` — offset, append, terminate. Each PATCH
 //!   body is streamed to its own blob (`uploads/<id>/<offset>`);
-//!   `Upload-Checksum: sha256 <base64>` verifies the chunk (hashed as it streams). An interrupted PATCH without
-//!   a chunk checksum keeps the bytes that arrived (tus core).
+//!   `Upload-Checksum: sha256 <base64>` verifies the chunk (hashed as it streams). An
+//!   interrupted PATCH without a chunk checksum keeps the bytes that arrived (tus core).
 //! * `POST /api/v1/bundles`, `GET /api/v1/bundles/{id}` — a bundle from complete
 //!   uploads (optionally with the client's whole-file SHA-256s, checked); validated by
 //!   the `ingest` job; the verdict as problem+json.
