@@ -397,17 +397,13 @@ mod tests {
         store.delete_prefix("rec/3").await.expect("absent is fine");
     }
 
-    /// The S3 code path against a real S3-compatible HTTP server. `scripts/test` starts
-    /// one (moto's server mode) and sets `SQUATWATCH_TEST_S3_ENDPOINT`; the test is
-    /// ignored by a plain `cargo test`, which has no such server.
-    #[tokio::test]
-    #[ignore = "needs an S3-compatible server: run through scripts/test"]
-    async fn s3_store_round_trips_whole_ranged_and_multipart_blobs() {
+    /// The S3-compatible test server that `scripts/test` starts (moto's server mode).
+    fn s3_test_store() -> BlobStore {
         let endpoint = std::env::var("SQUATWATCH_TEST_S3_ENDPOINT")
             .expect("SQUATWATCH_TEST_S3_ENDPOINT (scripts/test sets it)");
         let bucket =
             std::env::var("SQUATWATCH_TEST_S3_BUCKET").unwrap_or_else(|_| "squatwatch-test".into());
-        let store = BlobStore::open(&BlobConfig::S3 {
+        BlobStore::open(&BlobConfig::S3 {
             bucket,
             endpoint: Some(endpoint),
             region: "us-east-1".into(),
@@ -415,7 +411,16 @@ mod tests {
             secret_access_key: Some("test".into()),
             allow_http: true,
         })
-        .expect("open");
+        .expect("open")
+    }
+
+    /// The S3 code path against a real S3-compatible HTTP server. `scripts/test` starts
+    /// one (moto's server mode) and sets `SQUATWATCH_TEST_S3_ENDPOINT`; the test is
+    /// ignored by a plain `cargo test`, which has no such server.
+    #[tokio::test]
+    #[ignore = "needs an S3-compatible server: run through scripts/test"]
+    async fn s3_store_round_trips_whole_ranged_and_multipart_blobs() {
+        let store = s3_test_store();
         store.ping().await.expect("ping");
         let data: Vec<u8> = (0..12_000_000u32)
             .map(|i| (i.wrapping_mul(2_654_435_761) >> 24) as u8)
@@ -451,6 +456,13 @@ mod tests {
         ));
     }
 
+    /// `folders` below `prefix`, sorted: (names, newest modification times).
+    async fn folders_sorted(store: &BlobStore, prefix: &str) -> (Vec<String>, Vec<SystemTime>) {
+        let mut f = store.folders(prefix).await.expect("folders");
+        f.sort();
+        f.into_iter().unzip()
+    }
+
     /// The S3 listing code of `folders` and `delete_prefix` (the local store walks the
     /// folder instead): folders one level down with their newest modification time,
     /// and a prefix deleted whole (across more than one listing page of keys) while its
@@ -458,19 +470,7 @@ mod tests {
     #[tokio::test]
     #[ignore = "needs an S3-compatible server: run through scripts/test"]
     async fn s3_store_lists_folders_and_deletes_by_prefix() {
-        let endpoint = std::env::var("SQUATWATCH_TEST_S3_ENDPOINT")
-            .expect("SQUATWATCH_TEST_S3_ENDPOINT (scripts/test sets it)");
-        let bucket =
-            std::env::var("SQUATWATCH_TEST_S3_BUCKET").unwrap_or_else(|_| "squatwatch-test".into());
-        let store = BlobStore::open(&BlobConfig::S3 {
-            bucket,
-            endpoint: Some(endpoint),
-            region: "us-east-1".into(),
-            access_key_id: Some("test".into()),
-            secret_access_key: Some("test".into()),
-            allow_http: true,
-        })
-        .expect("open");
+        let store = s3_test_store();
         // A namespace of this run's own, so earlier runs' keys do not interfere.
         let root = format!("prefix-test-{}", std::process::id());
         let before = SystemTime::now() - std::time::Duration::from_secs(5);
@@ -491,12 +491,7 @@ mod tests {
             )
             .await
             .expect("put");
-        let mut f = store
-            .folders(&format!("{root}/rec"))
-            .await
-            .expect("folders");
-        f.sort();
-        let names: Vec<String> = f.iter().map(|(k, _)| k.clone()).collect();
+        let (names, times) = folders_sorted(&store, &format!("{root}/rec")).await;
         assert_eq!(
             names,
             [
@@ -505,19 +500,14 @@ mod tests {
                 format!("{root}/rec/8")
             ]
         );
-        for (k, t) in &f {
+        for (k, t) in names.iter().zip(&times) {
             assert!(*t >= before, "{k}: modified {t:?}, before the writes");
         }
         store
             .delete_prefix(&format!("{root}/rec/7"))
             .await
             .expect("delete");
-        let mut f = store
-            .folders(&format!("{root}/rec"))
-            .await
-            .expect("folders");
-        f.sort();
-        let names: Vec<String> = f.iter().map(|(k, _)| k.clone()).collect();
+        let (names, _) = folders_sorted(&store, &format!("{root}/rec")).await;
         assert_eq!(names, [format!("{root}/rec/70"), format!("{root}/rec/8")]);
         assert_eq!(
             store
