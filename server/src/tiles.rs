@@ -66,17 +66,6 @@ fn parse_pos<T: std::str::FromStr>(raw: &str, loc: &str) -> Result<T, ApiError> 
         .map_err(|_| bad(loc, format!("{raw:?} is not a valid number")))
 }
 
-/// The channel count of STFT frames for `n_samples`.
-fn stft_frames(n_samples: u64) -> u64 {
-    let p = StftParams::tiles(1.0);
-    let (w, hop) = (p.window_len as u64, p.hop as u64);
-    if n_samples < w {
-        0
-    } else {
-        (n_samples - w) / hop + 1
-    }
-}
-
 /// A trip's row and channels, as the tile and trace handlers need them.
 #[derive(Debug)]
 struct TripMeta {
@@ -223,7 +212,7 @@ pub struct TripView {
 fn geometry(t: &TripRecord) -> TileGeometry {
     let p = StftParams::tiles(f64::from(t.sample_rate_hz));
     let fs = f64::from(t.sample_rate_hz);
-    let nf = stft_frames(u64::try_from(t.n_frames).unwrap_or(0));
+    let nf = StftParams::tiles(1.0).n_frames(u64::try_from(t.n_frames).unwrap_or(0));
     let zmax = layout::zmax(nf);
     #[allow(clippy::cast_precision_loss)]
     let spp0 = (1u64 << zmax) as f64 * p.hop as f64 / fs;
@@ -455,7 +444,7 @@ pub async fn tile(
     let (lo_hz, hi_hz) = parse_band(q.band.as_deref(), fs / 2.0)?;
     let cmap = q.cmap.unwrap_or(ColorMap::Viridis);
     let n_samples = u64::try_from(t.n_frames).unwrap_or(0);
-    let n_frames = stft_frames(n_samples);
+    let n_frames = StftParams::tiles(1.0).n_frames(n_samples);
     if n_frames == 0 {
         return Err(ApiError::not_found(
             "tiles of a recording shorter than one STFT window",

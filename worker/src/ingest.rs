@@ -455,7 +455,7 @@ impl ChannelConv {
             rt.block_on(self.blobs.put(&key, bytes::Bytes::from(blob)))
                 .map_err(io::Error::other)?;
         }
-        let spec_levels = self.build_spectro_levels(stft_frames(&self.stft, n))?;
+        let spec_levels = self.build_spectro_levels(self.stft.params().n_frames(n))?;
         Ok((bundle::store::n_levels(n), spec_levels))
     }
 
@@ -510,16 +510,6 @@ impl ChannelConv {
         for out in [self.samples, self.env1, self.spec0] {
             out.abort(&self.rt);
         }
-    }
-}
-
-fn stft_frames(stft: &Stft<f32>, n_samples: u64) -> u64 {
-    let w = stft.params().window_len as u64;
-    let hop = stft.params().hop as u64;
-    if n_samples < w {
-        0
-    } else {
-        (n_samples - w) / hop + 1
     }
 }
 

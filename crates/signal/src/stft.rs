@@ -32,6 +32,17 @@ pub struct StftParams {
 }
 
 impl StftParams {
+    /// Frames of a signal of `n_samples` (whole windows only, one every `hop`); `u64`
+    /// so that a recording's sample count needs no conversion.
+    pub fn n_frames(&self, n_samples: u64) -> u64 {
+        let (w, hop) = (self.window_len as u64, self.hop as u64);
+        if n_samples < w || hop == 0 {
+            0
+        } else {
+            (n_samples - w) / hop + 1
+        }
+    }
+
     /// The tile parameters used across squatwatch for time-domain spectrogram
     /// tiles: 1024-sample periodic Hann, hop 256 (75% overlap), no padding,
     /// PSD scaling, constant detrend.
@@ -228,11 +239,7 @@ impl<T: Sample> Stft<T> {
 
     /// Complete frames in a signal of `len` samples (0 if shorter than a window).
     pub fn n_frames(&self, len: usize) -> usize {
-        if len < self.params.window_len {
-            0
-        } else {
-            (len - self.params.window_len) / self.params.hop + 1
-        }
+        usize::try_from(self.params.n_frames(len as u64)).unwrap_or(usize::MAX)
     }
 
     /// Working memory for [`Stft::frame_power`] / [`Stft::spectrogram_into`].
