@@ -614,7 +614,7 @@ async fn whole_digest(
                 let len = u64::try_from(p.length).unwrap_or(0);
                 while at < len {
                     let end = (at + (8 << 20)).min(len);
-                    h.update(state.blobs.get_range(&p.blob_key, at..end).await?);
+                    h.update(state.blobs.get_range_uncached(&p.blob_key, at..end).await?);
                     at = end;
                 }
             }

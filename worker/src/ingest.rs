@@ -121,7 +121,7 @@ impl PartsReader {
         let blobs = self.blobs.clone();
         Ok(self
             .rt
-            .spawn(async move { blobs.get_range(&key, range).await }))
+            .spawn(async move { blobs.get_range_uncached(&key, range).await }))
     }
 
     fn fill(&mut self) -> io::Result<()> {
@@ -480,7 +480,7 @@ impl ChannelConv {
                     let end = (at + step as u64).min(len);
                     let bytes = self
                         .rt
-                        .block_on(self.blobs.get_range(&below, at..end))
+                        .block_on(self.blobs.get_range_uncached(&below, at..end))
                         .map_err(io::Error::other)?;
                     let mut next = Vec::with_capacity(bytes.len().div_ceil(2));
                     for rows in bytes.chunks(pair) {

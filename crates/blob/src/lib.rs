@@ -18,6 +18,8 @@ use object_store::local::LocalFileSystem;
 use object_store::path::Path as ObjectPath;
 use object_store::{ObjectStore, ObjectStoreExt, PutPayload, WriteMultipart};
 
+mod local;
+
 #[derive(Debug, thiserror::Error)]
 pub enum BlobError {
     #[error("blob {key}: not found")]
@@ -28,6 +30,8 @@ pub enum BlobError {
     Config(String),
     #[error("blob store: {0}")]
     Store(#[from] object_store::Error),
+    #[error("blob {key}: {source}")]
+    Io { key: String, source: std::io::Error },
 }
 
 /// Where blobs live.
@@ -54,6 +58,9 @@ pub struct BlobStore {
     /// The folder of a local store: unfinished writes leave staging files there
     /// (`<key>#<n>`) that the object-store listing does not show.
     local_root: Option<PathBuf>,
+    /// The same local store, for the paths of its keys (streamed writes and scan reads
+    /// go past `object_store`: [`local`]).
+    local: Option<Arc<LocalFileSystem>>,
 }
 
 fn path(key: &str) -> Result<ObjectPath, BlobError> {
@@ -77,11 +84,12 @@ impl BlobStore {
                 std::fs::create_dir_all(root).map_err(|e| {
                     BlobError::Config(format!("cannot create blob folder {}: {e}", root.display()))
                 })?;
-                let store = LocalFileSystem::new_with_prefix(root)?;
+                let store = Arc::new(LocalFileSystem::new_with_prefix(root)?);
                 Ok(BlobStore {
-                    inner: Arc::new(store),
+                    inner: store.clone(),
                     description: format!("local folder {}", root.display()),
                     local_root: Some(root.clone()),
+                    local: Some(store),
                 })
             }
             BlobConfig::S3 {
@@ -109,6 +117,7 @@ impl BlobStore {
                     inner: Arc::new(b.build()?),
                     description: format!("s3 bucket {bucket}"),
                     local_root: None,
+                    local: None,
                 })
             }
         }
@@ -124,18 +133,31 @@ impl BlobStore {
     }
 
     /// Starts a streamed upload of a large blob: parts are sent as they fill, so memory
-    /// stays bounded by the part size and the number of parts in flight (at most
-    /// [`MAX_PARTS_IN_FLIGHT`]). Parts are 5 MiB on S3 (its minimum) and 1 MiB in a
-    /// local folder, where nothing requires more: an ingest holds ~18 writers open.
+    /// stays bounded by the part size and the number of parts in flight. On S3 parts
+    /// are 5 MiB (its minimum), at most [`MAX_PARTS_IN_FLIGHT`] at a time. A local
+    /// folder writes past the page cache, 1 MiB at a time with one write in flight
+    /// ([`local`]).
     pub async fn writer(&self, key: &str) -> Result<BlobWriter, BlobError> {
-        let upload = self.inner.put_multipart(&path(key)?).await?;
-        let part_bytes = if self.local_root.is_some() {
-            LOCAL_PART_BYTES
-        } else {
-            S3_PART_BYTES
+        let location = path(key)?;
+        let inner = match &self.local {
+            Some(fs) => {
+                let file = fs.path_to_filesystem(&location)?;
+                let w = local::LocalWriter::create(file)
+                    .await
+                    .map_err(|e| io_error(key, e))?;
+                WriterKind::Local(w)
+            }
+            None => {
+                let upload = self.inner.put_multipart(&location).await?;
+                WriterKind::Multipart(WriteMultipart::new_with_chunk_size(
+                    upload,
+                    S3_PART_BYTES,
+                ))
+            }
         };
         Ok(BlobWriter {
-            inner: WriteMultipart::new_with_chunk_size(upload, part_bytes),
+            key: key.to_owned(),
+            inner,
         })
     }
 
@@ -153,6 +175,25 @@ impl BlobStore {
             .get_range(&path(key)?, range)
             .await
             .map_err(|e| not_found(key, e))
+    }
+
+    /// A range of a large blob read by a scan (a conversion, the detector): in a local
+    /// folder it goes past the page cache, as the blob's writer did ([`local`]), so a
+    /// scan neither pays for nor evicts cached pages. Elsewhere, [`get_range`](Self::get_range).
+    pub async fn get_range_uncached(
+        &self,
+        key: &str,
+        range: Range<u64>,
+    ) -> Result<Bytes, BlobError> {
+        match &self.local {
+            Some(fs) => {
+                let file = fs.path_to_filesystem(&path(key)?)?;
+                local::read_range(file, range)
+                    .await
+                    .map_err(|e| io_error(key, e))
+            }
+            None => self.get_range(key, range).await,
+        }
     }
 
     /// Size in bytes, or `None` when absent.
@@ -284,33 +325,61 @@ fn newest_in(dir: &std::path::Path) -> Result<SystemTime, BlobError> {
     Ok(newest)
 }
 
-/// A streamed upload; call [`finish`](BlobWriter::finish) to commit it, or
-/// [`abort`](BlobWriter::abort) to leave nothing behind.
+fn io_error(key: &str, e: std::io::Error) -> BlobError {
+    if e.kind() == std::io::ErrorKind::NotFound {
+        BlobError::NotFound { key: key.into() }
+    } else {
+        BlobError::Io {
+            key: key.into(),
+            source: e,
+        }
+    }
+}
+
 /// Part size of a streamed write to S3: its minimum for all but the last part.
 const S3_PART_BYTES: usize = 5 << 20;
-/// Part size of a streamed write to a local folder.
-const LOCAL_PART_BYTES: usize = 1 << 20;
-/// Parts a streamed write keeps in flight before `write` waits (backpressure).
+/// Parts a streamed write to S3 keeps in flight before `write` waits (backpressure).
 pub const MAX_PARTS_IN_FLIGHT: usize = 4;
 
+/// A streamed upload; call [`finish`](BlobWriter::finish) to commit it, or
+/// [`abort`](BlobWriter::abort) to leave nothing behind.
 #[derive(Debug)]
 pub struct BlobWriter {
-    inner: WriteMultipart,
+    key: String,
+    inner: WriterKind,
+}
+
+#[derive(Debug)]
+enum WriterKind {
+    Multipart(WriteMultipart),
+    Local(local::LocalWriter),
 }
 
 impl BlobWriter {
     pub async fn write(&mut self, bytes: &[u8]) -> Result<(), BlobError> {
-        self.inner.wait_for_capacity(MAX_PARTS_IN_FLIGHT).await?;
-        self.inner.write(bytes);
-        Ok(())
+        match &mut self.inner {
+            WriterKind::Multipart(m) => {
+                m.wait_for_capacity(MAX_PARTS_IN_FLIGHT).await?;
+                m.write(bytes);
+                Ok(())
+            }
+            WriterKind::Local(w) => w.write(bytes).await.map_err(|e| io_error(&self.key, e)),
+        }
     }
     pub async fn finish(self) -> Result<(), BlobError> {
-        self.inner.finish().await?;
-        Ok(())
+        match self.inner {
+            WriterKind::Multipart(m) => {
+                m.finish().await?;
+                Ok(())
+            }
+            WriterKind::Local(w) => w.finish().await.map_err(|e| io_error(&self.key, e)),
+        }
     }
     pub async fn abort(self) -> Result<(), BlobError> {
-        self.inner.abort().await?;
-        Ok(())
+        match self.inner {
+            WriterKind::Multipart(m) => Ok(m.abort().await?),
+            WriterKind::Local(w) => w.abort().await.map_err(|e| io_error(&self.key, e)),
+        }
     }
 }
 

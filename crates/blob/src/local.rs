@@ -1,0 +1,424 @@
+//! Streamed writes and scan reads of a local store, past the page cache (`O_DIRECT`)
+//! where the file system allows it.
+//!
+//! A recording is written once, in order, and read back in ranges later. Through the
+//! page cache every written byte is first copied into a newly allocated page, and on a
+//! virtual machine a page the guest has not touched lately is also faulted in by the
+//! host. Measured on the 2-core development VM, 2 GB with `dd`: buffered into fresh
+//! pages 3.3–3.6 s, all of it CPU; direct in 1 MiB blocks 1.9 s with the CPU idle; a
+//! direct read 0.9 s. An ingest writes about 2.5 bytes per uploaded byte (the upload,
+//! the samples, the pyramid), so the copies were half of its CPU (`docs/upload.md`).
+//! The cache would only be filled with blobs nobody rereads soon, evicting the pages of
+//! the tiles and of Postgres. Small blobs and the tiles' small ranged reads keep the
+//! page cache (`object_store`).
+//!
+//! A writer fills an aligned buffer while the previous one is written on a blocking
+//! thread, into a staging file `<name>#<digits>` beside the key (the `object_store`
+//! convention: its listing hides such files, and [`crate::BlobStore::folders`] and
+//! [`crate::BlobStore::delete_prefix`] see them); `finish` writes the padded last
+//! block, truncates to the true length and renames the file into place.
+
+use std::fs::{File, OpenOptions};
+use std::io;
+use std::ops::Range;
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use bytes::Bytes;
+use tokio::task::JoinHandle;
+
+/// Alignment of direct I/O: of file offsets, lengths and buffer addresses (the
+/// largest logical block size of common devices).
+const ALIGN: usize = 4096;
+/// Bytes a writer collects per write. A writer holds two such buffers (one filling,
+/// one being written); an ingest holds about 18 writers.
+const WRITE_BUF_BYTES: usize = 1 << 20;
+
+/// A zero-filled buffer whose bytes start at an [`ALIGN`]ed address: a `Vec` with
+/// `ALIGN` bytes of slack, used from its first aligned byte. It is never resized, so
+/// the address stays aligned.
+struct AlignedBuf {
+    raw: Vec<u8>,
+    start: usize,
+    cap: usize,
+    len: usize,
+}
+
+impl AlignedBuf {
+    fn new(cap: usize) -> Self {
+        let raw = vec![0u8; cap + ALIGN];
+        let start = (ALIGN - raw.as_ptr() as usize % ALIGN) % ALIGN;
+        Self {
+            raw,
+            start,
+            cap,
+            len: 0,
+        }
+    }
+
+    /// Appends as much of `bytes` as fits; returns how much.
+    fn push(&mut self, bytes: &[u8]) -> usize {
+        let n = bytes.len().min(self.cap - self.len);
+        let at = self.start + self.len;
+        self.raw[at..at + n].copy_from_slice(&bytes[..n]);
+        self.len += n;
+        n
+    }
+
+    fn is_full(&self) -> bool {
+        self.len == self.cap
+    }
+
+    /// The filled bytes, zero-padded to a multiple of [`ALIGN`] (a direct write's
+    /// length must be one; the file is truncated to the true length afterwards).
+    fn padded(&mut self) -> &[u8] {
+        let end = self.start + self.len.next_multiple_of(ALIGN);
+        self.raw[self.start + self.len..end].fill(0);
+        &self.raw[self.start..end]
+    }
+
+    fn filled(&self) -> &[u8] {
+        &self.raw[self.start..self.start + self.len]
+    }
+}
+
+fn is_einval(e: &io::Error) -> bool {
+    e.raw_os_error() == Some(rustix::io::Errno::INVAL.raw_os_error())
+}
+
+/// Opens `path` with `O_DIRECT` if `try_direct`, or without it where the file system
+/// refuses it (`EINVAL`, e.g. tmpfs on older kernels). Returns the file and whether it
+/// is direct.
+fn open(path: &Path, options: &OpenOptions, try_direct: bool) -> io::Result<(File, bool)> {
+    #[cfg(target_os = "linux")]
+    if try_direct {
+        use std::os::unix::fs::OpenOptionsExt;
+        let mut direct = options.clone();
+        direct.custom_flags(rustix::fs::OFlags::DIRECT.bits() as i32);
+        match direct.open(path) {
+            Ok(f) => return Ok((f, true)),
+            Err(e) if is_einval(&e) => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok((options.open(path)?, false))
+}
+
+/// The staging file of a write and where it stands.
+struct Sink {
+    file: File,
+    direct: bool,
+    offset: u64,
+}
+
+impl Sink {
+    /// Writes `data` at the end of what is written. A direct write that the file
+    /// system refuses (`EINVAL`: an alignment it does not accept) turns direct I/O off
+    /// for the rest of the file and is done buffered.
+    fn append(&mut self, data: &[u8]) -> io::Result<()> {
+        match self.file.write_all_at(data, self.offset) {
+            Err(e) if self.direct && is_einval(&e) => {
+                let flags = rustix::fs::fcntl_getfl(&self.file)?;
+                rustix::fs::fcntl_setfl(&self.file, flags - rustix::fs::OFlags::DIRECT)?;
+                self.direct = false;
+                self.file.write_all_at(data, self.offset)?;
+            }
+            r => r?,
+        }
+        self.offset += data.len() as u64;
+        Ok(())
+    }
+
+    /// Writes the last, partial buffer and cuts the padding off.
+    fn append_last(&mut self, buf: &mut AlignedBuf) -> io::Result<()> {
+        if buf.len == 0 {
+            return Ok(());
+        }
+        if !self.direct {
+            return self.append(buf.filled());
+        }
+        let len = self.offset + buf.len as u64;
+        self.append(buf.padded())?;
+        self.file.set_len(len)?;
+        self.offset = len;
+        Ok(())
+    }
+}
+
+/// A unique staging-file suffix of digits only (process id, then a counter).
+fn staging_suffix() -> String {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    format!(
+        "{:010}{:010}",
+        std::process::id(),
+        NEXT.fetch_add(1, Ordering::Relaxed)
+    )
+}
+
+fn join_error(e: tokio::task::JoinError) -> io::Error {
+    io::Error::other(format!("blob write thread: {e}"))
+}
+
+/// A streamed write into a local folder; see the module documentation.
+pub(crate) struct LocalWriter {
+    path: PathBuf,
+    staging: PathBuf,
+    /// Exactly one of `sink` and `in_flight` holds the file, except after an error,
+    /// when neither does and every further call fails.
+    sink: Option<Sink>,
+    in_flight: Option<JoinHandle<io::Result<(Sink, AlignedBuf)>>>,
+    buf: AlignedBuf,
+    spare: Option<AlignedBuf>,
+    /// Renamed into place or removed: nothing to clean up on drop.
+    settled: bool,
+}
+
+impl std::fmt::Debug for LocalWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LocalWriter")
+            .field("path", &self.path)
+            .field("direct", &self.sink.as_ref().map(|s| s.direct))
+            .finish_non_exhaustive()
+    }
+}
+
+impl LocalWriter {
+    pub(crate) async fn create(path: PathBuf) -> io::Result<Self> {
+        Self::create_with(path, true).await
+    }
+
+    async fn create_with(path: PathBuf, try_direct: bool) -> io::Result<Self> {
+        let mut staging = path.clone().into_os_string();
+        staging.push("#");
+        staging.push(staging_suffix());
+        let staging = PathBuf::from(staging);
+        let (p, s) = (path.clone(), staging.clone());
+        let sink = tokio::task::spawn_blocking(move || -> io::Result<Sink> {
+            if let Some(dir) = p.parent() {
+                std::fs::create_dir_all(dir)?;
+            }
+            let mut options = OpenOptions::new();
+            options.write(true).create(true).truncate(true);
+            let (file, direct) = open(&s, &options, try_direct)?;
+            Ok(Sink {
+                file,
+                direct,
+                offset: 0,
+            })
+        })
+        .await
+        .map_err(join_error)??;
+        Ok(Self {
+            path,
+            staging,
+            sink: Some(sink),
+            in_flight: None,
+            buf: AlignedBuf::new(WRITE_BUF_BYTES),
+            spare: None,
+            settled: false,
+        })
+    }
+
+    /// The file, once the write in flight (if any) has finished.
+    async fn take_sink(&mut self) -> io::Result<Sink> {
+        if let Some(h) = self.in_flight.take() {
+            let (sink, buf) = h.await.map_err(join_error)??;
+            self.spare = Some(buf);
+            return Ok(sink);
+        }
+        self.sink
+            .take()
+            .ok_or_else(|| io::Error::other("the write failed earlier"))
+    }
+
+    pub(crate) async fn write(&mut self, mut bytes: &[u8]) -> io::Result<()> {
+        while !bytes.is_empty() {
+            let n = self.buf.push(bytes);
+            bytes = &bytes[n..];
+            if self.buf.is_full() {
+                let mut sink = self.take_sink().await?;
+                let next = self
+                    .spare
+                    .take()
+                    .unwrap_or_else(|| AlignedBuf::new(WRITE_BUF_BYTES));
+                let mut full = std::mem::replace(&mut self.buf, next);
+                self.in_flight = Some(tokio::task::spawn_blocking(move || {
+                    sink.append(full.filled())?;
+                    full.len = 0;
+                    Ok((sink, full))
+                }));
+            }
+        }
+        Ok(())
+    }
+
+    pub(crate) async fn finish(mut self) -> io::Result<()> {
+        let mut sink = self.take_sink().await?;
+        let mut last = std::mem::replace(&mut self.buf, AlignedBuf::new(0));
+        let (staging, path) = (self.staging.clone(), self.path.clone());
+        tokio::task::spawn_blocking(move || {
+            sink.append_last(&mut last)?;
+            drop(sink);
+            std::fs::rename(&staging, &path)
+        })
+        .await
+        .map_err(join_error)??;
+        self.settled = true;
+        Ok(())
+    }
+
+    pub(crate) async fn abort(mut self) -> io::Result<()> {
+        // The write in flight is waited for so that nothing writes after the removal.
+        let _ = self.take_sink().await;
+        self.settled = true;
+        match std::fs::remove_file(&self.staging) {
+            Err(e) if e.kind() != io::ErrorKind::NotFound => Err(e),
+            _ => Ok(()),
+        }
+    }
+}
+
+impl Drop for LocalWriter {
+    /// A writer dropped unfinished (its task cancelled, an error path) removes its
+    /// staging file; only a killed process leaves one, for the sweep.
+    fn drop(&mut self) {
+        if !self.settled {
+            let _ = std::fs::remove_file(&self.staging);
+        }
+    }
+}
+
+/// Bytes `range` of the file at `path`, read with `O_DIRECT` where possible; the
+/// range is clipped at the end of the file, as `object_store` clips it.
+pub(crate) async fn read_range(path: PathBuf, range: Range<u64>) -> io::Result<Bytes> {
+    tokio::task::spawn_blocking(move || {
+        let mut options = OpenOptions::new();
+        options.read(true);
+        let (file, mut direct) = open(&path, &options, true)?;
+        let size = file.metadata()?.len();
+        if range.start > size || range.start > range.end {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidInput,
+                format!(
+                    "range {}..{} outside the {size} bytes of {}",
+                    range.start,
+                    range.end,
+                    path.display()
+                ),
+            ));
+        }
+        let end = range.end.min(size);
+        let first = range.start / ALIGN as u64 * ALIGN as u64;
+        let want = usize::try_from(end.next_multiple_of(ALIGN as u64) - first)
+            .map_err(io::Error::other)?;
+        let mut buf = AlignedBuf::new(want);
+        let mut got = 0;
+        while first + (got as u64) < end {
+            let at = buf.start + got;
+            match file.read_at(&mut buf.raw[at..buf.start + want], first + got as u64) {
+                Ok(0) => break,
+                Ok(n) => got += n,
+                Err(e) if direct && is_einval(&e) => {
+                    let flags = rustix::fs::fcntl_getfl(&file)?;
+                    rustix::fs::fcntl_setfl(&file, flags - rustix::fs::OFlags::DIRECT)?;
+                    direct = false;
+                }
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(e),
+            }
+        }
+        let skip = (range.start - first) as usize;
+        let len = (end - range.start) as usize;
+        if got < skip + len {
+            return Err(io::Error::new(
+                io::ErrorKind::UnexpectedEof,
+                format!("{} shrank while being read", path.display()),
+            ));
+        }
+        let from = buf.start + skip;
+        Ok(Bytes::from(buf.raw).slice(from..from + len))
+    })
+    .await
+    .map_err(join_error)?
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Bytes that differ at every offset (a pattern with period 251 would hide a
+    /// misplaced block of 4096).
+    fn data(n: usize) -> Vec<u8> {
+        (0..n as u64)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+            .collect()
+    }
+
+    /// Truth: the bytes written. Lengths around the alignment and the buffer size, fed
+    /// in pieces smaller and larger than both, direct and buffered, read back whole
+    /// (through the page cache, as the tiles read) and in unaligned ranges (direct),
+    /// with a range past the end clipped as `object_store` clips it.
+    #[tokio::test]
+    async fn writes_and_reads_back_every_length_direct_and_buffered() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let b = WRITE_BUF_BYTES;
+        let lengths = [0, 1, 4095, 4096, 4097, b - 1, b, b + 1, 3 * b + 12_345];
+        for try_direct in [true, false] {
+            for (i, &n) in lengths.iter().enumerate() {
+                let bytes = data(n);
+                let path = dir.path().join(format!("d{try_direct}/f{i}.bin"));
+                let mut w = LocalWriter::create_with(path.clone(), try_direct)
+                    .await
+                    .expect("create");
+                let piece = [1, 7_777, b + 3][i % 3];
+                for chunk in bytes.chunks(piece) {
+                    w.write(chunk).await.expect("write");
+                }
+                w.finish().await.expect("finish");
+                assert_eq!(std::fs::read(&path).expect("read"), bytes, "length {n}");
+                let n = n as u64;
+                for r in [0..n, n / 3..n / 2 + 1, 4095.min(n)..n, n / 2..n + 10_000, n..n] {
+                    let got = read_range(path.clone(), r.clone()).await.expect("range");
+                    let end = r.end.min(n) as usize;
+                    let want = &bytes[(r.start as usize).min(end)..end];
+                    assert_eq!(got.as_ref(), want, "length {n}, range {r:?}");
+                }
+                let past = read_range(path.clone(), n + 1..n + 2).await;
+                assert!(past.is_err(), "a range starting past the end");
+            }
+            let left: Vec<_> = std::fs::read_dir(dir.path().join(format!("d{try_direct}")))
+                .expect("dir")
+                .flatten()
+                .filter(|e| e.file_name().to_string_lossy().contains('#'))
+                .collect();
+            assert!(left.is_empty(), "staging files left: {left:?}");
+        }
+    }
+
+    /// Truth: an aborted or dropped write leaves no file; a finished one replaces an
+    /// older blob of the same key whole.
+    #[tokio::test]
+    async fn aborted_and_dropped_writes_leave_nothing() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("a/b.bin");
+        let mut w = LocalWriter::create(path.clone()).await.expect("create");
+        w.write(&data(3 * WRITE_BUF_BYTES)).await.expect("write");
+        w.abort().await.expect("abort");
+        let mut w = LocalWriter::create(path.clone()).await.expect("create");
+        w.write(&data(100)).await.expect("write");
+        drop(w);
+        let names: Vec<_> = std::fs::read_dir(dir.path().join("a"))
+            .expect("dir")
+            .flatten()
+            .map(|e| e.file_name())
+            .collect();
+        assert!(names.is_empty(), "{names:?}");
+        for n in [5 * WRITE_BUF_BYTES, 10] {
+            let mut w = LocalWriter::create(path.clone()).await.expect("create");
+            w.write(&data(n)).await.expect("write");
+            w.finish().await.expect("finish");
+            assert_eq!(std::fs::read(&path).expect("read").len(), n);
+        }
+    }
+}
