@@ -551,7 +551,7 @@ async fn columns(
             let n_rows = layout::rows(s.n_frames, base, k);
             let end = (col0 + n_cols).min(n_rows);
             let bytes = blobs
-                .get_range(&key, col0 * row_bytes..end * row_bytes)
+                .get_range_uncached(&key, col0 * row_bytes..end * row_bytes)
                 .await?;
             for (i, col) in bytes.chunks_exact(n_bins).enumerate() {
                 out[i] = Some(
@@ -585,7 +585,7 @@ async fn columns(
         let a = fa * hop;
         let b = ((fb - 1) * hop + win).min(s.n_samples);
         let key = layout::sample_key(&s.prefix, s.ch);
-        let raw = blobs.get_range(&key, a * 4..b * 4).await?;
+        let raw = blobs.get_range_uncached(&key, a * 4..b * 4).await?;
         let samples = bundle::store::read_samples(&raw, 0, b - a)
             .map_err(|e| ApiError::Unavailable(format!("recording store: {e}")))?;
         let (stft, todo, n_frames) = (s.stft.clone(), missing.clone(), s.n_frames);
@@ -859,7 +859,7 @@ pub async fn trace(
     if level == 0 {
         let raw = state
             .blobs
-            .get_range(&layout::sample_key(&t.blob_prefix, ch), a * 4..b * 4)
+            .get_range_uncached(&layout::sample_key(&t.blob_prefix, ch), a * 4..b * 4)
             .await?;
         view.samples = bundle::store::read_samples(&raw, 0, count).map_err(store_err)?;
         #[allow(clippy::cast_precision_loss)]
@@ -873,7 +873,7 @@ pub async fn trace(
         let ne = ne.min(len - e0);
         let raw = state
             .blobs
-            .get_range(
+            .get_range_uncached(
                 &layout::envelope_key(&t.blob_prefix, ch, level),
                 e0 * 8..(e0 + ne) * 8,
             )

@@ -177,9 +177,10 @@ impl BlobStore {
             .map_err(|e| not_found(key, e))
     }
 
-    /// A range of a large blob read by a scan (a conversion, the detector): in a local
-    /// folder it goes past the page cache, as the blob's writer did ([`local`]), so a
-    /// scan neither pays for nor evicts cached pages. Elsewhere, [`get_range`](Self::get_range).
+    /// A range of a recording's blob (a conversion's or the detector's scan, a tile's
+    /// rows, a trace's window): in a local folder read past the page cache, as the
+    /// blob's writer wrote it ([`local`]); the server caches what it renders. Elsewhere,
+    /// [`get_range`](Self::get_range).
     pub async fn get_range_uncached(
         &self,
         key: &str,

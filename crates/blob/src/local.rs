@@ -1,4 +1,4 @@
-//! Streamed writes and scan reads of a local store, past the page cache (`O_DIRECT`)
+//! Streamed writes and ranged reads of a local store, past the page cache (`O_DIRECT`)
 //! where the file system allows it.
 //!
 //! A recording is written once, in order, and read back in ranges later. Through the
@@ -8,9 +8,11 @@
 //! pages 3.3–3.6 s, all of it CPU; direct in 1 MiB blocks 1.9 s with the CPU idle; a
 //! direct read 0.9 s. An ingest writes about 2.5 bytes per uploaded byte (the upload,
 //! the samples, the pyramid), so the copies were half of its CPU (`docs/upload.md`).
-//! The cache would only be filled with blobs nobody rereads soon, evicting the pages of
-//! the tiles and of Postgres. Small blobs and the tiles' small ranged reads keep the
-//! page cache (`object_store`).
+//! The cache would only be filled with blobs that are read again, if at all, in
+//! windows the server renders once and keeps (its tile cache), evicting the pages of
+//! Postgres. Reads of a recording go past it too: a tile's rows read into the page
+//! cache cost the same fresh pages (tiles uncached p95 22 ms at 2 GB through it, 11 ms
+//! direct; `docs/upload.md`). Small whole blobs (`put`, `get`) keep `object_store`.
 //!
 //! A writer fills an aligned buffer while the previous one is written on a blocking
 //! thread, into a staging file `<name>#<digits>` beside the key (the `object_store`
