@@ -524,6 +524,46 @@ struct AbaFeatures {
     lobe_ms: f64,
     /// Largest ABA within that lobe, m/s².
     lobe_max: f64,
+    /// First local maximum of the ABA envelope ([`envelope`]) after the unloading dip
+    /// that exceeds half the envelope's largest value: the height of the impact burst,
+    /// m/s².
+    burst: f64,
+    /// Its width at half height, ms.
+    burst_width_ms: f64,
+}
+
+/// The envelope `|a + i H{a}|` of a real series: the magnitude of the analytic signal,
+/// whose spectrum is the series' own at positive frequencies doubled and zero at
+/// negative ones (DC and Nyquist kept).
+fn envelope(a: &[f64]) -> Vec<f64> {
+    let n = a.len();
+    let mut planner = rustfft::FftPlanner::new();
+    let mut x: Vec<Complex64> = a.iter().map(|&v| Complex64::new(v, 0.0)).collect();
+    planner.plan_fft_forward(n).process(&mut x);
+    for (k, c) in x.iter_mut().enumerate().skip(1) {
+        if 2 * k < n {
+            *c *= 2.0;
+        } else if 2 * k > n {
+            *c = Complex64::new(0.0, 0.0);
+        }
+    }
+    planner.plan_fft_inverse(n).process(&mut x);
+    x.iter().map(|c| c.norm() / n as f64).collect()
+}
+
+/// Truth: the envelope of `A(t) sin(2π f t)` with a slowly varying amplitude `A` is `A`
+/// (Bedrosian: the amplitude's spectrum lies below f), away from the series' ends.
+#[test]
+fn envelope_of_a_modulated_tone_is_its_amplitude() {
+    let (n, fs, f) = (4000, 20_000.0, 2_000.0);
+    let amp = |i: usize| 1.0 + 0.5 * (2.0 * std::f64::consts::PI * 50.0 * i as f64 / fs).sin();
+    let a: Vec<f64> = (0..n)
+        .map(|i| amp(i) * (2.0 * std::f64::consts::PI * f * i as f64 / fs).sin())
+        .collect();
+    let e = envelope(&a);
+    for i in 200..n - 200 {
+        assert!((e[i] - amp(i)).abs() < 1e-3, "{i}: {} vs {}", e[i], amp(i));
+    }
 }
 
 /// [`AbaFeatures`] of an ABA series sampled at `rate_hz`.
@@ -552,7 +592,14 @@ fn peak_features(a: &[f64], rate_hz: f64) -> AbaFeatures {
     } else {
         hi as f64
     };
+    let env = envelope(a);
+    let top = env.iter().fold(0.0f64, |m, &v| m.max(v));
+    let burst = (dip.max(1)..env.len() - 1)
+        .find(|&k| env[k] > 0.5 * top && env[k] >= env[k - 1] && env[k] >= env[k + 1])
+        .unwrap_or_else(|| argmax(&env));
     AbaFeatures {
+        burst: env[burst],
+        burst_width_ms: ms(width_at_half(&env, burst)),
         peak,
         width_ms: ms(width_at_half(a, i)),
         first_peak: a[first],
@@ -635,14 +682,21 @@ fn squat_diameter_grows_peak_and_width_not_frequency() {
 /// Truth: the seed paper §4.3 (Fig. 4b) — "the softer the pads, the higher and narrower
 /// the first peak in the ABA time series" (55 → 135 → 400 MN/m, squat 0.5 mm × 50 mm;
 /// 800 MN/m reported). The first peak is the impact response after the unloading dip
-/// (§4.2): the first local maximum of the recorded (20 kHz) ABA after the dip; its width
-/// is the full width at half height.
+/// (§4.2). It is measured two ways, both printed:
+/// * the burst: the first maximum of the ABA's envelope after the dip (above half the
+///   envelope's largest value), and its width at half height — the impact as a whole,
+///   on the time scale of the contact force pulse that drives it;
+/// * the lobe: the first local maximum of the recorded (20 kHz) ABA after the dip, and
+///   its full width at half height — one half-cycle of the wheelset's modal response.
 ///
-/// Checked: the first ABA peak is higher for softer pads at 50 mm and, for robustness, at
-/// 40 and 60 mm; the contact force, which drives the ABA, has a higher and narrower peak
-/// at 50 mm. NOT reproduced, and therefore not asserted: a narrower first ABA peak.
-/// Evidence (measured when this test was written; the run prints the 50, 40 and 60 mm
-/// figures):
+/// Checked: the first ABA peak (lobe) and the burst are higher for softer pads, and the
+/// burst is narrower, at 50 mm and, for robustness, at 40 and 60 mm; the contact force,
+/// which drives the ABA, has a higher and narrower peak at 50 mm. Measured when this
+/// was written, 50 mm: burst 187.8 / 174.3 / 163.8 m/s², 0.647 / 0.678 / 0.741 ms (800:
+/// 178.4 m/s², 0.737 ms); 40 mm 0.581 / 0.591 / 0.656 ms; 60 mm 0.642 / 0.677 / 0.731 ms.
+///
+/// NOT reproduced, and therefore not asserted: a narrower lobe. Evidence (the run prints
+/// the 50, 40 and 60 mm figures):
 /// * shipped table (no instantaneous feed-through, `axle_box_transfer_has_no_instantaneous_
 ///   feed_through`): at 50 mm the first peak is 145.8 / 123.3 / 89.5 m/s² (800: 93.2),
 ///   its width 0.251 / 0.243 / 0.229 ms (800: 0.257) — wider for softer pads, as with the
@@ -687,7 +741,9 @@ fn softer_pads_give_higher_narrower_first_peak() {
         for ((k, f, fp, fw), (_, s)) in feats.iter().zip(&runs) {
             let full = peak_features(&s.aba_m_per_s2, 1.0 / s.dt_s);
             println!(
-                "{d} mm, pads {k} MN/m: first ABA peak {:.1} m/s², width {:.3} ms ({:.3} ms at the simulation rate); impact lobe {:.3} ms, its largest ABA {:.1} m/s²; largest ABA {:.1} m/s²; force peak {:.1} kN, width {:.2} ms",
+                "{d} mm, pads {k} MN/m: burst {:.1} m/s², width {:.3} ms; first ABA peak {:.1} m/s², width {:.3} ms ({:.3} ms at the simulation rate); impact lobe {:.3} ms, its largest ABA {:.1} m/s²; largest ABA {:.1} m/s²; force peak {:.1} kN, width {:.2} ms",
+                f.burst,
+                f.burst_width_ms,
                 f.first_peak,
                 f.first_width_ms,
                 full.first_width_ms,
@@ -703,6 +759,10 @@ fn softer_pads_give_higher_narrower_first_peak() {
             assert!(
                 soft.1.first_peak > stiff.1.first_peak,
                 "{d} mm: softer pads must give a higher first ABA peak"
+            );
+            assert!(
+                soft.1.burst > stiff.1.burst && soft.1.burst_width_ms < stiff.1.burst_width_ms,
+                "{d} mm: softer pads must give a higher, narrower burst"
             );
             if n == 0 {
                 assert!(
