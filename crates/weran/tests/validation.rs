@@ -561,8 +561,8 @@ fn envelope_of_a_modulated_tone_is_its_amplitude() {
         .map(|i| amp(i) * (2.0 * std::f64::consts::PI * f * i as f64 / fs).sin())
         .collect();
     let e = envelope(&a);
-    for i in 200..n - 200 {
-        assert!((e[i] - amp(i)).abs() < 1e-3, "{i}: {} vs {}", e[i], amp(i));
+    for (i, v) in e.iter().enumerate().take(n - 200).skip(200) {
+        assert!((v - amp(i)).abs() < 1e-3, "{i}: {v} vs {}", amp(i));
     }
 }
 
