@@ -180,12 +180,17 @@ impl BlobStore {
     /// A range of a recording's blob (a conversion's or the detector's scan, a tile's
     /// rows, a trace's window): in a local folder read past the page cache, as the
     /// blob's writer wrote it ([`local`]); the server caches what it renders. Elsewhere,
-    /// [`get_range`](Self::get_range).
+    /// [`get_range`](Self::get_range). On both, an empty range reads nothing, an end past
+    /// the blob is clipped, and a non-empty range starting at or past it is an error.
     pub async fn get_range_uncached(
         &self,
         key: &str,
         range: Range<u64>,
     ) -> Result<Bytes, BlobError> {
+        if range.is_empty() {
+            path(key)?;
+            return Ok(Bytes::new());
+        }
         match &self.local {
             Some(fs) => {
                 let file = fs.path_to_filesystem(&path(key)?)?;
@@ -422,6 +427,23 @@ mod tests {
             store.get("c/big.bin").await.expect("get").as_ref(),
             &data[..]
         );
+        // A scan's read: the same bytes as through object_store; missing is NotFound.
+        for r in [0..100_000, 4095..4097, 99_000..200_000, 7..7] {
+            let end = r.end.min(100_000) as usize;
+            assert_eq!(
+                store
+                    .get_range_uncached("c/big.bin", r.clone())
+                    .await
+                    .expect("uncached range")
+                    .as_ref(),
+                &data[(r.start as usize).min(end)..end],
+                "{r:?}"
+            );
+        }
+        assert!(matches!(
+            store.get_range_uncached("c/absent.bin", 0..10).await,
+            Err(BlobError::NotFound { .. })
+        ));
 
         store.delete("a/b.bin").await.expect("delete");
         assert!(matches!(

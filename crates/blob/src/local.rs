@@ -89,22 +89,29 @@ fn is_einval(e: &io::Error) -> bool {
     e.raw_os_error() == Some(rustix::io::Errno::INVAL.raw_os_error())
 }
 
-/// Opens `path` with `O_DIRECT` if `try_direct`, or without it where the file system
-/// refuses it (`EINVAL`, e.g. tmpfs on older kernels). Returns the file and whether it
-/// is direct.
-fn open(path: &Path, options: &OpenOptions, try_direct: bool) -> io::Result<(File, bool)> {
-    #[cfg(target_os = "linux")]
-    if try_direct {
-        use std::os::unix::fs::OpenOptionsExt;
-        let mut direct = options.clone();
-        direct.custom_flags(rustix::fs::OFlags::DIRECT.bits() as i32);
-        match direct.open(path) {
-            Ok(f) => return Ok((f, true)),
-            Err(e) if is_einval(&e) => {}
-            Err(e) => return Err(e),
-        }
+/// Turns `O_DIRECT` on or off for an open file. Turning it on where the file system
+/// refuses it (`EINVAL`, e.g. tmpfs on older kernels) leaves the file buffered.
+/// Returns whether the file is now direct.
+#[cfg(target_os = "linux")]
+fn set_direct(file: &File, on: bool) -> io::Result<bool> {
+    use rustix::fs::{OFlags, fcntl_getfl, fcntl_setfl};
+    let flags = fcntl_getfl(file)?;
+    let want = if on {
+        flags | OFlags::DIRECT
+    } else {
+        flags - OFlags::DIRECT
+    };
+    match fcntl_setfl(file, want) {
+        Ok(()) => Ok(on),
+        Err(e) if on && e == rustix::io::Errno::INVAL => Ok(false),
+        Err(e) => Err(e.into()),
     }
-    Ok((options.open(path)?, false))
+}
+
+/// Elsewhere files stay buffered.
+#[cfg(not(target_os = "linux"))]
+fn set_direct(_file: &File, _on: bool) -> io::Result<bool> {
+    Ok(false)
 }
 
 /// The staging file of a write and where it stands.
@@ -117,13 +124,11 @@ struct Sink {
 impl Sink {
     /// Writes `data` at the end of what is written. A direct write that the file
     /// system refuses (`EINVAL`: an alignment it does not accept) turns direct I/O off
-    /// for the rest of the file and is done buffered.
+    /// for the rest of the file and is done again buffered, from the same offset.
     fn append(&mut self, data: &[u8]) -> io::Result<()> {
         match self.file.write_all_at(data, self.offset) {
             Err(e) if self.direct && is_einval(&e) => {
-                let flags = rustix::fs::fcntl_getfl(&self.file)?;
-                rustix::fs::fcntl_setfl(&self.file, flags - rustix::fs::OFlags::DIRECT)?;
-                self.direct = false;
+                self.direct = set_direct(&self.file, false)?;
                 self.file.write_all_at(data, self.offset)?;
             }
             r => r?,
@@ -148,7 +153,9 @@ impl Sink {
     }
 }
 
-/// A unique staging-file suffix of digits only (process id, then a counter).
+/// A unique staging-file suffix of digits only (process id, then a counter); the
+/// file is created exclusively, so a clash (two processes with one pid sharing a
+/// folder, e.g. containers) takes the next number.
 fn staging_suffix() -> String {
     static NEXT: AtomicU64 = AtomicU64::new(0);
     format!(
@@ -158,6 +165,57 @@ fn staging_suffix() -> String {
     )
 }
 
+/// Creates the staging file for `path` exclusively: `<path>#<digits>`.
+fn create_staging(path: &Path) -> io::Result<(File, PathBuf)> {
+    loop {
+        let mut name = path.as_os_str().to_owned();
+        name.push("#");
+        name.push(staging_suffix());
+        let staging = PathBuf::from(name);
+        match OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&staging)
+        {
+            Ok(f) => return Ok((f, staging)),
+            Err(e) if e.kind() == io::ErrorKind::AlreadyExists => {}
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+/// Removes a staging file when dropped unless disarmed: whatever stops a write
+/// (an error, a cancelled task, a dropped writer, a cancelled `create`) leaves no
+/// file; only a killed process does, for the workers' sweep.
+struct StagingGuard {
+    path: Option<PathBuf>,
+}
+
+impl StagingGuard {
+    fn path(&self) -> &Path {
+        self.path.as_deref().unwrap_or(Path::new(""))
+    }
+    fn disarm(&mut self) {
+        self.path = None;
+    }
+}
+
+impl Drop for StagingGuard {
+    fn drop(&mut self) {
+        let Some(path) = self.path.take() else {
+            return;
+        };
+        // Freeing a large file's blocks may take a while: off the async workers.
+        let remove = move || {
+            let _ = std::fs::remove_file(path);
+        };
+        match tokio::runtime::Handle::try_current() {
+            Ok(rt) => drop(rt.spawn_blocking(remove)),
+            Err(_) => remove(),
+        }
+    }
+}
+
 fn join_error(e: tokio::task::JoinError) -> io::Error {
     io::Error::other(format!("blob write thread: {e}"))
 }
@@ -165,15 +223,13 @@ fn join_error(e: tokio::task::JoinError) -> io::Error {
 /// A streamed write into a local folder; see the module documentation.
 pub(crate) struct LocalWriter {
     path: PathBuf,
-    staging: PathBuf,
-    /// Exactly one of `sink` and `in_flight` holds the file, except after an error,
-    /// when neither does and every further call fails.
+    staging: StagingGuard,
+    /// Exactly one of `sink` and `in_flight` holds the file, except after a failed or
+    /// cancelled write, when neither does and every further call fails.
     sink: Option<Sink>,
     in_flight: Option<JoinHandle<io::Result<(Sink, AlignedBuf)>>>,
     buf: AlignedBuf,
     spare: Option<AlignedBuf>,
-    /// Renamed into place or removed: nothing to clean up on drop.
-    settled: bool,
 }
 
 impl std::fmt::Debug for LocalWriter {
@@ -191,23 +247,23 @@ impl LocalWriter {
     }
 
     async fn create_with(path: PathBuf, try_direct: bool) -> io::Result<Self> {
-        let mut staging = path.clone().into_os_string();
-        staging.push("#");
-        staging.push(staging_suffix());
-        let staging = PathBuf::from(staging);
-        let (p, s) = (path.clone(), staging.clone());
-        let sink = tokio::task::spawn_blocking(move || -> io::Result<Sink> {
+        let p = path.clone();
+        let (sink, staging) = tokio::task::spawn_blocking(move || -> io::Result<_> {
             if let Some(dir) = p.parent() {
                 std::fs::create_dir_all(dir)?;
             }
-            let mut options = OpenOptions::new();
-            options.write(true).create(true).truncate(true);
-            let (file, direct) = open(&s, &options, try_direct)?;
-            Ok(Sink {
+            let (file, staging) = create_staging(&p)?;
+            // Guarded from here: if `create` is cancelled, dropping the result removes it.
+            let staging = StagingGuard {
+                path: Some(staging),
+            };
+            let direct = try_direct && set_direct(&file, true)?;
+            let sink = Sink {
                 file,
                 direct,
                 offset: 0,
-            })
+            };
+            Ok((sink, staging))
         })
         .await
         .map_err(join_error)??;
@@ -218,7 +274,6 @@ impl LocalWriter {
             in_flight: None,
             buf: AlignedBuf::new(WRITE_BUF_BYTES),
             spare: None,
-            settled: false,
         })
     }
 
@@ -231,7 +286,7 @@ impl LocalWriter {
         }
         self.sink
             .take()
-            .ok_or_else(|| io::Error::other("the write failed earlier"))
+            .ok_or_else(|| io::Error::other("an earlier write failed or was cancelled"))
     }
 
     pub(crate) async fn write(&mut self, mut bytes: &[u8]) -> io::Result<()> {
@@ -255,10 +310,12 @@ impl LocalWriter {
         Ok(())
     }
 
+    /// Writes what is left and renames the staging file into place. Like
+    /// `object_store`'s default, without an fsync.
     pub(crate) async fn finish(mut self) -> io::Result<()> {
         let mut sink = self.take_sink().await?;
         let mut last = std::mem::replace(&mut self.buf, AlignedBuf::new(0));
-        let (staging, path) = (self.staging.clone(), self.path.clone());
+        let (staging, path) = (self.staging.path().to_owned(), self.path.clone());
         tokio::task::spawn_blocking(move || {
             sink.append_last(&mut last)?;
             drop(sink);
@@ -266,40 +323,37 @@ impl LocalWriter {
         })
         .await
         .map_err(join_error)??;
-        self.settled = true;
+        self.staging.disarm();
         Ok(())
     }
 
+    /// Removes the staging file (on a blocking thread: a large file's blocks are freed
+    /// there), after the write in flight, so that nothing writes after the removal.
     pub(crate) async fn abort(mut self) -> io::Result<()> {
-        // The write in flight is waited for so that nothing writes after the removal.
         let _ = self.take_sink().await;
-        self.settled = true;
-        match std::fs::remove_file(&self.staging) {
+        let staging = self.staging.path().to_owned();
+        self.staging.disarm();
+        tokio::task::spawn_blocking(move || match std::fs::remove_file(&staging) {
             Err(e) if e.kind() != io::ErrorKind::NotFound => Err(e),
             _ => Ok(()),
-        }
+        })
+        .await
+        .map_err(join_error)?
     }
 }
 
-impl Drop for LocalWriter {
-    /// A writer dropped unfinished (its task cancelled, an error path) removes its
-    /// staging file; only a killed process leaves one, for the sweep.
-    fn drop(&mut self) {
-        if !self.settled {
-            let _ = std::fs::remove_file(&self.staging);
-        }
-    }
-}
-
-/// Bytes `range` of the file at `path`, read with `O_DIRECT` where possible; the
-/// range is clipped at the end of the file, as `object_store` clips it.
+/// Bytes `range` of the file at `path`, read with `O_DIRECT` where possible. As in
+/// `object_store`, the end is clipped at the end of the file and a non-empty range
+/// starting at or past it is an error; an empty range reads nothing.
 pub(crate) async fn read_range(path: PathBuf, range: Range<u64>) -> io::Result<Bytes> {
+    if range.is_empty() {
+        return Ok(Bytes::new());
+    }
     tokio::task::spawn_blocking(move || {
-        let mut options = OpenOptions::new();
-        options.read(true);
-        let (file, mut direct) = open(&path, &options, true)?;
+        let file = File::open(&path)?;
+        let mut direct = set_direct(&file, true)?;
         let size = file.metadata()?.len();
-        if range.start > size || range.start > range.end {
+        if range.start >= size {
             return Err(io::Error::new(
                 io::ErrorKind::InvalidInput,
                 format!(
@@ -321,11 +375,7 @@ pub(crate) async fn read_range(path: PathBuf, range: Range<u64>) -> io::Result<B
             match file.read_at(&mut buf.raw[at..buf.start + want], first + got as u64) {
                 Ok(0) => break,
                 Ok(n) => got += n,
-                Err(e) if direct && is_einval(&e) => {
-                    let flags = rustix::fs::fcntl_getfl(&file)?;
-                    rustix::fs::fcntl_setfl(&file, flags - rustix::fs::OFlags::DIRECT)?;
-                    direct = false;
-                }
+                Err(e) if direct && is_einval(&e) => direct = set_direct(&file, false)?,
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
                 Err(e) => return Err(e),
             }
@@ -359,8 +409,8 @@ mod tests {
 
     /// Truth: the bytes written. Lengths around the alignment and the buffer size, fed
     /// in pieces smaller and larger than both, direct and buffered, read back whole
-    /// (through the page cache, as the tiles read) and in unaligned ranges (direct),
-    /// with a range past the end clipped as `object_store` clips it.
+    /// (buffered) and in unaligned ranges (direct), with a range past the end clipped and
+    /// one starting at or past it refused, as `object_store` does.
     #[tokio::test]
     async fn writes_and_reads_back_every_length_direct_and_buffered() {
         let dir = tempfile::tempdir().expect("tempdir");
@@ -381,10 +431,14 @@ mod tests {
                 assert_eq!(std::fs::read(&path).expect("read"), bytes, "length {n}");
                 let n = n as u64;
                 for r in [0..n, n / 3..n / 2 + 1, 4095.min(n)..n, n / 2..n + 10_000, n..n] {
-                    let got = read_range(path.clone(), r.clone()).await.expect("range");
+                    let got = read_range(path.clone(), r.clone()).await;
+                    if !r.is_empty() && r.start >= n {
+                        assert!(got.is_err(), "length {n}, range {r:?} starts past the end");
+                        continue;
+                    }
                     let end = r.end.min(n) as usize;
                     let want = &bytes[(r.start as usize).min(end)..end];
-                    assert_eq!(got.as_ref(), want, "length {n}, range {r:?}");
+                    assert_eq!(got.expect("range").as_ref(), want, "length {n}, range {r:?}");
                 }
                 let past = read_range(path.clone(), n + 1..n + 2).await;
                 assert!(past.is_err(), "a range starting past the end");
@@ -396,6 +450,79 @@ mod tests {
                 .collect();
             assert!(left.is_empty(), "staging files left: {left:?}");
         }
+    }
+
+    /// Truth: the file system's own answer to an `O_DIRECT` open (a probe file opened
+    /// with the flag, not through this module): where it accepts one, writers are direct.
+    #[cfg(target_os = "linux")]
+    #[tokio::test]
+    async fn writers_are_direct_where_the_file_system_allows_it() {
+        use std::os::unix::fs::OpenOptionsExt;
+        let dir = tempfile::tempdir().expect("tempdir");
+        let supported = OpenOptions::new()
+            .write(true)
+            .create(true)
+            .custom_flags(rustix::fs::OFlags::DIRECT.bits() as i32)
+            .open(dir.path().join("probe"))
+            .is_ok();
+        let w = LocalWriter::create(dir.path().join("x.bin"))
+            .await
+            .expect("create");
+        assert_eq!(w.sink.as_ref().map(|s| s.direct), Some(supported));
+    }
+
+    /// Truth: the bytes written. A direct write the file system refuses (here: from an
+    /// unaligned slice, at an unaligned length) is done again buffered from the same
+    /// offset, and the file stays buffered.
+    #[tokio::test]
+    async fn a_refused_direct_write_is_done_buffered() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("x.bin");
+        let file = File::create(&path).expect("create");
+        let direct = set_direct(&file, true).expect("fcntl");
+        let mut sink = Sink {
+            file,
+            direct,
+            offset: 0,
+        };
+        let bytes = data(10_001);
+        sink.append(&bytes[1..]).expect("append");
+        sink.append(&bytes[..1]).expect("append");
+        assert!(!sink.direct);
+        let mut want = bytes[1..].to_vec();
+        want.push(bytes[0]);
+        assert_eq!(std::fs::read(&path).expect("read"), want);
+    }
+
+    /// Truth: a `create` cancelled before its blocking task has opened the file leaves no
+    /// staging file once that task has run (its result, dropped, removes it).
+    #[tokio::test]
+    async fn a_cancelled_create_leaves_nothing() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        for i in 0..20 {
+            let f = LocalWriter::create(dir.path().join(format!("c/{i}.bin")));
+            let _ = tokio::time::timeout(std::time::Duration::ZERO, f).await;
+        }
+        assert_eq!(files_left(&dir.path().join("c")).await, Vec::<String>::new());
+    }
+
+    /// The names in `dir` once the removals on the blocking pool (a dropped writer's, a
+    /// cancelled `create`'s) have run: waits up to 2 s for the folder to empty.
+    async fn files_left(dir: &Path) -> Vec<String> {
+        let names = || -> Vec<String> {
+            std::fs::read_dir(dir).map_or(Vec::new(), |r| {
+                r.flatten()
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .collect()
+            })
+        };
+        for _ in 0..200 {
+            if names().is_empty() {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
+        names()
     }
 
     /// Truth: an aborted or dropped write leaves no file; a finished one replaces an
@@ -410,12 +537,7 @@ mod tests {
         let mut w = LocalWriter::create(path.clone()).await.expect("create");
         w.write(&data(100)).await.expect("write");
         drop(w);
-        let names: Vec<_> = std::fs::read_dir(dir.path().join("a"))
-            .expect("dir")
-            .flatten()
-            .map(|e| e.file_name())
-            .collect();
-        assert!(names.is_empty(), "{names:?}");
+        assert_eq!(files_left(&dir.path().join("a")).await, Vec::<String>::new());
         for n in [5 * WRITE_BUF_BYTES, 10] {
             let mut w = LocalWriter::create(path.clone()).await.expect("create");
             w.write(&data(n)).await.expect("write");
