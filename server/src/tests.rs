@@ -19,6 +19,7 @@ async fn fixture() -> Fixture {
     let blob_dir = tempfile::tempdir().expect("tmp");
     let blobs = blob::BlobStore::open(&blob::BlobConfig::Local {
         root: blob_dir.path().to_path_buf(),
+        direct_io: true,
     })
     .expect("blobs");
     let state = AppState::new(db.pool.clone(), blobs);

@@ -237,6 +237,7 @@ mod support {
     pub fn blob_store(dir: &tempfile::TempDir) -> blob::BlobStore {
         blob::BlobStore::open(&blob::BlobConfig::Local {
             root: dir.path().to_path_buf(),
+            direct_io: true,
         })
         .expect("blob store")
     }

@@ -117,6 +117,10 @@ pub struct StoreArgs {
     /// Local blob folder (default `<data-dir>/blobs`); ignored when S3_BUCKET is set.
     #[arg(long, env = "BLOB_DIR")]
     pub blob_dir: Option<PathBuf>,
+    /// Write and read recordings in the local blob folder past the page cache
+    /// (`O_DIRECT`, where the file system allows it); `false` buffers everything.
+    #[arg(long, env = "BLOB_DIRECT_IO", default_value_t = true, action = clap::ArgAction::Set)]
+    pub blob_direct_io: bool,
     /// S3-compatible bucket for blobs (MinIO, AWS, …).
     #[arg(long, env = "S3_BUCKET")]
     pub s3_bucket: Option<String>,
@@ -146,6 +150,7 @@ impl StoreArgs {
                     .blob_dir
                     .clone()
                     .unwrap_or_else(|| self.data_dir.join("blobs")),
+                direct_io: self.blob_direct_io,
             },
         }
     }
@@ -332,4 +337,36 @@ pub fn init_logging(filter: &str, format: LogFormat) {
 /// Reads a whole text file, naming it in the error.
 pub fn read_text(path: &std::path::Path) -> anyhow::Result<String> {
     std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, Parser)]
+    struct Store {
+        #[command(flatten)]
+        store: StoreArgs,
+    }
+
+    fn direct_io(args: &[&str]) -> Option<bool> {
+        let parsed =
+            Store::try_parse_from(std::iter::once("squatwatch").chain(args.iter().copied()))
+                .ok()?;
+        match parsed.store.blob_config() {
+            blob::BlobConfig::Local { direct_io, .. } => Some(direct_io),
+            blob::BlobConfig::S3 { .. } => None,
+        }
+    }
+
+    /// Truth: the documented default (README, `BLOB_DIRECT_IO`) and the flag's values;
+    /// the environment is not touched (the test process shares it). Assumes the test
+    /// runner does not set `BLOB_DIRECT_IO` or `S3_BUCKET` itself.
+    #[test]
+    fn local_blobs_are_direct_by_default_and_can_be_buffered() {
+        assert_eq!(direct_io(&[]), Some(true));
+        assert_eq!(direct_io(&["--blob-direct-io=false"]), Some(false));
+        assert_eq!(direct_io(&["--blob-direct-io", "true"]), Some(true));
+        assert_eq!(direct_io(&["--blob-direct-io=maybe"]), None);
+    }
 }

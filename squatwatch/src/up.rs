@@ -114,6 +114,7 @@ fn spawn_worker(url: &str, a: &UpArgs) -> anyhow::Result<Child> {
     if let Some(dir) = &a.store.blob_dir {
         cmd.arg("--blob-dir").arg(dir);
     }
+    cmd.arg(format!("--blob-direct-io={}", a.store.blob_direct_io));
     cmd.spawn().context("cannot start a worker process")
 }
 

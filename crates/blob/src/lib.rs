@@ -37,8 +37,10 @@ pub enum BlobError {
 /// Where blobs live.
 #[derive(Debug, Clone)]
 pub enum BlobConfig {
-    /// A local folder (created if missing).
-    Local { root: PathBuf },
+    /// A local folder (created if missing). `direct_io`: streamed writes and recording
+    /// reads go past the page cache where the file system allows it ([`local`]); off,
+    /// everything is buffered (e.g. on a disk that gains from write-back merging).
+    Local { root: PathBuf, direct_io: bool },
     /// An S3-compatible bucket. `endpoint` set for MinIO and other non-AWS stores.
     S3 {
         bucket: String,
@@ -58,9 +60,11 @@ pub struct BlobStore {
     /// The folder of a local store: unfinished writes leave staging files there
     /// (`<key>#<n>`) that the object-store listing does not show.
     local_root: Option<PathBuf>,
-    /// The same local store, for the paths of its keys (streamed writes and scan reads
-    /// go past `object_store`: [`local`]).
+    /// The same local store, for the paths of its keys (streamed writes and recording
+    /// reads go past `object_store`: [`local`]).
     local: Option<Arc<LocalFileSystem>>,
+    /// Whether those try `O_DIRECT`.
+    direct_io: bool,
 }
 
 fn path(key: &str) -> Result<ObjectPath, BlobError> {
@@ -80,7 +84,7 @@ fn not_found(key: &str, e: object_store::Error) -> BlobError {
 impl BlobStore {
     pub fn open(config: &BlobConfig) -> Result<Self, BlobError> {
         match config {
-            BlobConfig::Local { root } => {
+            BlobConfig::Local { root, direct_io } => {
                 std::fs::create_dir_all(root).map_err(|e| {
                     BlobError::Config(format!("cannot create blob folder {}: {e}", root.display()))
                 })?;
@@ -90,6 +94,7 @@ impl BlobStore {
                     description: format!("local folder {}", root.display()),
                     local_root: Some(root.clone()),
                     local: Some(store),
+                    direct_io: *direct_io,
                 })
             }
             BlobConfig::S3 {
@@ -118,6 +123,7 @@ impl BlobStore {
                     description: format!("s3 bucket {bucket}"),
                     local_root: None,
                     local: None,
+                    direct_io: false,
                 })
             }
         }
@@ -142,17 +148,14 @@ impl BlobStore {
         let inner = match &self.local {
             Some(fs) => {
                 let file = fs.path_to_filesystem(&location)?;
-                let w = local::LocalWriter::create(file)
+                let w = local::LocalWriter::create(file, self.direct_io)
                     .await
                     .map_err(|e| io_error(key, e))?;
                 WriterKind::Local(w)
             }
             None => {
                 let upload = self.inner.put_multipart(&location).await?;
-                WriterKind::Multipart(WriteMultipart::new_with_chunk_size(
-                    upload,
-                    S3_PART_BYTES,
-                ))
+                WriterKind::Multipart(WriteMultipart::new_with_chunk_size(upload, S3_PART_BYTES))
             }
         };
         Ok(BlobWriter {
@@ -194,7 +197,7 @@ impl BlobStore {
         match &self.local {
             Some(fs) => {
                 let file = fs.path_to_filesystem(&path(key)?)?;
-                local::read_range(file, range)
+                local::read_range(file, range, self.direct_io)
                     .await
                     .map_err(|e| io_error(key, e))
             }
@@ -393,11 +396,19 @@ impl BlobWriter {
 mod tests {
     use super::*;
 
+    /// Truth: the bytes put or written, with direct I/O on and off.
     #[tokio::test]
     async fn local_store_round_trips_whole_ranged_and_streamed_blobs() {
+        for direct_io in [true, false] {
+            local_round_trip(direct_io).await;
+        }
+    }
+
+    async fn local_round_trip(direct_io: bool) {
         let dir = tempfile::tempdir().expect("tempdir");
         let store = BlobStore::open(&BlobConfig::Local {
             root: dir.path().to_path_buf(),
+            direct_io,
         })
         .expect("open");
         store.ping().await.expect("ping");
@@ -461,6 +472,7 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let store = BlobStore::open(&BlobConfig::Local {
             root: dir.path().to_path_buf(),
+            direct_io: true,
         })
         .expect("open");
         store

@@ -242,11 +242,8 @@ impl std::fmt::Debug for LocalWriter {
 }
 
 impl LocalWriter {
-    pub(crate) async fn create(path: PathBuf) -> io::Result<Self> {
-        Self::create_with(path, true).await
-    }
-
-    async fn create_with(path: PathBuf, try_direct: bool) -> io::Result<Self> {
+    /// Starts a write of `path`, direct if `try_direct` and the file system allows it.
+    pub(crate) async fn create(path: PathBuf, try_direct: bool) -> io::Result<Self> {
         let p = path.clone();
         let (sink, staging) = tokio::task::spawn_blocking(move || -> io::Result<_> {
             if let Some(dir) = p.parent() {
@@ -345,13 +342,17 @@ impl LocalWriter {
 /// Bytes `range` of the file at `path`, read with `O_DIRECT` where possible. As in
 /// `object_store`, the end is clipped at the end of the file and a non-empty range
 /// starting at or past it is an error; an empty range reads nothing.
-pub(crate) async fn read_range(path: PathBuf, range: Range<u64>) -> io::Result<Bytes> {
+pub(crate) async fn read_range(
+    path: PathBuf,
+    range: Range<u64>,
+    try_direct: bool,
+) -> io::Result<Bytes> {
     if range.is_empty() {
         return Ok(Bytes::new());
     }
     tokio::task::spawn_blocking(move || {
         let file = File::open(&path)?;
-        let mut direct = set_direct(&file, true)?;
+        let mut direct = try_direct && set_direct(&file, true)?;
         let size = file.metadata()?.len();
         if range.start >= size {
             return Err(io::Error::new(
@@ -420,7 +421,7 @@ mod tests {
             for (i, &n) in lengths.iter().enumerate() {
                 let bytes = data(n);
                 let path = dir.path().join(format!("d{try_direct}/f{i}.bin"));
-                let mut w = LocalWriter::create_with(path.clone(), try_direct)
+                let mut w = LocalWriter::create(path.clone(), try_direct)
                     .await
                     .expect("create");
                 let piece = [1, 7_777, b + 3][i % 3];
@@ -430,17 +431,27 @@ mod tests {
                 w.finish().await.expect("finish");
                 assert_eq!(std::fs::read(&path).expect("read"), bytes, "length {n}");
                 let n = n as u64;
-                for r in [0..n, n / 3..n / 2 + 1, 4095.min(n)..n, n / 2..n + 10_000, n..n] {
-                    let got = read_range(path.clone(), r.clone()).await;
+                for r in [
+                    0..n,
+                    n / 3..n / 2 + 1,
+                    4095.min(n)..n,
+                    n / 2..n + 10_000,
+                    n..n,
+                ] {
+                    let got = read_range(path.clone(), r.clone(), try_direct).await;
                     if !r.is_empty() && r.start >= n {
                         assert!(got.is_err(), "length {n}, range {r:?} starts past the end");
                         continue;
                     }
                     let end = r.end.min(n) as usize;
                     let want = &bytes[(r.start as usize).min(end)..end];
-                    assert_eq!(got.expect("range").as_ref(), want, "length {n}, range {r:?}");
+                    assert_eq!(
+                        got.expect("range").as_ref(),
+                        want,
+                        "length {n}, range {r:?}"
+                    );
                 }
-                let past = read_range(path.clone(), n + 1..n + 2).await;
+                let past = read_range(path.clone(), n + 1..n + 2, try_direct).await;
                 assert!(past.is_err(), "a range starting past the end");
             }
             let left: Vec<_> = std::fs::read_dir(dir.path().join(format!("d{try_direct}")))
@@ -465,7 +476,7 @@ mod tests {
             .custom_flags(rustix::fs::OFlags::DIRECT.bits() as i32)
             .open(dir.path().join("probe"))
             .is_ok();
-        let w = LocalWriter::create(dir.path().join("x.bin"))
+        let w = LocalWriter::create(dir.path().join("x.bin"), true)
             .await
             .expect("create");
         assert_eq!(w.sink.as_ref().map(|s| s.direct), Some(supported));
@@ -500,10 +511,13 @@ mod tests {
     async fn a_cancelled_create_leaves_nothing() {
         let dir = tempfile::tempdir().expect("tempdir");
         for i in 0..20 {
-            let f = LocalWriter::create(dir.path().join(format!("c/{i}.bin")));
+            let f = LocalWriter::create(dir.path().join(format!("c/{i}.bin")), true);
             let _ = tokio::time::timeout(std::time::Duration::ZERO, f).await;
         }
-        assert_eq!(files_left(&dir.path().join("c")).await, Vec::<String>::new());
+        assert_eq!(
+            files_left(&dir.path().join("c")).await,
+            Vec::<String>::new()
+        );
     }
 
     /// The names in `dir` once the removals on the blocking pool (a dropped writer's, a
@@ -531,15 +545,24 @@ mod tests {
     async fn aborted_and_dropped_writes_leave_nothing() {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("a/b.bin");
-        let mut w = LocalWriter::create(path.clone()).await.expect("create");
+        let mut w = LocalWriter::create(path.clone(), true)
+            .await
+            .expect("create");
         w.write(&data(3 * WRITE_BUF_BYTES)).await.expect("write");
         w.abort().await.expect("abort");
-        let mut w = LocalWriter::create(path.clone()).await.expect("create");
+        let mut w = LocalWriter::create(path.clone(), true)
+            .await
+            .expect("create");
         w.write(&data(100)).await.expect("write");
         drop(w);
-        assert_eq!(files_left(&dir.path().join("a")).await, Vec::<String>::new());
+        assert_eq!(
+            files_left(&dir.path().join("a")).await,
+            Vec::<String>::new()
+        );
         for n in [5 * WRITE_BUF_BYTES, 10] {
-            let mut w = LocalWriter::create(path.clone()).await.expect("create");
+            let mut w = LocalWriter::create(path.clone(), true)
+                .await
+                .expect("create");
             w.write(&data(n)).await.expect("write");
             w.finish().await.expect("finish");
             assert_eq!(std::fs::read(&path).expect("read").len(), n);

@@ -23,6 +23,7 @@ async fn accepted_bundle_is_converted_and_a_second_upload_is_a_duplicate() {
     // Truth: the fixture's closed-form samples, × scale (1 for float WAVs).
     let blobs = blob::BlobStore::open(&blob::BlobConfig::Local {
         root: app.dir.path().to_path_buf(),
+        direct_io: true,
     })
     .expect("blobs");
     let trip = db::trips::get_trip(&app.db.pool, trip_id)

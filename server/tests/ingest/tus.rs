@@ -95,6 +95,7 @@ async fn upload_interrupted_at_ten_random_offsets_resumes_to_the_same_bytes_and_
         .expect("db");
     let blobs = blob::BlobStore::open(&blob::BlobConfig::Local {
         root: app.dir.path().to_path_buf(),
+        direct_io: true,
     })
     .expect("blobs");
     let mut h = Sha256::new();
