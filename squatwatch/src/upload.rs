@@ -131,9 +131,20 @@ fn read_ahead(
             f.seek(SeekFrom::Start(from))?;
             while at < len {
                 let n = chunk_bytes.min(len - at);
-                let mut chunk = vec![0u8; usize::try_from(n)?];
-                f.read_exact(&mut chunk)
+                // Read into spare capacity: no zeroing of 16 MiB per chunk on the thread
+                // that also hashes every byte (the upload's critical path).
+                let mut chunk = Vec::with_capacity(usize::try_from(n)?);
+                (&mut f)
+                    .take(n)
+                    .read_to_end(&mut chunk)
                     .with_context(|| format!("reading {} at {at}", path.display()))?;
+                if chunk.len() as u64 != n {
+                    anyhow::bail!(
+                        "{} ended at {} while being read (expected {len} bytes)",
+                        path.display(),
+                        at + chunk.len() as u64
+                    );
+                }
                 whole.update(&chunk);
                 let sha256_b64 = chunk_checksum.then(|| B64.encode(Sha256::digest(&chunk)));
                 let c = Chunk {
