@@ -57,12 +57,19 @@ pub enum BlobConfig {
 pub struct BlobStore {
     inner: Arc<dyn ObjectStore>,
     description: String,
-    /// The folder of a local store: unfinished writes leave staging files there
-    /// (`<key>#<n>`) that the object-store listing does not show.
-    local_root: Option<PathBuf>,
-    /// The same local store, for the paths of its keys (streamed writes and recording
-    /// reads go past `object_store`: [`local`]).
-    local: Option<Arc<LocalFileSystem>>,
+    /// Set for a local folder, which some operations handle past `object_store`.
+    local: Option<LocalFolder>,
+}
+
+/// What a local store needs beside its `object_store` handle.
+#[derive(Debug, Clone)]
+struct LocalFolder {
+    /// Unfinished writes leave staging files here (`<key>#<n>`) that the object-store
+    /// listing does not show.
+    root: PathBuf,
+    /// The same store, for the paths of its keys (streamed writes and recording reads
+    /// go past `object_store`: [`local`]).
+    fs: Arc<LocalFileSystem>,
     /// Whether those try `O_DIRECT`.
     direct_io: bool,
 }
@@ -92,9 +99,11 @@ impl BlobStore {
                 Ok(BlobStore {
                     inner: store.clone(),
                     description: format!("local folder {}", root.display()),
-                    local_root: Some(root.clone()),
-                    local: Some(store),
-                    direct_io: *direct_io,
+                    local: Some(LocalFolder {
+                        root: root.clone(),
+                        fs: store,
+                        direct_io: *direct_io,
+                    }),
                 })
             }
             BlobConfig::S3 {
@@ -121,9 +130,7 @@ impl BlobStore {
                 Ok(BlobStore {
                     inner: Arc::new(b.build()?),
                     description: format!("s3 bucket {bucket}"),
-                    local_root: None,
                     local: None,
-                    direct_io: false,
                 })
             }
         }
@@ -146,9 +153,9 @@ impl BlobStore {
     pub async fn writer(&self, key: &str) -> Result<BlobWriter, BlobError> {
         let location = path(key)?;
         let inner = match &self.local {
-            Some(fs) => {
-                let file = fs.path_to_filesystem(&location)?;
-                let w = local::LocalWriter::create(file, self.direct_io)
+            Some(l) => {
+                let file = l.fs.path_to_filesystem(&location)?;
+                let w = local::LocalWriter::create(file, l.direct_io)
                     .await
                     .map_err(|e| io_error(key, e))?;
                 WriterKind::Local(w)
@@ -195,9 +202,9 @@ impl BlobStore {
             return Ok(Bytes::new());
         }
         match &self.local {
-            Some(fs) => {
-                let file = fs.path_to_filesystem(&path(key)?)?;
-                local::read_range(file, range, self.direct_io)
+            Some(l) => {
+                let file = l.fs.path_to_filesystem(&path(key)?)?;
+                local::read_range(file, range, l.direct_io)
                     .await
                     .map_err(|e| io_error(key, e))
             }
@@ -226,7 +233,7 @@ impl BlobStore {
     /// staging files of writes that never finished (a crashed process).
     pub async fn folders(&self, prefix: &str) -> Result<Vec<(String, SystemTime)>, BlobError> {
         let base = path(prefix)?;
-        if let Some(root) = &self.local_root {
+        if let Some(LocalFolder { root, .. }) = &self.local {
             let dir = root.join(prefix);
             let prefix = prefix.to_owned();
             return tokio::task::spawn_blocking(move || {
@@ -265,7 +272,7 @@ impl BlobStore {
     /// lifecycle rule aborting incomplete multipart uploads removes those.)
     pub async fn delete_prefix(&self, prefix: &str) -> Result<(), BlobError> {
         let base = path(prefix)?;
-        if let Some(root) = &self.local_root {
+        if let Some(LocalFolder { root, .. }) = &self.local {
             let dir = root.join(prefix);
             return tokio::task::spawn_blocking(move || match std::fs::remove_dir_all(&dir) {
                 Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(BlobError::Config(

@@ -72,6 +72,25 @@ fn decode(png_bytes: &[u8]) -> (u32, u32, Vec<Option<u8>>) {
     (info.width, info.height, px)
 }
 
+/// GET channel 0's tile `z`/`x` of `trip` (with `query`, e.g. `?band=…`): its status
+/// and the decoded image (width, height, level per pixel).
+async fn tile(
+    app: &App,
+    trip: i64,
+    z: u32,
+    x: u64,
+    query: &str,
+) -> (u16, (u32, u32, Vec<Option<u8>>)) {
+    let r = app
+        .get(
+            &format!("/api/v1/trips/{trip}/channels/0/tiles/{z}/{x}.png{query}"),
+            None,
+        )
+        .await;
+    let status = r.status().as_u16();
+    (status, decode(&bytes(r).await))
+}
+
 fn db(q: u8) -> f64 {
     -90.0 + 0.5 * f64::from(q)
 }
@@ -117,14 +136,8 @@ async fn tiles_show_the_chirp_on_its_rows_and_the_impulse_at_every_zoom() {
         let g = 1u64 << (zmax - z);
         let col = f_imp / g;
         let (x, c) = (col / 256, (col % 256) as usize);
-        let r = app
-            .get(
-                &format!("/api/v1/trips/{trip}/channels/0/tiles/{z}/{x}.png"),
-                None,
-            )
-            .await;
-        assert_eq!(r.status(), 200, "z={z}");
-        let (w, h, px) = decode(&bytes(r).await);
+        let (status, (w, h, px)) = tile(&app, trip, z, x, "").await;
+        assert_eq!(status, 200, "z={z}");
         assert_eq!((w, h), (256, 256), "tile size at z={z}");
         let at = |row: usize, col: usize| px[row * 256 + col];
         // Closed form: an impulse A at the window centre has PSD 2A²/(fs·Σw²) = −5.8 dB
@@ -149,22 +162,10 @@ async fn tiles_show_the_chirp_on_its_rows_and_the_impulse_at_every_zoom() {
     // in power, so max-then-quantise = quantise-then-max, exactly).
     for z in [zmax - 1, zmax - 3] {
         let g = 1usize << (zmax - z);
-        let r = app
-            .get(
-                &format!("/api/v1/trips/{trip}/channels/0/tiles/{z}/1.png"),
-                None,
-            )
-            .await;
-        let (_, _, coarse) = decode(&bytes(r).await);
+        let (_, (_, _, coarse)) = tile(&app, trip, z, 1, "").await;
         let mut fine: Vec<Vec<Option<u8>>> = Vec::new();
         for xf in g..2 * g {
-            let r = app
-                .get(
-                    &format!("/api/v1/trips/{trip}/channels/0/tiles/{zmax}/{xf}.png"),
-                    None,
-                )
-                .await;
-            fine.push(decode(&bytes(r).await).2);
+            fine.push(tile(&app, trip, zmax, xf as u64, "").await.1.2);
         }
         for row in 0..256 {
             for c in 0..256 {
@@ -179,13 +180,7 @@ async fn tiles_show_the_chirp_on_its_rows_and_the_impulse_at_every_zoom() {
     // Chirp rows at full zoom: the brightest row of a column is the row of the
     // instantaneous frequency at the frame centre, ±1 row (Hann main lobe ±2 bins).
     let x = 20u64;
-    let r = app
-        .get(
-            &format!("/api/v1/trips/{trip}/channels/0/tiles/{zmax}/{x}.png"),
-            None,
-        )
-        .await;
-    let (_, _, px) = decode(&bytes(r).await);
+    let (_, (_, _, px)) = tile(&app, trip, zmax, x, "").await;
     for c in (0..256).step_by(17) {
         let frame = x * 256 + c as u64;
         let t = (512.0 + 256.0 * frame as f64) / f64::from(FS);
@@ -204,13 +199,7 @@ async fn tiles_show_the_chirp_on_its_rows_and_the_impulse_at_every_zoom() {
     let t5 = T * (5000.0 - F0) / (F1 - F0);
     let frame = ((t5 * f64::from(FS) - 512.0) / 256.0).round() as u64;
     let (x, c) = (frame / 256, (frame % 256) as usize);
-    let r = app
-        .get(
-            &format!("/api/v1/trips/{trip}/channels/0/tiles/{zmax}/{x}.png?band=4000-6000"),
-            None,
-        )
-        .await;
-    let (_, _, px) = decode(&bytes(r).await);
+    let (_, (_, _, px)) = tile(&app, trip, zmax, x, "?band=4000-6000").await;
     let best = (0..256)
         .max_by_key(|&row| px[row * 256 + c].unwrap_or(0))
         .expect("rows");
