@@ -49,6 +49,10 @@ const CACHE_BYTES: usize = 64 << 20;
 const BLOCK_CACHE_BYTES: usize = 96 << 20;
 /// Frames per block of per-frame row levels: one tile at one frame per pixel.
 const BLOCK_FRAMES: u64 = layout::TILE_WIDTH_PX;
+const _: () = assert!(
+    BLOCK_FRAMES.is_multiple_of(2),
+    "blocks must start on a frame pair"
+);
 
 fn bad(location: &str, reason: impl Into<String>) -> ApiError {
     let reason = reason.into();
@@ -592,17 +596,25 @@ async fn columns(
         let computed = tokio::task::spawn_blocking(move || -> Result<Vec<Bytes>, String> {
             let quant = layout::quantizer();
             let mut scratch = stft.make_scratch();
-            let mut power = vec![0f32; n_bins];
+            let mut power = Vec::new();
             todo.iter()
                 .map(|&blk| {
+                    // A block starts at an even frame, so its frames pair as the ingest
+                    // paired them (`Stft::frames_power_into`): the same powers, bit for bit.
                     let fs = blk * BLOCK_FRAMES..((blk + 1) * BLOCK_FRAMES).min(n_frames);
+                    let at = usize::try_from(fs.start * hop - a).unwrap_or(0);
+                    let len =
+                        usize::try_from((fs.end - fs.start - 1) * hop).unwrap_or(0) + p.window_len;
+                    power.resize(
+                        usize::try_from(fs.end - fs.start).unwrap_or(0) * n_bins,
+                        0.0,
+                    );
+                    stft.frames_power_into(&samples[at..at + len], &mut power, &mut scratch)
+                        .map_err(|e| e.to_string())?;
                     let mut levels = Vec::with_capacity(rows.len() * BLOCK_FRAMES as usize);
-                    for f in fs {
-                        let at = usize::try_from(f * hop - a).unwrap_or(0);
-                        stft.frame_power(&samples[at..at + p.window_len], &mut power, &mut scratch)
-                            .map_err(|e| e.to_string())?;
+                    for frame in power.chunks_exact(n_bins) {
                         levels.extend(rows.iter().map(|&(k0, k1)| {
-                            quant.level(power[k0..k1].iter().copied().fold(0.0, f32::max))
+                            quant.level(frame[k0..k1].iter().copied().fold(0.0, f32::max))
                         }));
                     }
                     Ok(Bytes::from(levels))

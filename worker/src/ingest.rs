@@ -28,8 +28,11 @@ use db::{DbError, PgConnection};
 use futures_util::future::BoxFuture;
 use serde::Deserialize;
 use serde_json::{Value, json};
-use signal::{Stft, StftParams, StftScratch};
+use signal::{Stft, StftParams};
 use tokio::runtime::Handle;
+
+mod spectro;
+use spectro::SpectroStream;
 
 use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler, Registry};
 
@@ -244,19 +247,6 @@ impl Out {
     }
 }
 
-/// Streaming spectrogram of one channel: frames of [`StftParams::tiles`], reduced by
-/// max over [`layout::BASE_FRAMES`] frames into level-0 rows.
-struct SpectroStream {
-    /// The samples after the last frame start that earlier batches could not finish
-    /// (fewer than a window): it begins at the next frame's start.
-    pending: Vec<f32>,
-    /// A frame that straddles `pending` and the new batch, assembled.
-    straddle: Vec<f32>,
-    power: Vec<f32>,
-    group_max: Vec<f32>,
-    in_group: u64,
-}
-
 /// Samples handed to a channel thread per message.
 const BATCH_SAMPLES: usize = 1 << 16;
 
@@ -266,17 +256,12 @@ const BATCH_SAMPLES: usize = 1 << 16;
 /// largest cost, spreads over the cores.
 struct ChannelConv {
     rt: Handle,
-    blobs: BlobStore,
-    prefix: String,
-    ch: usize,
-    stft: Arc<Stft<f32>>,
-    scratch: StftScratch<f32>,
+    at: ChannelBlobs,
     samples: Out,
     env1: Out,
     /// Levels >= 2 are small (1/256 of the samples and less): kept in memory.
     env_high: Vec<Vec<u8>>,
     envelope: EnvelopeBuilder,
-    spec0: Out,
     spectro: SpectroStream,
 }
 
@@ -322,8 +307,20 @@ impl Out {
     }
 }
 
-/// Bytes of a level read per ranged GET while building the next one.
-const LEVEL_READ_CHUNK: usize = 4 << 20;
+/// Where one channel's blobs go: the store, the bundle's prefix, the channel.
+#[derive(Clone)]
+struct ChannelBlobs {
+    rt: Handle,
+    blobs: BlobStore,
+    prefix: String,
+    ch: usize,
+}
+
+impl ChannelBlobs {
+    fn open(&self, key: &str) -> io::Result<Out> {
+        open_out(&self.rt, &self.blobs, key, WRITE_CHUNK)
+    }
+}
 
 /// Stores one envelope entry: level 1 streams to its blob, higher levels (small)
 /// accumulate in memory until the channel is finished.
@@ -346,43 +343,15 @@ fn emit_envelope(
 }
 
 impl ChannelConv {
-    fn new(
-        rt: Handle,
-        blobs: BlobStore,
-        prefix: String,
-        ch: usize,
-        stft: Arc<Stft<f32>>,
-    ) -> io::Result<Self> {
-        let n_bins = stft.n_bins();
+    fn new(at: ChannelBlobs, stft: Arc<Stft<f32>>) -> io::Result<Self> {
         Ok(Self {
-            samples: open_out(&rt, &blobs, &layout::sample_key(&prefix, ch), WRITE_CHUNK)?,
-            env1: open_out(
-                &rt,
-                &blobs,
-                &layout::envelope_key(&prefix, ch, 1),
-                WRITE_CHUNK,
-            )?,
-            spec0: open_out(
-                &rt,
-                &blobs,
-                &layout::spectro_key(&prefix, ch, 0),
-                WRITE_CHUNK,
-            )?,
+            samples: at.open(&layout::sample_key(&at.prefix, at.ch))?,
+            env1: at.open(&layout::envelope_key(&at.prefix, at.ch, 1))?,
             env_high: Vec::new(),
             envelope: EnvelopeBuilder::new(),
-            spectro: SpectroStream {
-                pending: Vec::new(),
-                straddle: Vec::new(),
-                power: vec![0.0; n_bins],
-                group_max: vec![0.0; n_bins],
-                in_group: 0,
-            },
-            scratch: stft.make_scratch(),
-            rt,
-            blobs,
-            prefix,
-            ch,
-            stft,
+            spectro: SpectroStream::new(at.clone(), stft)?,
+            rt: at.rt.clone(),
+            at,
         })
     }
 
@@ -426,14 +395,7 @@ impl ChannelConv {
         let (env1, env_high) = (&mut self.env1, &mut self.env_high);
         let mut emit = |level: u32, mm: MinMax| emit_envelope(rt, env1, env_high, level, mm);
         self.envelope.push(samples, &mut emit)?;
-        spectro_push(
-            &self.stft,
-            &mut self.scratch,
-            &mut self.spectro,
-            &mut self.spec0,
-            rt,
-            samples,
-        )
+        self.spectro.push(samples)
     }
 
     /// Commits every blob of the channel.
@@ -442,74 +404,24 @@ impl ChannelConv {
         let (env1, env_high) = (&mut self.env1, &mut self.env_high);
         let mut emit = |level: u32, mm: MinMax| emit_envelope(&rt, env1, env_high, level, mm);
         let n = std::mem::take(&mut self.envelope).finish(&mut emit)?;
-        let s = &mut self.spectro;
-        if s.in_group > 0 {
-            self.spec0.push(&rt, &quantize_row(&s.group_max))?;
-            s.in_group = 0;
-        }
-        for out in [&mut self.samples, &mut self.env1, &mut self.spec0] {
+        for out in [&mut self.samples, &mut self.env1] {
             out.commit(&rt)?;
         }
         for (j, blob) in std::mem::take(&mut self.env_high).into_iter().enumerate() {
-            let key = layout::envelope_key(&self.prefix, self.ch, j as u32 + 2);
-            rt.block_on(self.blobs.put(&key, bytes::Bytes::from(blob)))
+            let key = layout::envelope_key(&self.at.prefix, self.at.ch, j as u32 + 2);
+            rt.block_on(self.at.blobs.put(&key, bytes::Bytes::from(blob)))
                 .map_err(io::Error::other)?;
         }
-        let spec_levels = self.build_spectro_levels(self.stft.params().n_frames(n))?;
+        let spec_levels = self.spectro.finish()?;
         Ok((bundle::store::n_levels(n), spec_levels))
-    }
-
-    /// Levels 1.. of the spectrogram pyramid, each from the one below: row `j` of level
-    /// `k` is the maximum of rows `2j` and `2j + 1` of level `k − 1` (the last alone when
-    /// unpaired). One level is built at a time, read in ranges and written through one
-    /// writer, so memory stays bounded whatever the recording's length.
-    fn build_spectro_levels(&self, n_frames: u64) -> io::Result<u32> {
-        let want = layout::n_levels(n_frames, layout::BASE_FRAMES).max(1);
-        let row = self.stft.n_bins();
-        let pair = 2 * row;
-        let step = (LEVEL_READ_CHUNK / pair).max(1) * pair;
-        let mut below_rows = layout::rows(n_frames, layout::BASE_FRAMES, 0);
-        for k in 1..want {
-            let below = layout::spectro_key(&self.prefix, self.ch, k - 1);
-            let key = layout::spectro_key(&self.prefix, self.ch, k);
-            let mut out = open_out(&self.rt, &self.blobs, &key, WRITE_CHUNK)?;
-            let len = below_rows * row as u64;
-            let mut at = 0u64;
-            let built = (|| -> io::Result<()> {
-                while at < len {
-                    let end = (at + step as u64).min(len);
-                    let bytes = self
-                        .rt
-                        .block_on(self.blobs.get_range_uncached(&below, at..end))
-                        .map_err(io::Error::other)?;
-                    let mut next = Vec::with_capacity(bytes.len().div_ceil(2));
-                    for rows in bytes.chunks(pair) {
-                        let (a, b) = rows.split_at(row.min(rows.len()));
-                        if b.is_empty() {
-                            next.extend_from_slice(a); // the clipped last row
-                        } else {
-                            next.extend(a.iter().zip(b).map(|(x, y)| *x.max(y)));
-                        }
-                    }
-                    out.push(&self.rt, &next)?;
-                    at = end;
-                }
-                out.commit(&self.rt)
-            })();
-            if let Err(e) = built {
-                out.abort(&self.rt);
-                return Err(e);
-            }
-            below_rows = below_rows.div_ceil(2);
-        }
-        Ok(want)
     }
 
     /// Leaves nothing of the open writers in the store.
     fn abort(self) {
-        for out in [self.samples, self.env1, self.spec0] {
+        for out in [self.samples, self.env1] {
             out.abort(&self.rt);
         }
+        self.spectro.abort();
     }
 }
 
@@ -552,13 +464,13 @@ impl Converter {
     fn lane(&mut self, ch: usize) -> io::Result<&mut Lane> {
         while self.lanes.len() <= ch {
             let i = self.lanes.len();
-            let conv = ChannelConv::new(
-                self.rt.clone(),
-                self.blobs.clone(),
-                self.prefix.clone(),
-                i,
-                self.stft.clone(),
-            )?;
+            let at = ChannelBlobs {
+                rt: self.rt.clone(),
+                blobs: self.blobs.clone(),
+                prefix: self.prefix.clone(),
+                ch: i,
+            };
+            let conv = ChannelConv::new(at, self.stft.clone())?;
             // Two batches in flight per channel bound the memory.
             let (tx, rx) = mpsc::sync_channel(2);
             let thread = std::thread::Builder::new()
@@ -627,64 +539,6 @@ impl Converter {
         }
         keys
     }
-}
-
-fn quantize_row(power: &[f32]) -> Vec<u8> {
-    let q = layout::quantizer();
-    power.iter().map(|&p| q.level(p)).collect()
-}
-
-/// Frames the pending samples, folds each frame's power into the current row's
-/// maximum and emits complete rows to `out`.
-fn spectro_push(
-    stft: &Stft<f32>,
-    scratch: &mut StftScratch<f32>,
-    s: &mut SpectroStream,
-    out: &mut Out,
-    rt: &Handle,
-    samples: &[f32],
-) -> io::Result<()> {
-    let w = stft.params().window_len;
-    let hop = stft.params().hop;
-    // Frames start every `hop` samples of the stream `pending ‖ samples`; only those
-    // that straddle the two are copied together, the rest are read from the batch.
-    let held = s.pending.len();
-    let total = held + samples.len();
-    let mut at = 0;
-    while at + w <= total {
-        let frame: &[f32] = if at >= held {
-            &samples[at - held..at - held + w]
-        } else {
-            s.straddle.clear();
-            s.straddle.extend_from_slice(&s.pending[at..]);
-            s.straddle.extend_from_slice(&samples[..w - (held - at)]);
-            &s.straddle
-        };
-        stft.frame_power(frame, &mut s.power, scratch)
-            .map_err(|e| io::Error::other(e.to_string()))?;
-        if s.in_group == 0 {
-            s.group_max.copy_from_slice(&s.power);
-        } else {
-            for (m, &p) in s.group_max.iter_mut().zip(&s.power) {
-                *m = m.max(p);
-            }
-        }
-        s.in_group += 1;
-        if s.in_group == layout::BASE_FRAMES {
-            out.push(rt, &quantize_row(&s.group_max))?;
-            s.in_group = 0;
-        }
-        at += hop;
-    }
-    if at >= held {
-        s.pending.clear();
-        s.pending
-            .extend_from_slice(&samples[(at - held).min(samples.len())..]);
-    } else {
-        s.pending.drain(..at);
-        s.pending.extend_from_slice(samples);
-    }
-    Ok(())
 }
 
 /// What the blocking validation produced.

@@ -11,6 +11,16 @@ use crate::{DbScale, Detrend, Sample, Scaling, SignalError, Window};
 /// Frames handed to one rayon task in [`Stft::spectrogram_par`]: large enough
 /// that the per-task scratch allocation is negligible, small enough to balance.
 const FRAMES_PER_TASK: usize = 256;
+const _: () = assert!(
+    FRAMES_PER_TASK.is_multiple_of(2),
+    "tasks must start on a frame pair"
+);
+
+/// Two frames share one complex FFT ([`Stft::frame_pair_power`]) only while their
+/// windowed energies are within this ratio: the rounding of the louder frame leaks
+/// into the quieter one at ~ε·√ratio of the quieter frame's own amplitude
+/// (ε = 6e-8 for f32: ≤ 6e-6 of it here); farther apart, each gets its own FFT.
+const PAIR_MAX_ENERGY_RATIO: f64 = 1e4;
 
 /// Unchecked STFT parameters; [`Stft::new`] validates them.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -97,11 +107,27 @@ impl StftParams {
     }
 }
 
+/// Σ `v` in f64, in eight independent partial sums (one serial chain of dependent adds
+/// would not vectorise).
+fn sum8<T: Sample>(v: &[T]) -> f64 {
+    let mut acc = [0f64; 8];
+    let chunks = v.chunks_exact(8);
+    let tail: f64 = chunks.remainder().iter().map(|x| x.widen()).sum();
+    for c in chunks {
+        for (a, x) in acc.iter_mut().zip(c) {
+            *a += x.widen();
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
 /// A validated STFT plan: window, FFT plan and scale factors, built once.
 pub struct Stft<T: Sample> {
     params: StftParams,
     window: Vec<T>,
     fft: Arc<dyn RealToComplex<T>>,
+    /// Complex FFT of `fft_len` for frames taken two at a time.
+    pair_fft: Arc<dyn rustfft::Fft<T>>,
     /// Normalisation `s` of the crate docs, times 1 (DC/Nyquist) or 2 (others).
     scale_edge: T,
     scale_inner: T,
@@ -122,6 +148,9 @@ pub struct StftScratch<T: Sample> {
     frame: Vec<T>,
     spectrum: Vec<Complex<T>>,
     fft: Vec<Complex<T>>,
+    /// Two frames as one complex signal, and the complex FFT's scratch.
+    pair: Vec<Complex<T>>,
+    pair_fft: Vec<Complex<T>>,
 }
 
 /// A one-sided spectrogram, frame-major. Conventions: crate docs.
@@ -212,10 +241,12 @@ impl<T: Sample> Stft<T> {
             Scaling::Spectrum => 1.0 / (sum_w * sum_w),
         };
         let fft = RealFftPlanner::<T>::new().plan_fft_forward(params.fft_len);
+        let pair_fft = rustfft::FftPlanner::<T>::new().plan_fft_forward(params.fft_len);
         Ok(Self {
             params,
             window: w.into_iter().map(T::narrow).collect(),
             fft,
+            pair_fft,
             scale_edge: T::narrow(s),
             scale_inner: T::narrow(2.0 * s),
             n_bins: params.fft_len / 2 + 1,
@@ -248,6 +279,11 @@ impl<T: Sample> Stft<T> {
             frame: self.fft.make_input_vec(),
             spectrum: self.fft.make_output_vec(),
             fft: self.fft.make_scratch_vec(),
+            pair: vec![Complex::new(T::zero(), T::zero()); self.params.fft_len],
+            pair_fft: vec![
+                Complex::new(T::zero(), T::zero());
+                self.pair_fft.get_inplace_scratch_len()
+            ],
         }
     }
 
@@ -278,25 +314,7 @@ impl<T: Sample> Stft<T> {
                 expected: self.params.fft_len,
             });
         }
-        let mean = match self.params.detrend {
-            Detrend::None => T::zero(),
-            Detrend::Constant => {
-                // f64 accumulation keeps the mean exact enough for f32 frames; eight
-                // independent partial sums let it vectorise (one serial chain of
-                // dependent adds cost as much as the FFT).
-                let mut acc = [0f64; 8];
-                let chunks = frame.chunks_exact(8);
-                let tail: f64 = chunks.remainder().iter().map(|v| v.widen()).sum();
-                for c in chunks {
-                    for (a, v) in acc.iter_mut().zip(c) {
-                        *a += v.widen();
-                    }
-                }
-                #[allow(clippy::cast_precision_loss)]
-                let m = (acc.iter().sum::<f64>() + tail) / n as f64;
-                T::narrow(m)
-            }
-        };
+        let mean = self.detrend_mean(frame);
         for ((d, &x), &w) in s.frame[..n].iter_mut().zip(frame).zip(&self.window) {
             *d = (x - mean) * w;
         }
@@ -320,6 +338,80 @@ impl<T: Sample> Stft<T> {
         Ok(())
     }
 
+    /// What the detrend subtracts from `frame`: nothing, or its mean.
+    fn detrend_mean(&self, frame: &[T]) -> T {
+        match self.params.detrend {
+            Detrend::None => T::zero(),
+            // f64 accumulation keeps the mean exact enough for f32 frames.
+            #[allow(clippy::cast_precision_loss)]
+            Detrend::Constant => T::narrow(sum8(frame) / frame.len() as f64),
+        }
+    }
+
+    /// The powers of frames `a` and `b` from one complex FFT of `z = a + i·b`
+    /// (both windowed): with `Z = FFT(z)`, `A[k] = (Z[k] + conj Z[N−k]) / 2` and
+    /// `B[k] = (Z[k] − conj Z[N−k]) / 2i`: one complex FFT instead of a real FFT and
+    /// its unpacking per frame. Frames whose energies differ by more than
+    /// [`PAIR_MAX_ENERGY_RATIO`] are transformed again one by one.
+    fn frame_pair_power(
+        &self,
+        (a, b): (&[T], &[T]),
+        (out_a, out_b): (&mut [T], &mut [T]),
+        s: &mut StftScratch<T>,
+    ) -> Result<(), SignalError> {
+        let (n, len) = (self.params.window_len, self.params.fft_len);
+        if s.pair.len() != len {
+            return Err(SignalError::BufferLength {
+                what: "scratch",
+                got: s.pair.len(),
+                expected: len,
+            });
+        }
+        let (mean_a, mean_b) = (self.detrend_mean(a), self.detrend_mean(b));
+        for ((z, (&xa, &xb)), &w) in s.pair[..n]
+            .iter_mut()
+            .zip(a.iter().zip(b))
+            .zip(&self.window)
+        {
+            *z = Complex::new((xa - mean_a) * w, (xb - mean_b) * w);
+        }
+        s.pair[n..].fill(Complex::new(T::zero(), T::zero()));
+        self.pair_fft
+            .process_with_scratch(&mut s.pair, &mut s.pair_fft);
+        let z = &s.pair;
+        let quarter = T::narrow(0.25);
+        let (inner, edge) = (self.scale_inner * quarter, self.scale_edge * quarter);
+        let split = |p: Complex<T>, q: Complex<T>| {
+            let (sr, si, dr, di) = (p.re + q.re, p.im - q.im, p.re - q.re, p.im + q.im);
+            (sr * sr + si * si, dr * dr + di * di)
+        };
+        // Bin k pairs with N − k (k = 1 .. nb−1, equal lengths so the loop has no
+        // bounds checks); bin 0, and N/2 when N is even, with themselves.
+        let nb = self.n_bins;
+        let m = nb - 1;
+        let (lo, hi) = (&z[1..nb], &z[len + 1 - nb..len]);
+        let (oa, ob) = (&mut out_a[1..nb], &mut out_b[1..nb]);
+        assert!(lo.len() == m && hi.len() == m && oa.len() == m && ob.len() == m);
+        for j in 0..m {
+            let (pa, pb) = split(lo[j], hi[m - 1 - j]);
+            (oa[j], ob[j]) = (pa * inner, pb * inner);
+        }
+        let (pa, pb) = split(z[0], z[0]);
+        (out_a[0], out_b[0]) = (pa * edge, pb * edge);
+        if len & 1 == 0 {
+            let (pa, pb) = split(z[nb - 1], z[nb - 1]);
+            (out_a[nb - 1], out_b[nb - 1]) = (pa * edge, pb * edge);
+        }
+        // Σ of a one-sided power is s·N·(energy of the windowed frame) (Parseval), so
+        // the sums compare the two frames' energies.
+        let (e_a, e_b) = (sum8(out_a), sum8(out_b));
+        if e_a > PAIR_MAX_ENERGY_RATIO * e_b || e_b > PAIR_MAX_ENERGY_RATIO * e_a {
+            self.frame_power_unchecked(a, out_a, s)?;
+            self.frame_power_unchecked(b, out_b, s)?;
+        }
+        Ok(())
+    }
+
     fn check_signal(&self, x: &[T]) -> Result<usize, SignalError> {
         if x.len() < self.params.window_len {
             return Err(SignalError::TooShort {
@@ -339,7 +431,29 @@ impl<T: Sample> Stft<T> {
         out: &mut [T],
         scratch: &mut StftScratch<T>,
     ) -> Result<usize, SignalError> {
-        let n_frames = self.check_signal(x)?;
+        self.check_signal(x)?;
+        self.frames_power_into(x, out, scratch)
+    }
+
+    /// [`Stft::spectrogram_into`] without its finiteness check, like
+    /// [`Stft::frame_power`]: for callers that validate the samples themselves.
+    ///
+    /// Frames are transformed in pairs, (0, 1), (2, 3), … of `x` (an odd last one
+    /// alone), so pieces of a signal that start at its even frames give the powers of
+    /// the whole signal's spectrogram bit for bit.
+    pub fn frames_power_into(
+        &self,
+        x: &[T],
+        out: &mut [T],
+        scratch: &mut StftScratch<T>,
+    ) -> Result<usize, SignalError> {
+        if x.len() < self.params.window_len {
+            return Err(SignalError::TooShort {
+                len: x.len(),
+                window_len: self.params.window_len,
+            });
+        }
+        let n_frames = self.n_frames(x.len());
         expect_len("out", out.len(), n_frames * self.n_bins)?;
         self.frames_into(x, 0, out, scratch)?;
         Ok(n_frames)
@@ -353,10 +467,20 @@ impl<T: Sample> Stft<T> {
         out: &mut [T],
         s: &mut StftScratch<T>,
     ) -> Result<(), SignalError> {
-        let (n, hop) = (self.params.window_len, self.params.hop);
-        for (j, row) in out.chunks_exact_mut(self.n_bins).enumerate() {
-            let start = (first + j) * hop;
-            self.frame_power_unchecked(&x[start..start + n], row, s)?;
+        let (n, hop, nb) = (self.params.window_len, self.params.hop, self.n_bins);
+        let frame = |i: usize| &x[i * hop..i * hop + n];
+        // Two frames per FFT; an odd last frame alone. `first` is 0 or a multiple of
+        // FRAMES_PER_TASK (even), so the serial and parallel paths pair the same frames.
+        let mut pairs = out.chunks_exact_mut(2 * nb);
+        let mut i = first;
+        for rows in &mut pairs {
+            let (ra, rb) = rows.split_at_mut(nb);
+            self.frame_pair_power((frame(i), frame(i + 1)), (ra, rb), s)?;
+            i += 2;
+        }
+        let last = pairs.into_remainder();
+        if !last.is_empty() {
+            self.frame_power_unchecked(frame(i), last, s)?;
         }
         Ok(())
     }

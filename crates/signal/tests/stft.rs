@@ -245,27 +245,75 @@ fn parallel_equals_sequential() {
     }
 }
 
-/// Truth: the f64 transform. f32 input keeps ~1e-6 relative accuracy per frame
-/// (tolerance 1e-4 of the frame max, the benchmark's target against scipy).
-#[test]
-fn f32_agrees_with_f64() {
-    let x = noise(5, 50_000, 2.0);
+/// Per frame, the largest difference between the spectrogram of `x` rounded to f32
+/// and the f64 one, relative to the f64 frame's maximum.
+fn f32_errors(p: StftParams, x: &[f64]) -> Vec<f64> {
     let xf: Vec<f32> = x.iter().map(|&v| v as f32).collect();
-    let p = StftParams::tiles(20_000.0);
     let a = Stft::<f64>::new(p)
         .expect("valid")
-        .spectrogram(&x)
+        .spectrogram(x)
         .expect("ok");
     let b = Stft::<f32>::new(p)
         .expect("valid")
         .spectrogram(&xf)
         .expect("ok");
-    for i in 0..a.n_frames {
-        let max = a.frame(i).iter().cloned().fold(0.0, f64::max);
-        for (u, v) in a.frame(i).iter().zip(b.frame(i)) {
-            assert!((u - f64::from(*v)).abs() <= 1e-4 * max);
-        }
-    }
+    (0..a.n_frames)
+        .map(|i| {
+            let max = a.frame(i).iter().cloned().fold(0.0, f64::max);
+            a.frame(i)
+                .iter()
+                .zip(b.frame(i))
+                .map(|(u, v)| (u - f64::from(*v)).abs() / max)
+                .fold(0.0, f64::max)
+        })
+        .collect()
+}
+
+/// Truth: the f64 transform. f32 input keeps ~1e-6 relative accuracy per frame
+/// (tolerance 1e-4 of the frame max, the benchmark's target against scipy).
+#[test]
+fn f32_agrees_with_f64() {
+    let errors = f32_errors(StftParams::tiles(20_000.0), &noise(5, 50_000, 2.0));
+    assert!(errors.iter().all(|&e| e <= 1e-4));
+}
+
+/// Truth: the f64 transform, frame by frame. Frames are transformed two per complex
+/// FFT, so rounding of one leaks into its partner; a quiet frame beside a loud one
+/// (a 1e5 × louder tone starting or stopping between them, at either parity of the
+/// frame pair) must still meet the benchmark's 1e-4 of its own maximum in f32.
+#[test]
+fn a_quiet_frame_beside_a_loud_one_keeps_its_accuracy() {
+    let p = StftParams::tiles(20_000.0);
+    let (n, hop) = (p.window_len, p.hop);
+    let quiet = gaussian(7, 40_000, 1e-3);
+    // Loud stretches whose edges fall just inside frames 11, 30, 61 and 90: the
+    // frames before (or after) them see only the quiet noise.
+    let loud = [
+        (10 * hop + n + 10, 29 * hop + n),
+        (60 * hop + n + 10, 90 * hop - 10),
+    ];
+    let x: Vec<f64> = quiet
+        .iter()
+        .enumerate()
+        .map(|(i, q)| {
+            let on = loud.iter().any(|&(a, b)| (a..b).contains(&i));
+            q + if on {
+                100.0 * (2.0 * PI * 0.1 * i as f64).sin()
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let errors = f32_errors(p, &x);
+    let worst = errors.iter().cloned().fold(0.0, f64::max);
+    let quiet_frames = (0..errors.len())
+        .filter(|&i| {
+            loud.iter()
+                .all(|&(on, off)| i * hop + n <= on || i * hop >= off)
+        })
+        .count();
+    assert!(quiet_frames > 40, "the signal has quiet frames");
+    assert!(worst <= 1e-4, "worst error {worst:e} of a frame's maximum");
 }
 
 /// Truth: frame centre definition. An impulse at sample m gives its largest
