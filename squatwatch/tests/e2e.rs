@@ -22,6 +22,45 @@ impl Drop for Proc {
     }
 }
 
+/// A temporary folder for `squatwatch --data-dir` (itself or its `data` subfolder).
+/// When the postgres user cannot reach it, the embedded cluster lives outside it
+/// (`db::embedded::CLUSTER_LOCATION_FILE` says where): dropping this also stops that
+/// cluster, should a killed `up` have left it running, and removes it.
+struct DataDir(tempfile::TempDir);
+
+impl DataDir {
+    fn new() -> Self {
+        Self(tempfile::tempdir().expect("tmp"))
+    }
+    fn path(&self) -> &Path {
+        self.0.path()
+    }
+}
+
+impl Drop for DataDir {
+    fn drop(&mut self) {
+        for data in [self.path().to_path_buf(), self.path().join("data")] {
+            let note = data.join("pg").join(db::embedded::CLUSTER_LOCATION_FILE);
+            let Ok(location) = std::fs::read_to_string(note) else {
+                continue;
+            };
+            let cluster = Path::new(location.trim());
+            let pgdata = cluster.join("pgdata");
+            if pgdata.join("postmaster.pid").exists()
+                && let Ok(bin) = db::embedded::locate_binaries()
+            {
+                let _ = Command::new("runuser")
+                    .args(["-u", "postgres", "--"])
+                    .arg(bin.join("pg_ctl"))
+                    .args(["stop", "-m", "immediate", "-D"])
+                    .arg(&pgdata)
+                    .output();
+            }
+            let _ = std::fs::remove_dir_all(cluster);
+        }
+    }
+}
+
 fn worker_process(url: &str, data_dir: &Path, extra: &[&str]) -> Proc {
     let child = Command::new(BIN)
         .arg("work")
@@ -61,7 +100,7 @@ where
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_killed_mid_job_is_rescued_and_the_job_writes_its_results_once() {
     let t = TestDb::new().await.expect("db");
-    let data = tempfile::tempdir().expect("tmp");
+    let data = DataDir::new();
     let mut conn = t.pool.acquire().await.expect("conn");
     let id = queue::enqueue(
         &mut conn,
@@ -127,7 +166,7 @@ async fn a_worker_killed_mid_job_is_rescued_and_the_job_writes_its_results_once(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_lets_a_worker_finish_its_running_job() {
     let t = TestDb::new().await.expect("db");
-    let data = tempfile::tempdir().expect("tmp");
+    let data = DataDir::new();
     let mut conn = t.pool.acquire().await.expect("conn");
     let id = queue::enqueue(
         &mut conn,
@@ -203,7 +242,7 @@ fn free_port() -> u16 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn up_starts_the_whole_system_on_its_embedded_defaults_and_stops_cleanly() {
-    let data = tempfile::tempdir().expect("tmp");
+    let data = DataDir::new();
     let addr = format!("127.0.0.1:{}", free_port());
     let child = Command::new(BIN)
         .arg("up")
@@ -279,7 +318,19 @@ async fn up_starts_the_whole_system_on_its_embedded_defaults_and_stops_cleanly()
     .expect("wait");
     assert!(status.success(), "up exit status {status}");
     assert!(TcpStream::connect(&addr).is_err(), "server still listening");
-    let pg_pid = data.path().join("pg/pgdata/postmaster.pid");
+    // The cluster is in the data folder, or where its location note says.
+    let cluster = std::fs::read_to_string(
+        data.path()
+            .join("pg")
+            .join(db::embedded::CLUSTER_LOCATION_FILE),
+    )
+    .map_or_else(|_| data.path().join("pg"), |l| l.trim().into());
+    assert!(
+        cluster.join("pgdata/PG_VERSION").exists(),
+        "no cluster at {}",
+        cluster.display()
+    );
+    let pg_pid = cluster.join("pgdata/postmaster.pid");
     assert!(
         !pg_pid.exists(),
         "embedded PostgreSQL still running ({})",
@@ -340,7 +391,7 @@ async fn up_loads_the_demo_campaign_on_the_first_start_and_not_again() {
         + demo["random_squats"]["count"].as_u64().unwrap_or(0)
         + 2 * len("joints")
         + len("welds");
-    let data = tempfile::tempdir().expect("tmp");
+    let data = DataDir::new();
     let addr = format!("127.0.0.1:{}", free_port());
     let started = Instant::now();
     let up = start_up(data.path(), &addr);
@@ -431,7 +482,7 @@ fn upload_offset(addr: &str, url: &str) -> Option<u64> {
 /// local files.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_upload_cli_killed_mid_file_resumes_where_it_stopped() {
-    let data = tempfile::tempdir().expect("tmp");
+    let data = DataDir::new();
     let addr = format!("127.0.0.1:{}", free_port());
     let up = Proc(
         Command::new(BIN)

@@ -331,10 +331,14 @@ fn chown_to_postgres(path: &Path) -> Result<(), EmbeddedError> {
     }
 }
 
+/// Written into the requested cluster folder when the cluster lives elsewhere: the
+/// folder it lives in, so that a user (or a test cleaning up) can find it.
+pub const CLUSTER_LOCATION_FILE: &str = "LOCATION";
+
 /// The `postgres` user must be able to reach the data directory. A checkout under
 /// `/root` (mode 700) is not reachable; then the cluster lives in
 /// `/var/tmp/squatwatch-pg/<hash of the requested path>` instead, which is stable, so
-/// the next start finds the same data.
+/// the next start finds the same data, and [`CLUSTER_LOCATION_FILE`] says where.
 fn reachable_by_postgres(dir: &Path) -> Result<PathBuf, EmbeddedError> {
     fs::create_dir_all(dir).map_err(io_err(dir))?;
     let canonical = fs::canonicalize(dir).map_err(io_err(dir))?;
@@ -360,6 +364,8 @@ fn reachable_by_postgres(dir: &Path) -> Result<PathBuf, EmbeddedError> {
         "the postgres user cannot reach the requested cluster folder; using a folder it can reach"
     );
     fs::create_dir_all(&fallback).map_err(io_err(&fallback))?;
+    let location = canonical.join(CLUSTER_LOCATION_FILE);
+    fs::write(&location, format!("{}\n", fallback.display())).map_err(io_err(&location))?;
     // The parent must be traversable by postgres.
     let _ = Command::new("chmod")
         .arg("755")
