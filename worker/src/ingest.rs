@@ -317,8 +317,8 @@ struct ChannelBlobs {
 }
 
 impl ChannelBlobs {
-    fn open(&self, key: &str) -> io::Result<Out> {
-        open_out(&self.rt, &self.blobs, key, WRITE_CHUNK)
+    fn open(&self, key: &str, chunk: usize) -> io::Result<Out> {
+        open_out(&self.rt, &self.blobs, key, chunk)
     }
 }
 
@@ -345,8 +345,8 @@ fn emit_envelope(
 impl ChannelConv {
     fn new(at: ChannelBlobs, stft: Arc<Stft<f32>>) -> io::Result<Self> {
         Ok(Self {
-            samples: at.open(&layout::sample_key(&at.prefix, at.ch))?,
-            env1: at.open(&layout::envelope_key(&at.prefix, at.ch, 1))?,
+            samples: at.open(&layout::sample_key(&at.prefix, at.ch), WRITE_CHUNK)?,
+            env1: at.open(&layout::envelope_key(&at.prefix, at.ch, 1), WRITE_CHUNK)?,
             env_high: Vec::new(),
             envelope: EnvelopeBuilder::new(),
             spectro: SpectroStream::new(at.clone(), stft)?,

@@ -7,10 +7,11 @@
 //! - Level 0: the bin-wise maximum over [`layout::BASE_FRAMES`] frames, quantised.
 //! - Level k ≥ 1: row j is the maximum of rows 2j and 2j + 1 of level k − 1 (the last
 //!   alone when unpaired), built as those rows arrive, so no level is read back.
-//! - A level is written to its blob from the moment the frames seen so far show the
-//!   recording needs it (`layout::n_levels` only grows with the frame count); until then
-//!   its rows (at most a tile's width) wait in memory. Memory is bounded by the levels'
-//!   write buffers, whatever the recording's length.
+//! - A level's rows wait in memory until the frames seen so far show the recording
+//!   needs the level (`layout::n_levels` only grows with the frame count; until then a
+//!   level has at most a tile's width of rows) and they fill a write chunk; from then
+//!   on the level streams to its blob. The small levels are stored whole at the end, so
+//!   they cost no writer buffers. Memory stays bounded whatever the recording's length.
 
 use std::io;
 use std::sync::Arc;
@@ -19,11 +20,15 @@ use bundle::layout;
 use signal::{SignalError, Stft, StftScratch};
 use tokio::runtime::Handle;
 
-use super::{ChannelBlobs, Out};
+use super::{ChannelBlobs, Out, WRITE_CHUNK};
+
+/// Bytes of rows handed to a level's writer at a time: the writer buffers a whole
+/// write itself, so a small chunk spares a second megabyte per level.
+const ROWS_CHUNK: usize = 64 << 10;
 
 /// A level of the pyramid.
 struct Level {
-    /// Its blob, once the recording is known to need the level.
+    /// Its blob, once the level is known to be needed and has filled a write chunk.
     out: Option<Out>,
     /// Its rows until then.
     held: Vec<u8>,
@@ -93,8 +98,6 @@ fn add_row(levels: &mut Vec<Level>, rt: &Handle, k: usize, row: Vec<u8>) -> io::
 
 impl SpectroStream {
     pub(super) fn new(at: ChannelBlobs, stft: Arc<Stft<f32>>) -> io::Result<Self> {
-        let mut level0 = Level::new();
-        level0.out = Some(at.open(&layout::spectro_key(&at.prefix, at.ch, 0))?);
         Ok(Self {
             group_max: vec![0.0; stft.n_bins()],
             scratch: stft.make_scratch(),
@@ -106,7 +109,7 @@ impl SpectroStream {
             power: Vec::new(),
             in_group: 0,
             frames: 0,
-            levels: vec![level0],
+            levels: vec![Level::new()],
         })
     }
 
@@ -138,15 +141,14 @@ impl SpectroStream {
         Ok(())
     }
 
-    /// Opens the blob of every level the frames seen so far show to be needed, with
-    /// the rows it has held.
+    /// Opens the blob of every level the frames seen so far show to be needed and
+    /// whose held rows fill a write chunk, with those rows.
     fn open_needed(&mut self) -> io::Result<()> {
         let want = layout::n_levels(self.frames, layout::BASE_FRAMES) as usize;
         for (k, level) in self.levels.iter_mut().enumerate().take(want) {
-            if level.out.is_none() {
-                let mut out =
-                    self.at
-                        .open(&layout::spectro_key(&self.at.prefix, self.at.ch, k as u32))?;
+            if level.out.is_none() && level.held.len() >= WRITE_CHUNK {
+                let key = layout::spectro_key(&self.at.prefix, self.at.ch, k as u32);
+                let mut out = self.at.open(&key, ROWS_CHUNK)?;
                 out.push(&self.rt, &std::mem::take(&mut level.held))?;
                 level.out = Some(out);
             }
@@ -205,16 +207,22 @@ impl SpectroStream {
         }
         let want = layout::n_levels(self.frames, layout::BASE_FRAMES).max(1) as usize;
         // Each level's unpaired last row is its own row alone (rising through the
-        // levels above it in turn); then every level the recording needs gets its blob.
+        // levels above it in turn); then every level the recording needs is stored.
         for k in 1..want {
             if let Some(row) = self.levels.get_mut(k).and_then(|l| l.unpaired.take()) {
                 add_row(&mut self.levels, &self.rt, k, row)?;
             }
         }
-        self.open_needed()?;
-        for level in self.levels.iter_mut().take(want) {
-            if let Some(out) = &mut level.out {
-                out.commit(&self.rt)?;
+        for (k, level) in self.levels.iter_mut().enumerate().take(want) {
+            match &mut level.out {
+                Some(out) => out.commit(&self.rt)?,
+                None => {
+                    let key = layout::spectro_key(&self.at.prefix, self.at.ch, k as u32);
+                    let rows = bytes::Bytes::from(std::mem::take(&mut level.held));
+                    self.rt
+                        .block_on(self.at.blobs.put(&key, rows))
+                        .map_err(io::Error::other)?;
+                }
             }
         }
         Ok(u32::try_from(want).unwrap_or(u32::MAX))
