@@ -6,12 +6,16 @@
 //!   demand from the samples agree bit for bit.
 //! - Level 0: the bin-wise maximum over [`layout::BASE_FRAMES`] frames, quantised.
 //! - Level k ≥ 1: row j is the maximum of rows 2j and 2j + 1 of level k − 1 (the last
-//!   alone when unpaired), built as those rows arrive, so no level is read back.
-//! - A level's rows wait in memory until the frames seen so far show the recording
-//!   needs the level (`layout::n_levels` only grows with the frame count; until then a
-//!   level has at most a tile's width of rows) and they fill a write chunk; from then
-//!   on the level streams to its blob. The small levels are stored whole at the end, so
-//!   they cost no writer buffers. Memory stays bounded whatever the recording's length.
+//!   alone when unpaired). Levels up to [`STREAMED_LEVELS`] − 1 are built as those rows
+//!   arrive; the ones above (together 1/8 of level 0) from the level below, read back
+//!   at the end. So the levels that hold nearly all the bytes are never read back, and
+//!   a channel keeps a fixed number of writers open (each holds a write buffer, 20 MiB
+//!   on S3) whatever the recording's length.
+//! - A streamed level's rows wait in memory until the frames seen so far show the
+//!   recording needs the level (`layout::n_levels` only grows with the frame count;
+//!   until then a level has at most a tile's width of rows) and they fill a write chunk;
+//!   from then on the level streams to its blob. Smaller levels are stored whole at the
+//!   end.
 
 use std::io;
 use std::sync::Arc;
@@ -25,6 +29,12 @@ use super::{ChannelBlobs, Out, WRITE_CHUNK};
 /// Bytes of rows handed to a level's writer at a time: the writer buffers a whole
 /// write itself, so a small chunk spares a second megabyte per level.
 const ROWS_CHUNK: usize = 64 << 10;
+
+/// Levels built as their rows arrive (0 .. this − 1).
+const STREAMED_LEVELS: usize = 4;
+
+/// Bytes of a level read per ranged GET while building the next one from it.
+const LEVEL_READ_CHUNK: usize = 4 << 20;
 
 /// A level of the pyramid.
 struct Level {
@@ -74,12 +84,15 @@ fn quantize_row(power: &[f32]) -> Vec<u8> {
     power.iter().map(|&p| q.level(p)).collect()
 }
 
-/// Adds a row to level `k` and, pairwise, to the levels above.
+/// Adds a row to level `k` and, pairwise, to the streamed levels above.
 fn add_row(levels: &mut Vec<Level>, rt: &Handle, k: usize, row: Vec<u8>) -> io::Result<()> {
     let level = &mut levels[k];
     match &mut level.out {
         Some(out) => out.push(rt, &row)?,
         None => level.held.extend_from_slice(&row),
+    }
+    if k + 1 == STREAMED_LEVELS {
+        return Ok(());
     }
     if levels.len() == k + 1 {
         levels.push(Level::new());
@@ -206,14 +219,16 @@ impl SpectroStream {
             add_row(&mut self.levels, &self.rt, 0, quantize_row(&self.group_max))?;
         }
         let want = layout::n_levels(self.frames, layout::BASE_FRAMES).max(1) as usize;
+        let streamed = want.min(STREAMED_LEVELS);
         // Each level's unpaired last row is its own row alone (rising through the
-        // levels above it in turn); then every level the recording needs is stored.
-        for k in 1..want {
+        // levels above it in turn); then every streamed level the recording needs is
+        // stored, and the levels above are built from it.
+        for k in 1..streamed {
             if let Some(row) = self.levels.get_mut(k).and_then(|l| l.unpaired.take()) {
                 add_row(&mut self.levels, &self.rt, k, row)?;
             }
         }
-        for (k, level) in self.levels.iter_mut().enumerate().take(want) {
+        for (k, level) in self.levels.iter_mut().enumerate().take(streamed) {
             match &mut level.out {
                 Some(out) => out.commit(&self.rt)?,
                 None => {
@@ -225,7 +240,49 @@ impl SpectroStream {
                 }
             }
         }
+        for k in streamed..want {
+            self.build_from_below(k as u32)?;
+        }
         Ok(u32::try_from(want).unwrap_or(u32::MAX))
+    }
+
+    /// Builds level `k` from the stored level `k − 1`, read in ranges and written
+    /// through one writer.
+    fn build_from_below(&self, k: u32) -> io::Result<()> {
+        let row = self.stft.n_bins();
+        let pair = 2 * row;
+        let step = (LEVEL_READ_CHUNK / pair).max(1) * pair;
+        let below = layout::spectro_key(&self.at.prefix, self.at.ch, k - 1);
+        let len = layout::rows(self.frames, layout::BASE_FRAMES, k - 1) * row as u64;
+        let key = layout::spectro_key(&self.at.prefix, self.at.ch, k);
+        let mut out = self.at.open(&key, ROWS_CHUNK)?;
+        let built = (|| -> io::Result<()> {
+            let mut at = 0u64;
+            while at < len {
+                let end = (at + step as u64).min(len);
+                let bytes = self
+                    .rt
+                    .block_on(self.at.blobs.get_range_uncached(&below, at..end))
+                    .map_err(io::Error::other)?;
+                let mut next = Vec::with_capacity(bytes.len().div_ceil(2));
+                for rows in bytes.chunks(pair) {
+                    let (a, b) = rows.split_at(row.min(rows.len()));
+                    if b.is_empty() {
+                        next.extend_from_slice(a); // the unpaired last row
+                    } else {
+                        next.extend(a.iter().zip(b).map(|(x, y)| *x.max(y)));
+                    }
+                }
+                out.push(&self.rt, &next)?;
+                at = end;
+            }
+            out.commit(&self.rt)
+        })();
+        if let Err(e) = built {
+            out.abort(&self.rt);
+            return Err(e);
+        }
+        Ok(())
     }
 
     /// Leaves nothing of the open writers in the store.
@@ -304,8 +361,9 @@ mod tests {
     /// Truth: [`whole_signal_pyramid`]. Fed in batches of every kind (single samples,
     /// pieces shorter than a hop or a window, large batches), for recordings shorter
     /// than a window, of one, two and odd or even numbers of frames, and long enough
-    /// for five levels, the stored levels are those bytes exactly, and no other blob
-    /// is left under the prefix.
+    /// for five and seven levels (levels above the streamed ones built from a stored
+    /// one), the stored levels are those bytes exactly, and no other blob is left
+    /// under the prefix.
     #[test]
     fn the_streamed_pyramid_is_the_whole_signals() {
         let rt = tokio::runtime::Builder::new_multi_thread()
@@ -330,6 +388,7 @@ mod tests {
             w + 511 * hop + 17,
             w + 1100 * hop,
             w + 5000 * hop + 3,
+            w + 20_001 * hop,
         ] {
             let x = test_signal(len);
             let want = whole_signal_pyramid(&x, &stft);
