@@ -440,7 +440,8 @@ impl<T: Sample> Stft<T> {
     ///
     /// Frames are transformed in pairs, (0, 1), (2, 3), … of `x` (an odd last one
     /// alone), so pieces of a signal that start at its even frames give the powers of
-    /// the whole signal's spectrogram bit for bit.
+    /// the whole signal's spectrogram bit for bit. A non-finite sample spoils both
+    /// frames of its pair.
     pub fn frames_power_into(
         &self,
         x: &[T],
