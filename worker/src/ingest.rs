@@ -255,7 +255,6 @@ const BATCH_SAMPLES: usize = 1 << 16;
 /// while the validating thread decodes and hashes the WAV: the STFT, by far the
 /// largest cost, spreads over the cores.
 struct ChannelConv {
-    rt: Handle,
     at: ChannelBlobs,
     samples: Out,
     env1: Out,
@@ -350,7 +349,6 @@ impl ChannelConv {
             env_high: Vec::new(),
             envelope: EnvelopeBuilder::new(),
             spectro: SpectroStream::new(at.clone(), stft)?,
-            rt: at.rt.clone(),
             at,
         })
     }
@@ -376,7 +374,7 @@ impl ChannelConv {
     }
 
     fn push(&mut self, samples: &[f32]) -> io::Result<()> {
-        let rt = &self.rt;
+        let rt = &self.at.rt;
         let out = &mut self.samples;
         // The blob is little-endian f32: on a little-endian machine the samples' own
         // bytes, handed straight to the writer (a batch is a whole write); elsewhere
@@ -400,7 +398,7 @@ impl ChannelConv {
 
     /// Commits every blob of the channel.
     fn finish(mut self) -> io::Result<(u32, u32)> {
-        let rt = self.rt.clone();
+        let rt = self.at.rt.clone();
         let (env1, env_high) = (&mut self.env1, &mut self.env_high);
         let mut emit = |level: u32, mm: MinMax| emit_envelope(&rt, env1, env_high, level, mm);
         let n = std::mem::take(&mut self.envelope).finish(&mut emit)?;
@@ -419,7 +417,7 @@ impl ChannelConv {
     /// Leaves nothing of the open writers in the store.
     fn abort(self) {
         for out in [self.samples, self.env1] {
-            out.abort(&self.rt);
+            out.abort(&self.at.rt);
         }
         self.spectro.abort();
     }

@@ -57,7 +57,6 @@ impl Level {
 }
 
 pub(super) struct SpectroStream {
-    rt: Handle,
     at: ChannelBlobs,
     stft: Arc<Stft<f32>>,
     scratch: StftScratch<f32>,
@@ -114,7 +113,6 @@ impl SpectroStream {
         Ok(Self {
             group_max: vec![0.0; stft.n_bins()],
             scratch: stft.make_scratch(),
-            rt: at.rt.clone(),
             at,
             stft,
             pending: Vec::new(),
@@ -130,7 +128,7 @@ impl SpectroStream {
     /// folds them into level-0 rows. The samples' finiteness is the validating thread's
     /// to judge, so it is not checked here.
     fn transform(&mut self, x: &[f32]) -> io::Result<()> {
-        let (nb, rt) = (self.stft.n_bins(), &self.rt);
+        let (nb, rt) = (self.stft.n_bins(), &self.at.rt);
         let n = self.stft.n_frames(x.len());
         self.power.resize(n * nb, 0.0);
         self.stft
@@ -162,7 +160,7 @@ impl SpectroStream {
             if level.out.is_none() && level.held.len() >= WRITE_CHUNK {
                 let key = layout::spectro_key(&self.at.prefix, self.at.ch, k as u32);
                 let mut out = self.at.open(&key, ROWS_CHUNK)?;
-                out.push(&self.rt, &std::mem::take(&mut level.held))?;
+                out.push(&self.at.rt, &std::mem::take(&mut level.held))?;
                 level.out = Some(out);
             }
         }
@@ -216,7 +214,12 @@ impl SpectroStream {
             self.transform(&last)?;
         }
         if self.in_group > 0 {
-            add_row(&mut self.levels, &self.rt, 0, quantize_row(&self.group_max))?;
+            add_row(
+                &mut self.levels,
+                &self.at.rt,
+                0,
+                quantize_row(&self.group_max),
+            )?;
         }
         let want = layout::n_levels(self.frames, layout::BASE_FRAMES).max(1) as usize;
         let streamed = want.min(STREAMED_LEVELS);
@@ -225,16 +228,17 @@ impl SpectroStream {
         // stored, and the levels above are built from it.
         for k in 1..streamed {
             if let Some(row) = self.levels.get_mut(k).and_then(|l| l.unpaired.take()) {
-                add_row(&mut self.levels, &self.rt, k, row)?;
+                add_row(&mut self.levels, &self.at.rt, k, row)?;
             }
         }
         for (k, level) in self.levels.iter_mut().enumerate().take(streamed) {
             match &mut level.out {
-                Some(out) => out.commit(&self.rt)?,
+                Some(out) => out.commit(&self.at.rt)?,
                 None => {
                     let key = layout::spectro_key(&self.at.prefix, self.at.ch, k as u32);
                     let rows = bytes::Bytes::from(std::mem::take(&mut level.held));
-                    self.rt
+                    self.at
+                        .rt
                         .block_on(self.at.blobs.put(&key, rows))
                         .map_err(io::Error::other)?;
                 }
@@ -261,6 +265,7 @@ impl SpectroStream {
             while at < len {
                 let end = (at + step as u64).min(len);
                 let bytes = self
+                    .at
                     .rt
                     .block_on(self.at.blobs.get_range_uncached(&below, at..end))
                     .map_err(io::Error::other)?;
@@ -273,13 +278,13 @@ impl SpectroStream {
                         next.extend(a.iter().zip(b).map(|(x, y)| *x.max(y)));
                     }
                 }
-                out.push(&self.rt, &next)?;
+                out.push(&self.at.rt, &next)?;
                 at = end;
             }
-            out.commit(&self.rt)
+            out.commit(&self.at.rt)
         })();
         if let Err(e) = built {
-            out.abort(&self.rt);
+            out.abort(&self.at.rt);
             return Err(e);
         }
         Ok(())
@@ -289,7 +294,7 @@ impl SpectroStream {
     pub(super) fn abort(self) {
         for level in self.levels {
             if let Some(out) = level.out {
-                out.abort(&self.rt);
+                out.abort(&self.at.rt);
             }
         }
     }
