@@ -113,7 +113,13 @@ async fn two_gigabyte_upload_keeps_the_server_under_200_mb() {
     let bin = squatwatch();
     let db = db::testing::TestDb::new().await.expect("test database");
     let dir = tempfile::tempdir().expect("tempdir");
-    let port = 21_000 + (std::process::id() % 20_000) as u16;
+    // A port the system has just handed out, not one derived from the pid: that range
+    // overlaps the ephemeral ports other tests' connections use.
+    let port = std::net::TcpListener::bind(("127.0.0.1", 0))
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("free port");
+    let log_path = dir.path().join("serve.log");
     let common = |cmd: &str| {
         let mut c = Command::new(&bin);
         c.arg(cmd)
@@ -124,10 +130,10 @@ async fn two_gigabyte_upload_keeps_the_server_under_200_mb() {
             .arg("--data-dir")
             .arg(dir.path())
             .stdout(Stdio::null())
-            .stderr(Stdio::null());
+            .stderr(std::fs::File::create(&log_path).expect("serve log"));
         c
     };
-    let server = Kill(
+    let mut server = Kill(
         common("serve")
             .arg("--bind")
             .arg(format!("127.0.0.1:{port}"))
@@ -136,9 +142,14 @@ async fn two_gigabyte_upload_keeps_the_server_under_200_mb() {
     );
     let start = Instant::now();
     while TcpStream::connect(("127.0.0.1", port)).is_err() {
+        let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
+        if let Ok(Some(status)) = server.0.try_wait() {
+            panic!("server exited ({status}) before listening:\n{}", log());
+        }
         assert!(
-            start.elapsed() < Duration::from_secs(30),
-            "server did not start"
+            start.elapsed() < Duration::from_secs(60),
+            "server did not listen within 60 s:\n{}",
+            log()
         );
         std::thread::sleep(Duration::from_millis(100));
     }
