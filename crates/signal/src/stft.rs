@@ -412,15 +412,21 @@ impl<T: Sample> Stft<T> {
         Ok(())
     }
 
-    fn check_signal(&self, x: &[T]) -> Result<usize, SignalError> {
+    /// The frame count of `x`, which must hold at least one window.
+    fn check_len(&self, x: &[T]) -> Result<usize, SignalError> {
         if x.len() < self.params.window_len {
             return Err(SignalError::TooShort {
                 len: x.len(),
                 window_len: self.params.window_len,
             });
         }
-        check_finite(x)?;
         Ok(self.n_frames(x.len()))
+    }
+
+    fn check_signal(&self, x: &[T]) -> Result<usize, SignalError> {
+        let n_frames = self.check_len(x)?;
+        check_finite(x)?;
+        Ok(n_frames)
     }
 
     /// Spectrogram of `x` into `out` (`n_frames(x.len()) · n_bins` values),
@@ -448,13 +454,7 @@ impl<T: Sample> Stft<T> {
         out: &mut [T],
         scratch: &mut StftScratch<T>,
     ) -> Result<usize, SignalError> {
-        if x.len() < self.params.window_len {
-            return Err(SignalError::TooShort {
-                len: x.len(),
-                window_len: self.params.window_len,
-            });
-        }
-        let n_frames = self.n_frames(x.len());
+        let n_frames = self.check_len(x)?;
         expect_len("out", out.len(), n_frames * self.n_bins)?;
         self.frames_into(x, 0, out, scratch)?;
         Ok(n_frames)
@@ -508,12 +508,7 @@ impl<T: Sample> Stft<T> {
     /// `n_frames(x.len()) · n_bins` values (reused across channels, so no
     /// page faults of a fresh allocation per call). Returns `n_frames`.
     pub fn spectrogram_par_into(&self, x: &[T], out: &mut [T]) -> Result<usize, SignalError> {
-        if x.len() < self.params.window_len {
-            return Err(SignalError::TooShort {
-                len: x.len(),
-                window_len: self.params.window_len,
-            });
-        }
+        let n_frames = self.check_len(x)?;
         if let Some(index) = x
             .par_chunks(1 << 16)
             .enumerate()
@@ -527,7 +522,6 @@ impl<T: Sample> Stft<T> {
         {
             return Err(SignalError::NonFinite { index });
         }
-        let n_frames = self.n_frames(x.len());
         expect_len("out", out.len(), n_frames * self.n_bins)?;
         out.par_chunks_mut(FRAMES_PER_TASK * self.n_bins)
             .enumerate()

@@ -37,6 +37,7 @@ const STREAMED_LEVELS: usize = 4;
 const LEVEL_READ_CHUNK: usize = 4 << 20;
 
 /// A level of the pyramid.
+#[derive(Default)]
 struct Level {
     /// Its blob, once the level is known to be needed and has filled a write chunk.
     out: Option<Out>,
@@ -44,16 +45,6 @@ struct Level {
     held: Vec<u8>,
     /// A row of the level below waiting for its partner.
     unpaired: Option<Vec<u8>>,
-}
-
-impl Level {
-    fn new() -> Self {
-        Self {
-            out: None,
-            held: Vec::new(),
-            unpaired: None,
-        }
-    }
 }
 
 pub(super) struct SpectroStream {
@@ -94,7 +85,7 @@ fn add_row(levels: &mut Vec<Level>, rt: &Handle, k: usize, row: Vec<u8>) -> io::
         return Ok(());
     }
     if levels.len() == k + 1 {
-        levels.push(Level::new());
+        levels.push(Level::default());
     }
     match levels[k + 1].unpaired.take() {
         None => levels[k + 1].unpaired = Some(row),
@@ -120,7 +111,7 @@ impl SpectroStream {
             power: Vec::new(),
             in_group: 0,
             frames: 0,
-            levels: vec![Level::new()],
+            levels: vec![Level::default()],
         })
     }
 
