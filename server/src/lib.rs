@@ -70,6 +70,7 @@ impl AppState {
         uploads::delete,
         uploads::create_bundle,
         uploads::get_bundle,
+        uploads::seal_bundle,
         trips::list_trips,
         tiles::get_trip,
         tiles::tile,
@@ -81,6 +82,7 @@ impl AppState {
         jobs::JobView,
         jobs::CancelView,
         uploads::NewBundle,
+        uploads::SealBundle,
         uploads::BundleView,
         trips::TripList,
         trips::TripListItem,
@@ -116,6 +118,10 @@ pub fn router(state: AppState) -> Router {
         )
         .route("/bundles", axum::routing::post(uploads::create_bundle))
         .route("/bundles/{id}", get(uploads::get_bundle))
+        .route(
+            "/bundles/{id}/seal",
+            axum::routing::post(uploads::seal_bundle),
+        )
         .route("/trips", get(trips::list_trips))
         .route("/trips/{trip}", get(tiles::get_trip))
         .route(

@@ -12,6 +12,9 @@
 //! * `POST /api/v1/bundles`, `GET /api/v1/bundles/{id}` — a bundle from complete
 //!   uploads (optionally with the client's whole-file SHA-256s, checked); validated by
 //!   the `ingest` job; the verdict as problem+json.
+//! * An *open* bundle (`"open": true`) names uploads still arriving: its ingest starts
+//!   at once and follows them; `POST /api/v1/bundles/{id}/seal` closes it with the
+//!   client's digests once every byte is in (the checks of creation, run then).
 //!
 //! Whole-file SHA-256: the running hasher of each upload is kept in memory beside its
 //! offset; when the last chunk arrives and the cached state matches the stored offset,
@@ -469,10 +472,15 @@ pub async fn patch(
         }
     };
     let u = load(&state, id).await?;
-    if u.bundle_id.is_some() {
-        return Err(UploadError::Locked(format!(
-            "upload {id} belongs to a bundle"
-        )));
+    if let Some(bundle_id) = u.bundle_id {
+        let open = trips::get_bundle(&state.pool, bundle_id)
+            .await?
+            .is_some_and(|b| b.is_open() && !b.state.is_final());
+        if !open {
+            return Err(UploadError::Locked(format!(
+                "upload {id} belongs to bundle {bundle_id}, which is sealed"
+            )));
+        }
     }
     if offset != u.offset {
         return Err(UploadError::Offset(format!(
@@ -624,6 +632,25 @@ async fn whole_digest(
     let got = hex::encode(digest);
     if let Some(expected) = &u.sha256
         && &got != expected
+        && let Some(bundle_id) = u.bundle_id
+    {
+        // A bundled upload is never reset (its ingest may be following it): the file
+        // cannot be completed, so its open bundle is rejected.
+        let issue = bundle::Issue::new(
+            u.filename.as_str(),
+            bundle::Location::File,
+            bundle::Reason::DigestMismatch {
+                received: got.clone(),
+                claimed: expected.clone(),
+            },
+        );
+        reject_open_bundle(state, bundle_id, &[issue]).await?;
+        return Err(UploadError::Checksum(format!(
+            "file SHA-256 {got} does not match metadata sha256 {expected}; bundle {bundle_id} was rejected"
+        )));
+    }
+    if let Some(expected) = &u.sha256
+        && &got != expected
     {
         for k in trips::reset_upload(&state.pool, u.id).await? {
             state.blobs.delete(&k).await?;
@@ -673,6 +700,23 @@ pub async fn delete(
 /// Deletes a few expired uploads (tus expiration); run on creation so no extra
 /// process is needed.
 async fn sweep_expired(state: &AppState) {
+    match trips::expired_open_bundles(&state.pool, 16).await {
+        Ok(expired) => {
+            for (bundle_id, filename, expired_at) in expired {
+                let issue = bundle::Issue::new(
+                    filename,
+                    bundle::Location::File,
+                    bundle::Reason::NotSealed {
+                        expired_at: expired_at.to_rfc3339(),
+                    },
+                );
+                if let Err(e) = reject_open_bundle(state, bundle_id, &[issue]).await {
+                    tracing::warn!(bundle_id, error = %e, "rejecting an expired open bundle");
+                }
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "sweeping expired open bundles"),
+    }
     match trips::take_expired_uploads(&state.pool, 16).await {
         Ok(keys) => {
             for k in keys {
@@ -695,6 +739,23 @@ pub struct NewBundle {
     /// The client's whole-file SHA-256 (hex) of any of these uploads, by upload id,
     /// for a client that hashed while sending instead of declaring the digest at
     /// creation: each must equal the digest the server computed over the stored bytes.
+    /// In an open bundle, only of uploads already complete; the rest go with the seal.
+    #[serde(default)]
+    pub sha256: BTreeMap<String, String>,
+    /// Create the bundle before its uploads are complete (separate files only, not a
+    /// `.tar`): the ingest starts at once and follows the files as they arrive; the
+    /// client seals the bundle (`POST /api/v1/bundles/{id}/seal`) after the last byte.
+    #[serde(default)]
+    pub open: bool,
+}
+
+/// `POST /api/v1/bundles/{id}/seal` body.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SealBundle {
+    /// The client's whole-file SHA-256 (hex) of any of the bundle's uploads, by upload
+    /// id: each must equal the digest the server computed over the stored bytes, or the
+    /// bundle is rejected.
     #[serde(default)]
     pub sha256: BTreeMap<String, String>,
 }
@@ -705,6 +766,8 @@ pub struct BundleView {
     pub id: i64,
     /// queued, validating, accepted, duplicate or rejected.
     pub state: String,
+    /// Not sealed yet: its uploads still take bytes (an open bundle).
+    pub open: bool,
     pub job_id: Option<i64>,
     /// The trip created (accepted) or the existing one (duplicate).
     pub trip_id: Option<i64>,
@@ -804,6 +867,7 @@ async fn view(state: &AppState, b: trips::BundleRecord) -> Result<BundleView, Ap
     Ok(BundleView {
         id: b.id,
         state: bundle_state_name(b.state).into(),
+        open: b.is_open(),
         job_id: b.job_id,
         trip_id: b.trip_id,
         digest: b.digest,
@@ -880,7 +944,7 @@ pub async fn create_bundle(
                 location: loc,
                 reason: format!("upload {id} not found"),
             }),
-            Some(u) if u.completed_at.is_none() => errors.push(ProblemItem {
+            Some(u) if u.completed_at.is_none() && !req.open => errors.push(ProblemItem {
                 location: loc,
                 reason: format!(
                     "upload {id} is incomplete ({} of {} bytes)",
@@ -893,8 +957,15 @@ pub async fn create_bundle(
             }),
             Some(u) => {
                 if let Some(claimed) = req.sha256.get(raw) {
-                    let claimed = claimed.to_ascii_lowercase();
-                    if u.sha256.as_deref() != Some(claimed.as_str()) {
+                    if u.completed_at.is_none() {
+                        errors.push(ProblemItem {
+                            location: format!("sha256.{raw}"),
+                            reason: format!(
+                                "{}: the upload is incomplete; give its SHA-256 with the seal",
+                                u.filename
+                            ),
+                        });
+                    } else if let Some(claimed) = differing_claim(&u, claimed) {
                         errors.push(ProblemItem {
                             location: format!("sha256.{raw}"),
                             reason: format!(
@@ -933,6 +1004,13 @@ pub async fn create_bundle(
             location: "uploads".into(),
             reason: "a .tar upload is the whole bundle: name it alone".into(),
         });
+    } else if tars > 0 && req.open {
+        errors.push(ProblemItem {
+            location: "open".into(),
+            reason: "an open bundle is of separate files: a .tar is indexed whole before \
+                     any file in it can be read, so create its bundle once it is complete"
+                .into(),
+        });
     }
     let mut seen = std::collections::HashSet::new();
     for p in &parts {
@@ -950,7 +1028,7 @@ pub async fn create_bundle(
         });
     }
     let mut tx = state.pool.begin().await.map_err(db::DbError::from)?;
-    let bundle_id = match trips::create_bundle(&mut tx, &parts).await? {
+    let bundle_id = match trips::create_bundle(&mut tx, &parts, req.open).await? {
         BundleClaim::Created { bundle_id } => bundle_id,
         BundleClaim::Unavailable { upload_ids } => {
             return Err(ApiError::Conflict(format!(
@@ -968,40 +1046,246 @@ pub async fn create_bundle(
         None => None,
     };
     if let Some((digest, trip_id)) = known {
-        // The same files as an accepted trip: decided without an ingest; the cleanup
-        // job deletes the uploads, as after any verdict.
-        trips::finish_bundle(
-            &mut tx,
-            bundle_id,
-            trips::BundleState::Duplicate,
-            Some(&digest),
-            Some(trip_id),
-            &serde_json::json!([]),
-        )
-        .await?;
-        let cleanup = db::queue::NewJob::new(
-            "ingest_cleanup",
-            serde_json::json!({ "bundle_id": bundle_id }),
-        )
-        .unique_key(format!("ingest_cleanup:{bundle_id}"));
-        db::queue::enqueue(&mut tx, &cleanup).await?;
+        finish_duplicate(&mut tx, bundle_id, &digest, trip_id).await?;
     } else {
-        let job = db::queue::NewJob::new("ingest", serde_json::json!({ "bundle_id": bundle_id }))
-            .unique_key(format!("ingest:{bundle_id}"))
-            .max_attempts(3);
-        let job_id = db::queue::enqueue(&mut tx, &job).await?;
-        trips::set_bundle_job(&mut tx, bundle_id, job_id).await?;
+        // An open bundle's ingest starts now and follows its uploads.
+        trips::enqueue_ingest(&mut tx, bundle_id, format!("ingest:{bundle_id}")).await?;
     }
     tx.commit().await.map_err(db::DbError::from)?;
-    let b = trips::get_bundle(&state.pool, bundle_id)
-        .await?
-        .ok_or_else(|| ApiError::not_found(format!("bundle {bundle_id}")))?;
-    let v = view(&state, b).await?;
-    let mut r = (StatusCode::ACCEPTED, Json(v)).into_response();
+    let mut r = accepted_view(&state, bundle_id).await?;
     if let Ok(l) = HeaderValue::from_str(&format!("/api/v1/bundles/{bundle_id}")) {
         r.headers_mut().insert(header::LOCATION, l);
     }
     Ok(r)
+}
+
+/// 202 with the bundle as it now stands.
+async fn accepted_view(state: &AppState, bundle_id: i64) -> Result<Response, ApiError> {
+    let b = trips::get_bundle(&state.pool, bundle_id)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("bundle {bundle_id}")))?;
+    Ok((StatusCode::ACCEPTED, Json(view(state, b).await?)).into_response())
+}
+
+/// The client's claimed SHA-256 of a complete upload, lowercased, when it is not the
+/// digest the server computed over the stored bytes.
+fn differing_claim(u: &trips::UploadRecord, claimed: &str) -> Option<String> {
+    let claimed = claimed.to_ascii_lowercase();
+    (u.sha256.as_deref() != Some(claimed.as_str())).then_some(claimed)
+}
+
+/// Queues the deletion of the bundle's uploads, as after any verdict.
+async fn enqueue_cleanup(tx: &mut db::PgConnection, bundle_id: i64) -> Result<(), db::DbError> {
+    let cleanup = db::queue::NewJob::new(
+        "ingest_cleanup",
+        serde_json::json!({ "bundle_id": bundle_id }),
+    )
+    .unique_key(format!("ingest_cleanup:{bundle_id}"));
+    db::queue::enqueue(tx, &cleanup).await?;
+    Ok(())
+}
+
+/// The same files as an accepted trip: decided without an ingest.
+async fn finish_duplicate(
+    tx: &mut db::PgConnection,
+    bundle_id: i64,
+    digest: &str,
+    trip_id: i64,
+) -> Result<(), db::DbError> {
+    trips::finish_bundle(
+        tx,
+        bundle_id,
+        trips::BundleState::Duplicate,
+        Some(digest),
+        Some(trip_id),
+        &serde_json::json!([]),
+    )
+    .await?;
+    enqueue_cleanup(tx, bundle_id).await
+}
+
+/// Rejects a bundle (its row locked) with these findings, in the caller's transaction.
+async fn reject_locked(
+    tx: &mut db::PgConnection,
+    bundle_id: i64,
+    issues: &[bundle::Issue],
+) -> Result<(), db::DbError> {
+    let errors =
+        serde_json::to_value(issues).map_err(|e| db::DbError::Invalid(format!("issues: {e}")))?;
+    trips::finish_bundle(
+        tx,
+        bundle_id,
+        trips::BundleState::Rejected,
+        None,
+        None,
+        &errors,
+    )
+    .await?;
+    enqueue_cleanup(tx, bundle_id).await
+}
+
+/// Rejects an open bundle that can no longer be sealed as sent. The ingest that
+/// follows it is asked to stop; the cleanup job deletes the uploads. No-op (`false`)
+/// when the bundle was sealed or decided meanwhile.
+async fn reject_open_bundle(
+    state: &AppState,
+    bundle_id: i64,
+    issues: &[bundle::Issue],
+) -> Result<bool, ApiError> {
+    let mut tx = state.pool.begin().await.map_err(db::DbError::from)?;
+    let Some(b) = trips::lock_bundle(&mut tx, bundle_id).await? else {
+        return Ok(false);
+    };
+    if !b.is_open() || b.state.is_final() {
+        return Ok(false);
+    }
+    reject_locked(&mut tx, bundle_id, issues).await?;
+    tx.commit().await.map_err(db::DbError::from)?;
+    stop_ingest(state, b.job_id).await;
+    Ok(true)
+}
+
+/// Asks a bundle's running ingest to stop (the bundle was decided without it). Best
+/// effort: the job also stops when it next looks at the bundle.
+async fn stop_ingest(state: &AppState, job_id: Option<i64>) {
+    if let Some(j) = job_id
+        && let Err(e) = db::queue::cancel(&state.pool, j).await
+    {
+        tracing::warn!(job_id = j, error = %e, "cancelling a decided bundle's ingest");
+    }
+}
+
+/// Seals an open bundle once every byte of its uploads is in: the client's digests
+/// are checked (a mismatch rejects the bundle: 422 with every finding), a bundle with
+/// the files of an existing trip is a duplicate at once, and otherwise the ingest that
+/// followed the uploads commits its verdict, or one is queued if none follows. Sealing
+/// a sealed or decided bundle again answers its state (a retry after a lost answer).
+#[utoipa::path(post, path = "/api/v1/bundles/{id}/seal", params(("id" = i64, Path)), request_body = SealBundle, responses(
+    (status = 202, body = BundleView),
+    (status = 400, body = Problem, content_type = "application/problem+json"),
+    (status = 404, body = Problem, content_type = "application/problem+json"),
+    (status = 409, body = Problem, content_type = "application/problem+json"),
+    (status = 422, body = Problem, content_type = "application/problem+json"),
+))]
+pub async fn seal_bundle(
+    State(state): State<AppState>,
+    Path(raw): Path<String>,
+    body: axum::extract::Json<Value>,
+) -> Result<Response, ApiError> {
+    let id = parse_bundle_id(&raw)?;
+    let req: SealBundle = serde_json::from_value(body.0).map_err(|e| ApiError::BadRequest {
+        detail: format!("body: {e}"),
+        errors: vec![ProblemItem {
+            location: "body".into(),
+            reason: e.to_string(),
+        }],
+    })?;
+    let mut tx = state.pool.begin().await.map_err(db::DbError::from)?;
+    let b = trips::lock_bundle(&mut tx, id)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("bundle {id}")))?;
+    if !b.is_open() || b.state.is_final() {
+        drop(tx);
+        return accepted_view(&state, id).await;
+    }
+    let parts = b.part_list()?;
+    let unknown: Vec<ProblemItem> = req
+        .sha256
+        .keys()
+        .filter(|k| !parts.iter().any(|p| p.upload_id.to_string() == **k))
+        .map(|k| ProblemItem {
+            location: format!("sha256.{k}"),
+            reason: "not one of the bundle's uploads".into(),
+        })
+        .collect();
+    if !unknown.is_empty() {
+        return Err(ApiError::BadRequest {
+            detail: format!("{} digest(s) for uploads not in bundle {id}", unknown.len()),
+            errors: unknown,
+        });
+    }
+    let (mut incomplete, mut mismatches, mut shas) = (Vec::new(), Vec::new(), Vec::new());
+    for p in &parts {
+        // Bound uploads are not swept, so each row is there.
+        let u = trips::get_upload(&mut *tx, p.upload_id)
+            .await?
+            .ok_or_else(|| ApiError::not_found(format!("upload {}", p.upload_id)))?;
+        if u.completed_at.is_none() {
+            incomplete.push(format!(
+                "{} ({} of {} bytes)",
+                u.filename, u.offset, u.length
+            ));
+            continue;
+        }
+        if let Some(claimed) = req.sha256.get(&p.upload_id.to_string())
+            && let Some(claimed) = differing_claim(&u, claimed)
+        {
+            mismatches.push(bundle::Issue::new(
+                u.filename.as_str(),
+                bundle::Location::File,
+                bundle::Reason::DigestMismatch {
+                    received: u.sha256.clone().unwrap_or_default(),
+                    claimed,
+                },
+            ));
+        }
+        shas.push(u.sha256);
+    }
+    if !incomplete.is_empty() {
+        return Err(ApiError::Conflict(format!(
+            "bundle {id} stays open: not every upload is complete: {}",
+            incomplete.join(", ")
+        )));
+    }
+    if !mismatches.is_empty() {
+        reject_locked(&mut tx, id, &mismatches).await?;
+        tx.commit().await.map_err(db::DbError::from)?;
+        stop_ingest(&state, b.job_id).await;
+        let items = mismatches
+            .iter()
+            .filter_map(|i| serde_json::to_value(i).ok())
+            .map(|v| issue_item(&v))
+            .collect();
+        return Ok(problem_response(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "bundle-rejected",
+            Some(format!(
+                "bundle {id} rejected with {} error(s)",
+                mismatches.len()
+            )),
+            items,
+        ));
+    }
+    trips::seal_bundle(&mut tx, id).await?;
+    let known = match early_digest(&parts, &shas) {
+        Some(d) => trips::trip_by_digest(&mut *tx, &d).await?.map(|t| (d, t)),
+        None => None,
+    };
+    if let Some((digest, trip_id)) = &known {
+        finish_duplicate(&mut tx, id, digest, *trip_id).await?;
+    } else if b.job_id.is_none() {
+        // The ingest that followed the uploads stopped (they stalled): a fresh one
+        // reads them whole.
+        trips::enqueue_ingest(&mut tx, id, format!("ingest:{id}:sealed")).await?;
+    }
+    tx.commit().await.map_err(db::DbError::from)?;
+    if known.is_some() {
+        stop_ingest(&state, b.job_id).await;
+    }
+    accepted_view(&state, id).await
+}
+
+fn parse_bundle_id(raw: &str) -> Result<i64, ApiError> {
+    raw.parse::<i64>()
+        .ok()
+        .filter(|i| *i > 0)
+        .ok_or_else(|| ApiError::BadRequest {
+            detail: format!("bundle id {raw:?} is not a positive integer"),
+            errors: vec![ProblemItem {
+                location: "path.id".into(),
+                reason: "not a positive integer".into(),
+            }],
+        })
 }
 
 /// A bundle's state, progress, trip id or rejection (problem+json).
@@ -1013,17 +1297,7 @@ pub async fn get_bundle(
     State(state): State<AppState>,
     Path(raw): Path<String>,
 ) -> Result<Json<BundleView>, ApiError> {
-    let id = raw
-        .parse::<i64>()
-        .ok()
-        .filter(|i| *i > 0)
-        .ok_or_else(|| ApiError::BadRequest {
-            detail: format!("bundle id {raw:?} is not a positive integer"),
-            errors: vec![ProblemItem {
-                location: "path.id".into(),
-                reason: "not a positive integer".into(),
-            }],
-        })?;
+    let id = parse_bundle_id(&raw)?;
     let b = trips::get_bundle(&state.pool, id)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("bundle {id}")))?;

@@ -44,14 +44,38 @@ mod support {
 
         /// An in-process worker on the app's database and blob folder.
         pub async fn start_worker(&mut self) {
+            let lease = worker::WorkerConfig::default().lease;
+            self.start_worker_with(worker::Registry::standard(), lease)
+                .await;
+        }
+
+        /// The server and a worker whose ingest gives up following an open bundle
+        /// after `stall` without a new byte, on a 3 s lease (a cancellation reaches a
+        /// running job within a second).
+        pub async fn with_follow_stall(stall: Duration) -> Self {
+            let mut app = Self::without_worker().await;
+            let mut registry = worker::Registry::standard();
+            registry.register(
+                worker::ingest::INGEST_KIND,
+                worker::ingest::Ingest {
+                    follow_stall: stall,
+                },
+            );
+            app.start_worker_with(registry, Duration::from_secs(3))
+                .await;
+            app
+        }
+
+        pub async fn start_worker_with(&mut self, registry: worker::Registry, lease: Duration) {
             let worker = worker::Worker::start(
                 self.db.pool.clone(),
                 Some(blob_store(&self.dir)),
-                worker::Registry::standard(),
+                registry,
                 worker::WorkerConfig {
                     poll_interval: Duration::from_millis(50),
                     rescue_interval: Duration::from_millis(200),
                     concurrency: 2,
+                    lease,
                     ..Default::default()
                 },
             )
@@ -176,6 +200,30 @@ mod support {
             v
         }
 
+        /// `POST` of a JSON body; the status and the answer.
+        pub async fn post_json(&self, uri: &str, body: &Value) -> (StatusCode, Value) {
+            self.json(
+                Request::post(uri)
+                    .header("content-type", "application/json")
+                    .body(Body::from(body.to_string()))
+                    .expect("request"),
+            )
+            .await
+        }
+
+        /// The bundle as `GET /api/v1/bundles/{id}` shows it.
+        pub async fn bundle(&self, id: i64) -> Value {
+            let (status, v) = self
+                .json(
+                    Request::get(format!("/api/v1/bundles/{id}"))
+                        .body(Body::empty())
+                        .expect("request"),
+                )
+                .await;
+            assert_eq!(status, StatusCode::OK, "{v}");
+            v
+        }
+
         /// Polls the bundle until its verdict and the cleanup of its uploads.
         pub async fn verdict(&self, id: i64) -> Value {
             for _ in 0..600 {
@@ -284,6 +332,8 @@ mod support {
 mod bundles;
 #[path = "ingest/crash.rs"]
 mod crash;
+#[path = "ingest/open.rs"]
+mod open;
 #[path = "ingest/rss.rs"]
 mod rss;
 #[path = "ingest/tiles.rs"]

@@ -78,7 +78,8 @@ fn files_of(path: &Path) -> anyhow::Result<Vec<(String, PathBuf)>> {
             out.push((name, e.path()));
         }
     }
-    out.sort();
+    // The small files first: an open bundle's ingest reads trip.json before the WAVs.
+    out.sort_by_key(|(name, _)| (name.ends_with(".wav"), name.clone()));
     if out.is_empty() {
         bail!(
             "{}: no bundle files (trip.json, position.csv, aba*.wav)",
@@ -370,6 +371,79 @@ fn poll_interval(waited: Duration) -> Duration {
     (waited / 100).clamp(Duration::from_millis(10), Duration::from_secs(1))
 }
 
+/// A client error from bundle creation or sealing: the bundle as sent is refused
+/// (a digest mismatch, an expired upload), so the next run starts afresh.
+async fn refused(
+    c: &Client,
+    r: reqwest::Response,
+    urls: &[String],
+    state_file: &Path,
+    what: &str,
+) -> anyhow::Error {
+    let msg = problem_text(r).await;
+    for u in urls {
+        c.terminate(u).await;
+    }
+    let _ = std::fs::remove_file(state_file);
+    anyhow::anyhow!("{what}: {msg}")
+}
+
+/// Creates the bundle (`POST /api/v1/bundles` with `body`); returns its id.
+async fn post_bundle(
+    c: &Client,
+    urls: &[String],
+    state_file: &Path,
+    body: &serde_json::Value,
+) -> anyhow::Result<i64> {
+    let mut r = c.http.post(format!("{}/api/v1/bundles", c.base)).json(body);
+    if let Some(t) = &c.token {
+        r = r.bearer_auth(t);
+    }
+    let r = r.send().await?;
+    if r.status().is_client_error() {
+        return Err(refused(c, r, urls, state_file, "creating the bundle").await);
+    }
+    if r.status() != reqwest::StatusCode::ACCEPTED {
+        bail!("creating the bundle: {}", problem_text(r).await);
+    }
+    let v: serde_json::Value = r.json().await?;
+    v["id"].as_i64().context("no bundle id")
+}
+
+/// Seals an open bundle with the files' digests (again, harmlessly, after a rerun).
+async fn seal(
+    c: &Client,
+    bundle_id: i64,
+    digests: &serde_json::Map<String, serde_json::Value>,
+    urls: &[String],
+    state_file: &Path,
+) -> anyhow::Result<()> {
+    let url = format!("{}/api/v1/bundles/{bundle_id}/seal", c.base);
+    let mut tries = 0;
+    loop {
+        let mut r = c
+            .http
+            .post(&url)
+            .json(&serde_json::json!({ "sha256": digests }));
+        if let Some(t) = &c.token {
+            r = r.bearer_auth(t);
+        }
+        let e = match r.send().await {
+            Ok(r) if r.status() == reqwest::StatusCode::ACCEPTED => return Ok(()),
+            Ok(r) if r.status().is_client_error() => {
+                return Err(refused(c, r, urls, state_file, "sealing the bundle").await);
+            }
+            Ok(r) => anyhow::anyhow!("sealing the bundle: {}", problem_text(r).await),
+            Err(e) => e.into(),
+        };
+        tries += 1;
+        if tries > MAX_TRIES {
+            return Err(e.context(format!("giving up after {MAX_TRIES} retries")));
+        }
+        tokio::time::sleep(backoff(tries)).await;
+    }
+}
+
 /// Runs the upload; returns the trip id.
 pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
     let files = files_of(&args.bundle)?;
@@ -396,8 +470,8 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
     let bar = ProgressBar::new(total)
         .with_style(style)
         .with_message("uploading");
+    // Every upload is created first, so the bundle can name them all.
     let mut urls = Vec::new();
-    let mut digests = serde_json::Map::new();
     for ((name, path), len) in files.iter().zip(&sizes) {
         let st = stamp(path)?;
         let known = state
@@ -415,46 +489,47 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
                 u
             }
         };
-        let chunk_bytes = args.chunk_mb.max(1) << 20;
-        let sha256 =
-            send_file(&c, &url, path, *len, chunk_bytes, args.chunk_checksum, &bar).await?;
-        if let Some(id) = url.rsplit('/').next() {
-            digests.insert(id.to_owned(), sha256.into());
-        }
         urls.push(url);
+    }
+    let ids: Vec<String> = urls
+        .iter()
+        .filter_map(|u| u.rsplit('/').next().map(str::to_owned))
+        .collect();
+    let chunk_bytes = args.chunk_mb.max(1) << 20;
+    let mut digests = serde_json::Map::new();
+    // A folder's bundle is opened once its small files are in, and the server converts
+    // the WAVs as they arrive; a .tar is indexed whole before it can be read, so its
+    // bundle is created once it is complete.
+    let open = !files.iter().any(|(n, _)| n.ends_with(".tar"));
+    let mut bundle_id = state.bundle_id;
+    for (((name, path), len), (url, id)) in files.iter().zip(&sizes).zip(urls.iter().zip(&ids)) {
+        if open && bundle_id.is_none() && name.ends_with(".wav") {
+            let body = serde_json::json!({ "uploads": ids, "sha256": digests, "open": true });
+            let b = post_bundle(&c, &urls, &state_file, &body).await?;
+            state.bundle_id = Some(b);
+            save(&state_file, &state)?;
+            bundle_id = Some(b);
+        }
+        let sha256 = send_file(&c, url, path, *len, chunk_bytes, args.chunk_checksum, &bar).await?;
+        digests.insert(id.clone(), sha256.into());
     }
     bar.finish_with_message("uploaded");
 
-    let bundle_id = match state.bundle_id {
+    let bundle_id = match bundle_id {
+        Some(b) if open => {
+            seal(&c, b, &digests, &urls, &state_file).await?;
+            b
+        }
         Some(b) => b,
         None => {
-            let ids: Vec<&str> = urls.iter().filter_map(|u| u.rsplit('/').next()).collect();
-            let mut r = c
-                .http
-                .post(format!("{}/api/v1/bundles", c.base))
-                .json(&serde_json::json!({ "uploads": ids, "sha256": digests }));
-            if let Some(t) = &c.token {
-                r = r.bearer_auth(t);
-            }
-            let r = r.send().await?;
-            if r.status().is_client_error() {
-                // Refused as sent (a digest mismatch, an expired upload): start afresh
-                // on the next run.
-                let msg = problem_text(r).await;
-                for u in &urls {
-                    c.terminate(u).await;
-                }
-                let _ = std::fs::remove_file(&state_file);
-                bail!("creating the bundle: {msg}");
-            }
-            if r.status() != reqwest::StatusCode::ACCEPTED {
-                bail!("creating the bundle: {}", problem_text(r).await);
-            }
-            let v: serde_json::Value = r.json().await?;
-            let id = v["id"].as_i64().context("no bundle id")?;
-            state.bundle_id = Some(id);
+            let body = serde_json::json!({ "uploads": ids, "sha256": digests, "open": open });
+            let b = post_bundle(&c, &urls, &state_file, &body).await?;
+            state.bundle_id = Some(b);
             save(&state_file, &state)?;
-            id
+            if open {
+                seal(&c, b, &digests, &urls, &state_file).await?;
+            }
+            b
         }
     };
     eprintln!("bundle {bundle_id}: validating");

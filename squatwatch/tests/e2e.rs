@@ -459,6 +459,17 @@ fn saved_upload(state: &Path, file: &str) -> Option<String> {
     v["uploads"][file][1].as_str().map(str::to_owned)
 }
 
+/// The bundle id the CLI's state file holds (an open bundle, once the WAVs are being
+/// sent).
+fn saved_bundle(state: &Path) -> Option<i64> {
+    let entry = std::fs::read_dir(state)
+        .ok()?
+        .filter_map(Result::ok)
+        .find(|e| e.path().extension().is_some_and(|x| x == "json"))?;
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(entry.path()).ok()?).ok()?;
+    v["bundle_id"].as_i64()
+}
+
 /// The server's offset of an upload (tus `HEAD`); `None` once it is gone.
 fn upload_offset(addr: &str, url: &str) -> Option<u64> {
     let path = url.split_once(addr).map_or(url, |(_, p)| p);
@@ -478,8 +489,8 @@ fn upload_offset(addr: &str, url: &str) -> Option<u64> {
 /// Truth: the bundle's content digest computed here by the `bundle` crate, and the
 /// server's offsets. The depot CLI killed (SIGKILL) in the middle of the WAV resumes
 /// on its next run from the server's offset of the same upload (that upload becomes
-/// the trip's: it is cleaned up with the bundle), and the trip holds exactly the
-/// local files.
+/// the trip's: it is cleaned up with the bundle) and seals the bundle it had opened,
+/// whose ingest followed the upload; the trip holds exactly the local files.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_upload_cli_killed_mid_file_resumes_where_it_stopped() {
     let data = DataDir::new();
@@ -553,6 +564,7 @@ async fn the_upload_cli_killed_mid_file_resumes_where_it_stopped() {
         at_kill > 0 && at_kill < wav_len,
         "killed at {at_kill} of {wav_len}"
     );
+    let opened = saved_bundle(&state).expect("the bundle was opened before the WAV");
 
     let mut again = cli();
     let out = tokio::task::spawn_blocking(move || again.output().expect("upload again"))
@@ -572,6 +584,13 @@ async fn the_upload_cli_killed_mid_file_resumes_where_it_stopped() {
     let want = bundle::validate_bundle(&mut src.clone(), |_, _| Ok(())).expect("valid");
     assert_eq!(v["digest"].as_str(), Some(want.digest.as_str()), "{v}");
     assert_eq!(trips(&addr).len(), 1);
+    let (_, body) = http_get(&addr, &format!("/api/v1/bundles/{opened}")).expect("bundle");
+    let b: serde_json::Value = serde_json::from_str(&body).expect("json");
+    assert_eq!(
+        (b["state"].as_str(), b["trip_id"].as_i64()),
+        (Some("accepted"), Some(trip)),
+        "{b}"
+    );
     // The killed run's upload was continued, not replaced: it belongs to the bundle
     // and is removed with its other uploads once the verdict is in.
     let a = addr.clone();

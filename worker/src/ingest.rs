@@ -18,18 +18,21 @@
 
 use std::collections::BTreeMap;
 use std::io::{self, Read, Seek, SeekFrom};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, mpsc};
+use std::time::{Duration, Instant};
 
 use blob::{BlobStore, BlobWriter};
 use bundle::store::{EnvelopeBuilder, MinMax};
 use bundle::{BundleError, BundleSource, ValidatedBundle};
 use db::trips::{self, BundlePart, BundleState, UploadPart};
-use db::{DbError, PgConnection};
+use db::{DbError, PgConnection, PgPool};
 use futures_util::future::BoxFuture;
 use serde::Deserialize;
 use serde_json::{Value, json};
 use signal::{Stft, StftParams};
 use tokio::runtime::Handle;
+use uuid::Uuid;
 
 mod spectro;
 use spectro::SpectroStream;
@@ -38,12 +41,12 @@ use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler, Regis
 
 /// Registers `ingest` and `ingest_cleanup`.
 pub fn register(r: &mut Registry) {
-    r.register(INGEST_KIND, Ingest)
+    r.register(INGEST_KIND, Ingest::default())
         .register(CLEANUP_KIND, IngestCleanup);
 }
 
 /// Job kind that validates and converts a bundle.
-pub const INGEST_KIND: &str = "ingest";
+pub const INGEST_KIND: &str = trips::INGEST_JOB_KIND;
 /// Job kind that deletes a finished bundle's uploads (and a duplicate's recording).
 pub const CLEANUP_KIND: &str = "ingest_cleanup";
 
@@ -56,8 +59,28 @@ struct IngestArgs {
 }
 
 /// Validates and converts one bundle.
-#[derive(Debug)]
-pub struct Ingest;
+#[derive(Debug, Clone)]
+pub struct Ingest {
+    /// An open bundle's ingest follows its uploads while bytes keep arriving; after this
+    /// long without a new byte (or without the seal, once every byte was read) it stops
+    /// and leaves the bundle to the ingest its seal queues.
+    pub follow_stall: Duration,
+}
+
+impl Default for Ingest {
+    fn default() -> Self {
+        Self {
+            follow_stall: FOLLOW_STALL,
+        }
+    }
+}
+
+/// [`Ingest::follow_stall`] by default: longer than the depot CLI's first retries
+/// (1, 2, 4, 8, 16 s), so a dropped connection that comes back is still followed.
+pub const FOLLOW_STALL: Duration = Duration::from_secs(40);
+/// The pauses between looks at an upload still arriving: doubling from the first to
+/// the second (a 16 MiB part arrives every ~30 ms on loopback).
+const FOLLOW_POLL: (Duration, Duration) = (Duration::from_millis(2), Duration::from_millis(50));
 
 /// Deletes a finished bundle's uploads and, for a duplicate, its recording.
 #[derive(Debug)]
@@ -68,14 +91,33 @@ const READ_CHUNK: u64 = 8 << 20;
 /// Bytes buffered per output blob before a write.
 const WRITE_CHUNK: usize = 1 << 20;
 
+/// How a reader follows an upload still arriving (an open bundle's).
+#[derive(Clone)]
+struct Follow {
+    pool: PgPool,
+    /// No new part for this long: the reader gives up.
+    stall: Duration,
+    /// Set when a reader gave up (stall, or parts that do not extend those read): the
+    /// ingest then leaves the bundle to its seal, whatever the validation found.
+    gave_up: Arc<AtomicBool>,
+    cancel: crate::CancelFlag,
+}
+
 /// One uploaded file, readable and seekable across its stored parts. Sequential
 /// reads are served one ranged read ahead: the next range is already being fetched
 /// while the current one is decoded, so the conversion threads do not wait on I/O.
+/// Following an upload still arriving, a read at the end of the stored parts waits
+/// for the next one; a bundled upload only grows, so what was read stays true.
 struct PartsReader {
     rt: Handle,
     blobs: BlobStore,
     parts: Vec<UploadPart>,
+    /// Bytes in `parts`.
+    stored: u64,
+    /// The file's length (all of it stored unless following).
     len: u64,
+    /// The upload followed, and how.
+    follow: Option<(Uuid, Follow)>,
     pos: u64,
     buf: bytes::Bytes,
     buf_start: u64,
@@ -88,12 +130,24 @@ struct PartsReader {
 
 impl PartsReader {
     fn new(rt: Handle, blobs: BlobStore, parts: Vec<UploadPart>) -> Self {
-        let len = parts.iter().map(|p| p.length.max(0) as u64).sum();
+        let len = stored_bytes(&parts);
+        Self::following(rt, blobs, parts, len, None)
+    }
+
+    fn following(
+        rt: Handle,
+        blobs: BlobStore,
+        parts: Vec<UploadPart>,
+        len: u64,
+        follow: Option<(Uuid, Follow)>,
+    ) -> Self {
         Self {
             rt,
             blobs,
+            stored: stored_bytes(&parts),
             parts,
             len,
+            follow,
             pos: 0,
             buf: bytes::Bytes::new(),
             buf_start: 0,
@@ -144,17 +198,66 @@ impl PartsReader {
         self.buf = bytes;
         self.buf_start = self.pos;
         let next = self.pos + self.buf.len() as u64;
-        if next < self.len && !self.buf.is_empty() {
+        if next < self.stored && !self.buf.is_empty() {
             self.ahead = Some((next, self.fetch(next)?));
         }
         Ok(())
     }
+
+    /// Waits until a part beyond the stored ones arrives; an error when the reader
+    /// does not follow, is cancelled, or gives up.
+    fn wait_for_part(&mut self) -> io::Result<()> {
+        let Some((id, f)) = &self.follow else {
+            return Err(io::Error::new(
+                io::ErrorKind::UnexpectedEof,
+                "no part at offset",
+            ));
+        };
+        let since = Instant::now();
+        let mut pause = FOLLOW_POLL.0;
+        loop {
+            if f.cancel.is_set() {
+                return Err(io::Error::other("cancelled"));
+            }
+            let parts = self
+                .rt
+                .block_on(trips::upload_parts(&f.pool, *id))
+                .map_err(io::Error::other)?;
+            if !parts.starts_with(&self.parts) {
+                f.gave_up.store(true, Ordering::Relaxed);
+                return Err(io::Error::other(format!(
+                    "upload {id}: its stored parts changed while being read"
+                )));
+            }
+            if parts.len() > self.parts.len() {
+                self.stored = stored_bytes(&parts);
+                self.parts = parts;
+                return Ok(());
+            }
+            if since.elapsed() >= f.stall {
+                f.gave_up.store(true, Ordering::Relaxed);
+                return Err(io::Error::new(
+                    io::ErrorKind::TimedOut,
+                    format!("upload {id}: no new bytes for {:?}", f.stall),
+                ));
+            }
+            std::thread::sleep(pause);
+            pause = (pause * 2).min(FOLLOW_POLL.1);
+        }
+    }
+}
+
+fn stored_bytes(parts: &[UploadPart]) -> u64 {
+    parts.iter().map(|p| p.length.max(0) as u64).sum()
 }
 
 impl Read for PartsReader {
     fn read(&mut self, out: &mut [u8]) -> io::Result<usize> {
         if self.pos >= self.len || out.is_empty() {
             return Ok(0);
+        }
+        while self.pos >= self.stored {
+            self.wait_for_part()?;
         }
         let buf_end = self.buf_start + self.buf.len() as u64;
         if self.pos < self.buf_start || self.pos >= buf_end {
@@ -186,18 +289,28 @@ impl Seek for PartsReader {
     }
 }
 
-/// A bundle file: its upload's parts and the whole-file SHA-256 the server verified
-/// when the upload completed.
+/// A bundle file: its upload, and the whole-file SHA-256 the server verified when the
+/// upload completed (`None` while it is still arriving).
 struct UploadedFile {
+    upload_id: Uuid,
+    /// Upload-Length.
+    length: u64,
     parts: Vec<UploadPart>,
     sha256: Option<[u8; 32]>,
 }
 
-/// The bundle's files, each read from its upload's parts.
+/// The bundle's files, each read from its upload's parts; following them as they
+/// arrive when the bundle is open.
 struct UploadSource {
     rt: Handle,
     blobs: BlobStore,
     files: BTreeMap<String, UploadedFile>,
+    follow: Option<Follow>,
+}
+
+fn sha256_of(u: &trips::UploadRecord) -> Option<[u8; 32]> {
+    let hex = u.sha256.as_deref().filter(|_| u.completed_at.is_some())?;
+    hex::decode(hex).ok()?.try_into().ok()
 }
 
 impl BundleSource for UploadSource {
@@ -205,19 +318,39 @@ impl BundleSource for UploadSource {
         self.files.keys().cloned().collect()
     }
     fn open(&mut self, name: &str) -> io::Result<Box<dyn Read + '_>> {
-        let parts = self
+        let f = self
             .files
             .get(name)
-            .map(|f| f.parts.clone())
             .ok_or_else(|| io::Error::new(io::ErrorKind::NotFound, format!("{name}: no upload")))?;
-        Ok(Box::new(PartsReader::new(
-            self.rt.clone(),
-            self.blobs.clone(),
-            parts,
-        )))
+        let (rt, blobs) = (self.rt.clone(), self.blobs.clone());
+        Ok(Box::new(match &self.follow {
+            None => PartsReader::new(rt, blobs, f.parts.clone()),
+            Some(follow) => {
+                let parts = rt
+                    .block_on(trips::upload_parts(&follow.pool, f.upload_id))
+                    .map_err(io::Error::other)?;
+                let follow = Some((f.upload_id, follow.clone()));
+                PartsReader::following(rt, blobs, parts, f.length, follow)
+            }
+        }))
+    }
+    /// Every upload of a sealed bundle is complete and carries the server's digest, and
+    /// an open bundle's verdict waits for its seal.
+    fn vouches_sha256(&self, name: &str) -> bool {
+        self.follow.is_some() || self.files.get(name).is_some_and(|f| f.sha256.is_some())
     }
     fn verified_sha256(&self, name: &str) -> Option<[u8; 32]> {
-        self.files.get(name)?.sha256
+        let f = self.files.get(name)?;
+        match &self.follow {
+            None => f.sha256,
+            Some(follow) => {
+                let u = self
+                    .rt
+                    .block_on(trips::get_upload(&follow.pool, f.upload_id))
+                    .ok()??;
+                sha256_of(&u)
+            }
+        }
     }
 }
 
@@ -548,6 +681,51 @@ enum Verdict {
     Rejected {
         errors: Value,
     },
+    /// An open bundle's uploads stalled, or its seal did not come: nothing was kept, and
+    /// the ingest its seal queues reads the uploads whole.
+    Deferred,
+    /// The open bundle was decided without this ingest (rejected or a duplicate at its
+    /// seal): nothing was kept.
+    Superseded,
+}
+
+/// How the wait for an open bundle's seal ended.
+enum SealWait {
+    Sealed,
+    Decided,
+    Stalled,
+}
+
+/// Waits until the client seals the bundle (or it is decided otherwise), while its
+/// uploads keep growing; [`SealWait::Stalled`] after `follow.stall` without a new byte.
+fn wait_for_seal(rt: &Handle, follow: &Follow, bundle_id: i64) -> Result<SealWait, JobFailure> {
+    let (mut received, mut since) = (-1, Instant::now());
+    let mut pause = FOLLOW_POLL.0;
+    loop {
+        if follow.cancel.is_set() {
+            return Err(JobFailure::Stopped);
+        }
+        let b = rt
+            .block_on(trips::get_bundle(&follow.pool, bundle_id))
+            .map_err(retry)?
+            .ok_or_else(|| JobFailure::Permanent(format!("ingest: bundle {bundle_id} gone")))?;
+        if b.state.is_final() {
+            return Ok(SealWait::Decided);
+        }
+        if !b.is_open() {
+            return Ok(SealWait::Sealed);
+        }
+        let now = rt
+            .block_on(trips::bundle_received_bytes(&follow.pool, bundle_id))
+            .map_err(retry)?;
+        if now > received {
+            (received, since, pause) = (now, Instant::now(), FOLLOW_POLL.0);
+        } else if since.elapsed() >= follow.stall {
+            return Ok(SealWait::Stalled);
+        }
+        std::thread::sleep(pause);
+        pause = (pause * 2).min(FOLLOW_POLL.1);
+    }
 }
 
 fn validate_and_convert(
@@ -557,6 +735,7 @@ fn validate_and_convert(
     tar: Option<Vec<UploadPart>>,
     prefix: String,
     cancel: crate::CancelFlag,
+    follow: Option<(Follow, i64)>,
 ) -> Result<Verdict, JobFailure> {
     let mut conv: Option<Converter> = None;
     let mut sink_error: Option<String> = None;
@@ -605,11 +784,36 @@ fn validate_and_convert(
                 rt: rt.clone(),
                 blobs: blobs.clone(),
                 files,
+                follow: follow.as_ref().map(|(f, _)| f.clone()),
             };
             sample_rate.set(rate_from(&mut src));
             bundle::validate_bundle(&mut src, &mut sink)
         }
     };
+    // An open bundle's verdict waits for the seal: only then are its bytes the
+    // client's (digests checked) and every one of them in.
+    if let Some((f, bundle_id)) = &follow
+        && !matches!(result, Err(BundleError::Sink(_)))
+    {
+        let wait = if f.gave_up.load(Ordering::Relaxed) {
+            Ok(SealWait::Stalled)
+        } else {
+            wait_for_seal(&rt, f, *bundle_id)
+        };
+        let unkept = match wait {
+            Ok(SealWait::Sealed) => None,
+            Ok(SealWait::Decided) => Some(Ok(Verdict::Superseded)),
+            Ok(SealWait::Stalled) => Some(Ok(Verdict::Deferred)),
+            Err(e) => Some(Err(e)),
+        };
+        if let Some(v) = unkept {
+            // Joined before the job ends: its writers are aborted by then.
+            if let Some(c) = conv {
+                c.abort();
+            }
+            return v;
+        }
+    }
     match result {
         Ok(b) => {
             let levels = match conv {
@@ -712,6 +916,23 @@ enum Record {
         bundle_id: i64,
         errors: Value,
     },
+    /// This ingest stopped following the open bundle: the seal queues the next one, or,
+    /// if it came meanwhile, one is queued now.
+    Deferred {
+        bundle_id: i64,
+        job_id: i64,
+    },
+}
+
+impl Record {
+    fn bundle_id(&self) -> i64 {
+        match self {
+            Record::Trip { trip, .. } => trip.bundle_id,
+            Record::Duplicate { bundle_id, .. }
+            | Record::Rejected { bundle_id, .. }
+            | Record::Deferred { bundle_id, .. } => *bundle_id,
+        }
+    }
 }
 
 async fn enqueue_cleanup(
@@ -734,7 +955,40 @@ impl CommitResults for Record {
         tx: &'c mut PgConnection,
     ) -> BoxFuture<'c, Result<Option<Value>, DbError>> {
         Box::pin(async move {
+            // The verdict and the seal serialise on the bundle's row: a bundle decided
+            // at its seal (rejected, duplicate) keeps that verdict.
+            let Some(bundle) = trips::lock_bundle(tx, self.bundle_id()).await? else {
+                return Ok(None);
+            };
+            if bundle.state.is_final() {
+                if let Record::Trip { keys, .. } = *self {
+                    // Delete what this ingest wrote (a job of its own: the bundle's
+                    // cleanup may be queued already).
+                    let job = db::queue::NewJob::new(
+                        CLEANUP_KIND,
+                        json!({ "bundle_id": bundle.id, "delete_keys": keys }),
+                    );
+                    db::queue::enqueue(tx, &job).await?;
+                }
+                return Ok(Some(json!({ "state": "superseded" })));
+            }
             match *self {
+                Record::Deferred { bundle_id, job_id } => {
+                    if bundle.job_id != Some(job_id) {
+                        Ok(Some(json!({ "state": "superseded" })))
+                    } else if bundle.is_open() {
+                        trips::clear_bundle_job(tx, bundle_id).await?;
+                        Ok(Some(json!({ "state": "waiting for the seal" })))
+                    } else {
+                        let next = trips::enqueue_ingest(
+                            tx,
+                            bundle_id,
+                            format!("ingest:{bundle_id}:sealed"),
+                        )
+                        .await?;
+                        Ok(Some(json!({ "state": "requeued", "job_id": next })))
+                    }
+                }
                 Record::Trip { trip, keys } => {
                     let bundle_id = trip.bundle_id;
                     match trips::insert_trip(tx, &trip).await? {
@@ -803,6 +1057,7 @@ fn retry(e: impl std::fmt::Display) -> JobFailure {
 
 impl JobHandler for Ingest {
     fn run(&self, ctx: Arc<JobContext>) -> BoxFuture<'static, Result<Completion, JobFailure>> {
+        let follow_stall = self.follow_stall;
         Box::pin(async move {
             let args: IngestArgs = serde_json::from_value(ctx.job.args.clone())
                 .map_err(|e| JobFailure::Permanent(format!("ingest: bad args: {e}")))?;
@@ -837,19 +1092,27 @@ impl JobHandler for Ingest {
                     let upload = trips::get_upload(&ctx.pool, p.upload_id)
                         .await
                         .map_err(retry)?;
-                    let sha256 = upload
-                        .and_then(|u| u.sha256)
-                        .and_then(|h| hex::decode(h).ok())
-                        .and_then(|b| <[u8; 32]>::try_from(b).ok());
                     files.insert(
                         p.filename.clone(),
                         UploadedFile {
+                            upload_id: p.upload_id,
+                            length: u64::try_from(p.length).unwrap_or(0),
                             parts: stored,
-                            sha256,
+                            sha256: upload.as_ref().and_then(sha256_of),
                         },
                     );
                 }
             }
+            // An open bundle (never a tar): read its uploads as they arrive.
+            let follow = (b.is_open() && tar.is_none()).then(|| {
+                let f = Follow {
+                    pool: ctx.pool.clone(),
+                    stall: follow_stall,
+                    gave_up: Arc::new(AtomicBool::new(false)),
+                    cancel: ctx.cancel.clone(),
+                };
+                (f, b.id)
+            });
             ctx.set_progress(json!({ "phase": "validating" }));
             let prefix = layout::prefix(b.id);
             // The bundle is not final, so its prefix is provisional: whatever an earlier,
@@ -860,7 +1123,7 @@ impl JobHandler for Ingest {
             let (blobs2, prefix2) = (blobs.clone(), prefix.clone());
             let started = std::time::Instant::now();
             let verdict = tokio::task::spawn_blocking(move || {
-                validate_and_convert(rt, blobs2, files, tar, prefix2, cancel)
+                validate_and_convert(rt, blobs2, files, tar, prefix2, cancel, follow)
             })
             .await
             .map_err(retry)??;
@@ -870,9 +1133,15 @@ impl JobHandler for Ingest {
                 bytes,
                 seconds = started.elapsed().as_secs_f64(),
                 accepted = matches!(verdict, Verdict::Accepted { .. }),
+                deferred = matches!(verdict, Verdict::Deferred),
                 "bundle validated and converted"
             );
             let record = match verdict {
+                Verdict::Superseded => return Ok(Completion::Done),
+                Verdict::Deferred => Record::Deferred {
+                    bundle_id: b.id,
+                    job_id: ctx.job.id,
+                },
                 Verdict::Rejected { errors } => Record::Rejected {
                     bundle_id: b.id,
                     errors,

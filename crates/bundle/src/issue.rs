@@ -179,6 +179,23 @@ pub enum Reason {
     /// The file has a header but no data rows.
     #[error("no data rows")]
     Empty,
+    /// The bytes the server received are not the ones the client hashed (an open
+    /// bundle's file, found at the seal or when its last byte arrived).
+    #[error(
+        "the server received bytes with SHA-256 {received}, not {claimed}: the file changed or was damaged in transit"
+    )]
+    DigestMismatch {
+        /// SHA-256 (hex) of the bytes received.
+        received: String,
+        /// The client's SHA-256 (hex).
+        claimed: String,
+    },
+    /// An open bundle was not sealed before this upload of it expired.
+    #[error("the bundle was not sealed before this upload expired at {expired_at}")]
+    NotSealed {
+        /// When the upload expired (RFC 3339).
+        expired_at: String,
+    },
     /// A tar entry is unsafe or outside the bundle folder.
     #[error("tar entry {path:?} rejected: {detail}")]
     TarEntry {

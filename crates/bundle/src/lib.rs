@@ -190,13 +190,15 @@ fn read_text<S: BundleSource + ?Sized>(
             },
         )
     };
-    let known = src.verified_sha256(name);
-    let mut r = src.open(name).map_err(unreadable)?;
+    let vouched = src.vouches_sha256(name);
     let mut buf = Vec::new();
-    (&mut r)
-        .take(MAX_TEXT_FILE_BYTES + 1)
-        .read_to_end(&mut buf)
-        .map_err(unreadable)?;
+    {
+        let mut r = src.open(name).map_err(unreadable)?;
+        (&mut r)
+            .take(MAX_TEXT_FILE_BYTES + 1)
+            .read_to_end(&mut buf)
+            .map_err(unreadable)?;
+    }
     if buf.len() as u64 > MAX_TEXT_FILE_BYTES {
         return Err(Issue::new(
             name,
@@ -207,8 +209,25 @@ fn read_text<S: BundleSource + ?Sized>(
             },
         ));
     }
-    let h: [u8; 32] = known.unwrap_or_else(|| Sha256::digest(&buf).into());
+    let h = if vouched {
+        src.verified_sha256(name).ok_or_else(|| unvouched(name))?
+    } else {
+        Sha256::digest(&buf).into()
+    };
     Ok((buf, h))
+}
+
+/// The finding for a file whose source vouched for its digest but has none after the
+/// file was read through.
+fn unvouched(name: &str) -> Issue {
+    Issue::new(
+        name,
+        Location::File,
+        Reason::Unreadable {
+            detail: "the source vouched for the file's SHA-256 but has none after reading it"
+                .to_owned(),
+        },
+    )
 }
 
 /// Text files may start with a UTF-8 byte-order mark (spreadsheet exports);
@@ -290,7 +309,7 @@ where
         Ok(segs) => {
             for seg in segs {
                 let mut seg_issues = Vec::new();
-                let known_sha256 = src.verified_sha256(&seg);
+                let vouched = src.vouches_sha256(&seg);
                 let reader = match src.open(&seg) {
                     Ok(r) => r,
                     Err(e) => {
@@ -370,10 +389,14 @@ where
                 } else {
                     None
                 };
-                match wav::read_segment(&seg, reader, known_sha256, feed, &check, &mut sink) {
+                let read = wav::read_segment(&seg, reader, !vouched, feed, &check, &mut sink);
+                match read {
                     Ok((summary, mut fmt_issues)) => {
                         seg_issues.append(&mut fmt_issues);
-                        hashes.push((seg.clone(), summary.sha256));
+                        match summary.sha256.or_else(|| src.verified_sha256(&seg)) {
+                            Some(h) => hashes.push((seg.clone(), h)),
+                            None => seg_issues.push(unvouched(&seg)),
+                        }
                         if first.is_none() {
                             first = Some((seg.clone(), summary.format));
                         }

@@ -16,9 +16,17 @@ pub trait BundleSource {
     fn list(&self) -> Vec<String>;
     /// A reader positioned at the start of the file's content.
     fn open(&mut self, name: &str) -> io::Result<Box<dyn Read + '_>>;
-    /// The SHA-256 of the file's content when the source has already verified it
-    /// over the very bytes `open` returns (an upload's whole-file digest): validation
-    /// then takes it instead of hashing the file a second time.
+    /// Whether the source vouches for the file's SHA-256 over the very bytes `open`
+    /// returns (an upload's whole-file digest, verified by the server as it arrived):
+    /// validation then does not hash the file a second time, and asks
+    /// [`verified_sha256`](Self::verified_sha256) once it has read the file to its end.
+    /// Asked before `open`.
+    fn vouches_sha256(&self, _name: &str) -> bool {
+        false
+    }
+    /// The SHA-256 the source vouches for, asked after the file was read to its end:
+    /// an upload still arriving when it was opened has its digest only then. `None`
+    /// from a source that vouched makes the file unreadable.
     fn verified_sha256(&self, _name: &str) -> Option<[u8; 32]> {
         None
     }

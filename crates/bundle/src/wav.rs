@@ -54,41 +54,29 @@ pub struct WavFormat {
     pub sample_format: SampleFormat,
 }
 
-/// Where a [`HashingReader`]'s digest comes from.
-#[derive(Debug)]
-enum FileDigest {
-    /// Hashed from the bytes read.
-    Hashing(Sha256),
-    /// Already verified by the source over these bytes.
-    Known([u8; 32]),
-}
-
-/// A reader that counts, and unless the digest is known hashes, every byte passing
-/// through it.
+/// A reader that counts, and when asked hashes, every byte passing through it.
 #[derive(Debug)]
 pub(crate) struct HashingReader<R> {
     inner: R,
-    digest: FileDigest,
+    /// `None` when the source vouches for the digest itself.
+    digest: Option<Sha256>,
     pos: u64,
 }
 
 impl<R: Read> HashingReader<R> {
-    /// Hashes the bytes, unless `known` is their already verified SHA-256.
-    pub(crate) fn new(inner: R, known: Option<[u8; 32]>) -> Self {
+    /// Hashes the bytes when `hash` (the source does not vouch for their digest).
+    pub(crate) fn new(inner: R, hash: bool) -> Self {
         Self {
             inner,
-            digest: known.map_or_else(|| FileDigest::Hashing(Sha256::new()), FileDigest::Known),
+            digest: hash.then(Sha256::new),
             pos: 0,
         }
     }
 
-    /// Read to the end and return the SHA-256 of all bytes.
-    pub(crate) fn finish(mut self) -> io::Result<[u8; 32]> {
+    /// Read to the end; the SHA-256 of all bytes when hashing.
+    pub(crate) fn finish(mut self) -> io::Result<Option<[u8; 32]>> {
         io::copy(&mut self, &mut io::sink())?;
-        Ok(match self.digest {
-            FileDigest::Hashing(h) => h.finalize().into(),
-            FileDigest::Known(k) => k,
-        })
+        Ok(self.digest.map(|h| h.finalize().into()))
     }
 
     pub(crate) fn pos(&self) -> u64 {
@@ -99,7 +87,7 @@ impl<R: Read> HashingReader<R> {
 impl<R: Read> Read for HashingReader<R> {
     fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
         let n = self.inner.read(buf)?;
-        if let FileDigest::Hashing(h) = &mut self.digest {
+        if let Some(h) = &mut self.digest {
             h.update(&buf[..n]);
         }
         self.pos += n as u64;
@@ -217,8 +205,9 @@ pub struct SegmentSummary {
     pub format: WavFormat,
     /// Complete frames in the data chunk.
     pub n_frames: u64,
-    /// SHA-256 of the file's bytes.
-    pub sha256: [u8; 32],
+    /// SHA-256 of the file's bytes; `None` when the source vouches for it
+    /// ([`crate::BundleSource::vouches_sha256`]).
+    pub sha256: Option<[u8; 32]>,
 }
 
 /// Per-channel receiver of decoded samples; see [`crate::validate_bundle`].
@@ -354,12 +343,12 @@ fn split<const B: usize>(raw: &[u8], bufs: &mut [Vec<f32>], decode: impl Fn([u8;
 pub(crate) fn read_segment<R: Read>(
     file: &str,
     reader: R,
-    known_sha256: Option<[u8; 32]>,
+    hash: bool,
     scales: Option<&[f32]>,
     check: &dyn Fn(&WavFormat) -> Vec<Issue>,
     sink: &mut dyn FnMut(usize, &[f32]) -> SinkResult,
 ) -> Result<(SegmentSummary, Vec<Issue>), SegmentError> {
-    let mut r = HashingReader::new(reader, known_sha256);
+    let mut r = HashingReader::new(reader, hash);
     let (format, declared) =
         read_header(file, &mut r).map_err(|i| SegmentError::Issues(vec![i]))?;
     // Findings against trip.json / the first segment; decoding still runs to
@@ -478,7 +467,7 @@ pub(crate) fn read_segment<R: Read>(
 /// data length), e.g. to plan storage before streaming.
 pub fn read_wav_format(file: &str, reader: impl Read) -> Result<(WavFormat, u64), Issue> {
     // The header only: nothing to hash.
-    let mut r = HashingReader::new(reader, Some([0; 32]));
+    let mut r = HashingReader::new(reader, false);
     let (f, declared) = read_header(file, &mut r)?;
     Ok((
         f,

@@ -965,8 +965,93 @@ impl bundle::BundleSource for Vouching {
     fn open(&mut self, name: &str) -> std::io::Result<Box<dyn std::io::Read + '_>> {
         self.inner.open(name)
     }
+    fn vouches_sha256(&self, name: &str) -> bool {
+        self.sha256.contains_key(name)
+    }
     fn verified_sha256(&self, name: &str) -> Option<[u8; 32]> {
         self.sha256.get(name).copied()
+    }
+}
+
+/// A source like an upload still arriving: it vouches for every file, but a file's
+/// digest exists only once its reader has reached the end (or never, for `lost`).
+struct Arriving {
+    inner: MemorySource,
+    read_through: std::rc::Rc<std::cell::RefCell<std::collections::BTreeSet<String>>>,
+    lost: Option<String>,
+}
+
+/// Marks its file as read through when it returns end of file.
+struct MarkAtEnd<R> {
+    inner: R,
+    name: String,
+    read_through: std::rc::Rc<std::cell::RefCell<std::collections::BTreeSet<String>>>,
+}
+
+impl<R: std::io::Read> std::io::Read for MarkAtEnd<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        if n == 0 && !buf.is_empty() {
+            self.read_through.borrow_mut().insert(self.name.clone());
+        }
+        Ok(n)
+    }
+}
+
+impl bundle::BundleSource for Arriving {
+    fn list(&self) -> Vec<String> {
+        self.inner.list()
+    }
+    fn open(&mut self, name: &str) -> std::io::Result<Box<dyn std::io::Read + '_>> {
+        let read_through = self.read_through.clone();
+        Ok(Box::new(MarkAtEnd {
+            inner: self.inner.open(name)?,
+            name: name.to_owned(),
+            read_through,
+        }))
+    }
+    fn vouches_sha256(&self, _name: &str) -> bool {
+        true
+    }
+    fn verified_sha256(&self, name: &str) -> Option<[u8; 32]> {
+        use sha2::{Digest, Sha256};
+        if self.lost.as_deref() == Some(name) || !self.read_through.borrow().contains(name) {
+            return None;
+        }
+        Some(Sha256::digest(&self.inner.files[name]).into())
+    }
+}
+
+/// The vouched-for digest is asked only after the file was read to its end: a source
+/// that has it only then gives the same bundle as hashing (truth: validation of the
+/// plain source), and one that never has it makes exactly that file unreadable.
+#[test]
+fn a_vouched_digest_is_asked_after_the_file_is_read() {
+    let src = FixtureSpec {
+        segments: 2,
+        ..Default::default()
+    }
+    .build();
+    let (hashed, _) = accepted(&mut src.clone());
+    let mut arriving = Arriving {
+        inner: src.clone(),
+        read_through: Default::default(),
+        lost: None,
+    };
+    let (taken, _) = accepted(&mut arriving);
+    assert_eq!(taken, hashed);
+    for name in src.files.keys() {
+        let mut lossy = Arriving {
+            inner: src.clone(),
+            read_through: Default::default(),
+            lost: Some(name.clone()),
+        };
+        let errs = errors(&mut lossy);
+        let e = only(&errs, name);
+        assert!(
+            matches!(e.reason, Reason::Unreadable { .. }),
+            "{name}: {e:?}"
+        );
     }
 }
 

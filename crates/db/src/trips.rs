@@ -104,7 +104,8 @@ pub enum AppendOutcome {
 }
 
 /// Records `part` at `part.offset`, which must be the upload's current offset
-/// (optimistic concurrency: a concurrent PATCH that got there first wins). When the
+/// (optimistic concurrency: a concurrent PATCH that got there first wins), on an
+/// unbundled upload or one of an open bundle. When the
 /// part completes the upload, `file_sha256` (the server's digest of the whole file,
 /// already checked against a declared one) becomes the upload's `sha256` in the same
 /// statement, so a complete upload always carries a verified digest; a completing part
@@ -121,7 +122,10 @@ pub async fn append_part(
                   completed_at = CASE WHEN "offset" + $3 = length THEN now() END,
                   sha256 = CASE WHEN "offset" + $3 = length THEN $4 ELSE sha256 END
             WHERE id = $1 AND "offset" = $2 AND "offset" + $3 <= length
-              AND bundle_id IS NULL AND expires_at > now()
+              AND expires_at > now()
+              AND (bundle_id IS NULL OR bundle_id IN (
+                    SELECT b.id FROM bundle b
+                     WHERE b.sealed_at IS NULL AND b.state IN ('queued', 'validating')))
               AND ("offset" + $3 < length OR $4 IS NOT NULL)
            RETURNING "offset""#,
     )
@@ -150,14 +154,18 @@ pub async fn append_part(
 }
 
 /// Drops every part of an unbundled upload and sets its offset back to 0 (the
-/// whole-file checksum did not match). Returns the blob keys to delete.
+/// whole-file checksum did not match). Returns the blob keys to delete; none for a
+/// bundled upload, whose parts are never dropped ([`create_bundle`]).
 pub async fn reset_upload(pool: &PgPool, id: Uuid) -> Result<Vec<String>, DbError> {
     let mut tx = pool.begin().await?;
-    let keys: Vec<(String,)> =
-        sqlx::query_as("DELETE FROM upload_part WHERE upload_id = $1 RETURNING blob_key")
-            .bind(id)
-            .fetch_all(&mut *tx)
-            .await?;
+    let keys: Vec<(String,)> = sqlx::query_as(
+        "DELETE FROM upload_part
+          WHERE upload_id = (SELECT id FROM upload WHERE id = $1 AND bundle_id IS NULL)
+         RETURNING blob_key",
+    )
+    .bind(id)
+    .fetch_all(&mut *tx)
+    .await?;
     sqlx::query(
         r#"UPDATE upload SET "offset" = 0, completed_at = NULL
             WHERE id = $1 AND bundle_id IS NULL"#,
@@ -270,9 +278,16 @@ pub struct BundleRecord {
     pub errors: Value,
     pub created_at: DateTime<Utc>,
     pub finished_at: Option<DateTime<Utc>>,
+    /// `None` while the bundle is open (its uploads may still grow).
+    pub sealed_at: Option<DateTime<Utc>>,
 }
 
 impl BundleRecord {
+    /// Whether the client has not sealed the bundle yet.
+    pub fn is_open(&self) -> bool {
+        self.sealed_at.is_none()
+    }
+
     /// The parts, decoded.
     pub fn part_list(&self) -> Result<Vec<BundlePart>, DbError> {
         serde_json::from_value(self.parts.clone())
@@ -292,28 +307,37 @@ pub enum BundleClaim {
     },
 }
 
-/// Creates a bundle from complete, unbundled uploads and binds them to it, in the
-/// caller's transaction (which also enqueues the ingest job).
+/// Creates a bundle from unbundled uploads and binds them to it, in the caller's
+/// transaction (which also enqueues the ingest job). A sealed bundle takes complete
+/// uploads only; an `open` one also incomplete ones, which go on taking parts until
+/// [`seal_bundle`]. Once bound, an upload only grows: its parts are never reset or
+/// replaced until the bundle's cleanup, so an ingest that follows it reads a prefix
+/// of the final file.
 pub async fn create_bundle(
     tx: &mut PgConnection,
     parts: &[BundlePart],
+    open: bool,
 ) -> Result<BundleClaim, DbError> {
     let ids: Vec<Uuid> = parts.iter().map(|p| p.upload_id).collect();
     let parts_json =
         serde_json::to_value(parts).map_err(|e| DbError::Invalid(format!("parts: {e}")))?;
-    let (bundle_id,): (i64,) =
-        sqlx::query_as("INSERT INTO bundle (parts) VALUES ($1) RETURNING id")
-            .bind(parts_json)
-            .fetch_one(&mut *tx)
-            .await?;
+    let (bundle_id,): (i64,) = sqlx::query_as(
+        "INSERT INTO bundle (parts, sealed_at) VALUES ($1, CASE WHEN $2 THEN NULL ELSE now() END)
+         RETURNING id",
+    )
+    .bind(parts_json)
+    .bind(open)
+    .fetch_one(&mut *tx)
+    .await?;
     let bound: Vec<(Uuid,)> = sqlx::query_as(
         r#"UPDATE upload SET bundle_id = $2
-            WHERE id = ANY($1) AND bundle_id IS NULL AND completed_at IS NOT NULL
-              AND expires_at > now()
+            WHERE id = ANY($1) AND bundle_id IS NULL AND expires_at > now()
+              AND (completed_at IS NOT NULL OR $3)
            RETURNING id"#,
     )
     .bind(&ids)
     .bind(bundle_id)
+    .bind(open)
     .fetch_all(&mut *tx)
     .await?;
     if bound.len() != ids.len() {
@@ -342,12 +366,95 @@ pub async fn get_bundle(
     conn: impl PgExecutor<'_>,
     id: i64,
 ) -> Result<Option<BundleRecord>, DbError> {
-    Ok(sqlx::query_as::<_, BundleRecord>(
-        "SELECT id, state, parts, job_id, digest, trip_id, errors, created_at, finished_at
-           FROM bundle WHERE id = $1",
+    let sql = format!("SELECT {BUNDLE_COLUMNS} FROM bundle WHERE id = $1");
+    Ok(sqlx::query_as::<_, BundleRecord>(sqlx::AssertSqlSafe(sql))
+        .bind(id)
+        .fetch_optional(conn)
+        .await?)
+}
+
+const BUNDLE_COLUMNS: &str =
+    "id, state, parts, job_id, digest, trip_id, errors, created_at, finished_at, sealed_at";
+
+/// The bundle, its row locked until the transaction ends: sealing, deferring and
+/// recording a verdict serialise on it.
+pub async fn lock_bundle(tx: &mut PgConnection, id: i64) -> Result<Option<BundleRecord>, DbError> {
+    let sql = format!("SELECT {BUNDLE_COLUMNS} FROM bundle WHERE id = $1 FOR UPDATE");
+    Ok(sqlx::query_as::<_, BundleRecord>(sqlx::AssertSqlSafe(sql))
+        .bind(id)
+        .fetch_optional(&mut *tx)
+        .await?)
+}
+
+/// Seals an open bundle (its row locked by [`lock_bundle`]): its uploads take no more
+/// parts.
+pub async fn seal_bundle(tx: &mut PgConnection, id: i64) -> Result<(), DbError> {
+    sqlx::query("UPDATE bundle SET sealed_at = now() WHERE id = $1 AND sealed_at IS NULL")
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+    Ok(())
+}
+
+/// Bytes received so far by the bundle's uploads.
+pub async fn bundle_received_bytes(conn: impl PgExecutor<'_>, id: i64) -> Result<i64, DbError> {
+    let (n,): (i64,) = sqlx::query_as(
+        r#"SELECT COALESCE(sum("offset"), 0)::bigint FROM upload WHERE bundle_id = $1"#,
     )
     .bind(id)
-    .fetch_optional(conn)
+    .fetch_one(conn)
+    .await?;
+    Ok(n)
+}
+
+/// Job kind of a bundle's validation and conversion (the worker's `ingest`).
+pub const INGEST_JOB_KIND: &str = "ingest";
+
+/// Queues the bundle's ingest and records it as the bundle's job. `unique_key` keeps
+/// one live job per key: the one queued at creation, and the one queued at or after the
+/// seal when none follows the bundle.
+pub async fn enqueue_ingest(
+    tx: &mut PgConnection,
+    bundle_id: i64,
+    unique_key: String,
+) -> Result<i64, DbError> {
+    let job = crate::queue::NewJob::new(
+        INGEST_JOB_KIND,
+        serde_json::json!({ "bundle_id": bundle_id }),
+    )
+    .unique_key(unique_key)
+    .max_attempts(3);
+    let job_id = crate::queue::enqueue(tx, &job).await?;
+    set_bundle_job(tx, bundle_id, job_id).await?;
+    Ok(job_id)
+}
+
+/// Clears the bundle's job (its row locked): an ingest that stopped following an open
+/// bundle leaves the next one to the seal.
+pub async fn clear_bundle_job(tx: &mut PgConnection, id: i64) -> Result<(), DbError> {
+    sqlx::query("UPDATE bundle SET job_id = NULL, state = 'queued' WHERE id = $1")
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+    Ok(())
+}
+
+/// Open bundles with an upload past its expiry, up to `limit`: never sealed, they now
+/// never will be (an expired upload takes no parts). (bundle id, the expired upload's
+/// file name, when it expired.)
+pub async fn expired_open_bundles(
+    pool: &PgPool,
+    limit: i64,
+) -> Result<Vec<(i64, String, DateTime<Utc>)>, DbError> {
+    Ok(sqlx::query_as(
+        "SELECT DISTINCT ON (b.id) b.id, u.filename, u.expires_at
+           FROM bundle b JOIN upload u ON u.bundle_id = b.id
+          WHERE b.sealed_at IS NULL AND b.state IN ('queued', 'validating')
+            AND u.expires_at <= now()
+          ORDER BY b.id, u.filename LIMIT $1",
+    )
+    .bind(limit)
+    .fetch_all(pool)
     .await?)
 }
 
