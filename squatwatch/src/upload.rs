@@ -6,12 +6,14 @@
 //! after an interruption — also after the CLI was killed — asks the server for the
 //! offset (`HEAD`) and continues from there. A reader thread reads ahead of the
 //! sender and computes the file's SHA-256 as the bytes go (re-reading the part already
-//! sent when resuming), so no pass over the file precedes the upload; the digests go
-//! with the bundle creation, where the server compares them with its own. With
-//! `--chunk-checksum` every PATCH carries `Upload-Checksum: sha256` as well.
-//! Failures are retried with exponential backoff (1 s doubling to 60 s, 10 tries),
-//! re-reading the server's offset before each retry. At the end the bundle is created
-//! and polled until its verdict: the trip id, or the server's list of errors.
+//! sent when resuming), so no pass over the file precedes the upload. A folder's small
+//! files go first; then the bundle is opened, so the server converts the WAVs while
+//! they are sent, and sealed with the digests, which the server compares with its own
+//! (a `.tar` is created as a bundle once it is complete). With `--chunk-checksum`
+//! every PATCH carries `Upload-Checksum: sha256` as well. Failures are retried with
+//! exponential backoff (1 s doubling to 60 s, 10 tries), re-reading the server's
+//! offset before each retry. At the end the bundle is polled until its verdict: the
+//! trip id, or the server's list of errors.
 
 use std::collections::BTreeMap;
 use std::io::{Read, Seek, SeekFrom};
@@ -514,6 +516,7 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
         digests.insert(id.clone(), sha256.into());
     }
     bar.finish_with_message("uploaded");
+    let last_byte = Instant::now();
 
     let bundle_id = match bundle_id {
         Some(b) if open => {
@@ -549,6 +552,10 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
                     ""
                 };
                 println!("trip {}{dup}", v["trip_id"]);
+                eprintln!(
+                    "verdict {:.2} s after the last byte",
+                    last_byte.elapsed().as_secs_f64()
+                );
                 return Ok(());
             }
             "rejected" => {
