@@ -43,13 +43,17 @@ pub fn quantize_db(db: f64) -> u8 {
 /// most one level start and one comparison with it finishes the lookup.
 #[derive(Debug)]
 pub struct Quantizer {
-    /// Level of the smallest value of each bucket.
-    bucket_level: Vec<u8>,
-    /// Bits of the smallest `f32` at or above the level start inside each bucket
-    /// (`u32::MAX` when none starts there): comparing bits of positive `f32`s is
-    /// comparing the values, and `p >= p_k` in `f64` is `p >= ` that `f32`.
-    bucket_cut: Vec<u32>,
+    /// Per bucket (the top 16 bits of an `f32`, all 2^16 of them): the level of the
+    /// bucket's smallest value in the low 8 bits, and above them the low 16 bits of
+    /// the smallest `f32` at or above the next level start inside the bucket, or
+    /// 2^16 when none starts there. Comparing bits of positive `f32`s is comparing the
+    /// values, and `p >= p_k` in `f64` is `p >=` that `f32`. One table indexed by a
+    /// `u16`: one load, no bounds check, per value.
+    buckets: Box<[u32; 1 << 16]>,
 }
+
+/// [`Quantizer`]'s "no level starts in this bucket".
+const NO_CUT: u32 = 1 << 16;
 
 impl Quantizer {
     #[allow(clippy::cast_possible_truncation)]
@@ -57,19 +61,16 @@ impl Quantizer {
         let starts: Vec<f64> = (1..=255)
             .map(|k| 10f64.powf((DB_MIN + (f64::from(k) - 0.5) * DB_STEP) / 10.0))
             .collect();
-        let n = 1usize << 15;
-        let mut bucket_level = Vec::with_capacity(n);
-        let mut bucket_cut = Vec::with_capacity(n);
-        for b in 0..n as u32 {
+        let mut buckets = Box::new([0u32; 1 << 16]);
+        for (b, entry) in (0u32..).zip(buckets.iter_mut()) {
             let lo = f32::from_bits(b << 16);
-            if lo.is_nan() {
-                // NaN sits at the floor, as in quantize_db.
-                bucket_level.push(0);
-                bucket_cut.push(u32::MAX);
+            // NaN, and negative powers (sign bit set), sit at the floor, as in
+            // quantize_db; so does zero (its bucket is level 0).
+            if lo.is_nan() || lo.is_sign_negative() {
+                *entry = NO_CUT << 8;
                 continue;
             }
             let q = starts.partition_point(|&t| t <= f64::from(lo));
-            bucket_level.push(q as u8);
             // The next level start, if it falls inside this bucket.
             let cut = starts.get(q).map(|&t| {
                 // The smallest f32 >= t: the nearest one, or the next above it.
@@ -80,27 +81,20 @@ impl Quantizer {
                     near.to_bits() + 1
                 }
             });
-            bucket_cut.push(cut.filter(|c| c >> 16 == b).unwrap_or(u32::MAX));
+            let low = cut.filter(|c| c >> 16 == b).map_or(NO_CUT, |c| c & 0xFFFF);
+            *entry = (q as u32) | (low << 8);
         }
-        Self {
-            bucket_level,
-            bucket_cut,
-        }
+        Self { buckets }
     }
 
     /// The level of power `p`.
     #[inline]
+    #[allow(clippy::cast_possible_truncation)]
     pub fn level(&self, p: f32) -> u8 {
         let bits = p.to_bits();
-        // Negative powers (sign bit set: past the tables) sit at the floor, as do zero
-        // and NaN (their buckets hold level 0 and no cut).
-        match (
-            self.bucket_level.get((bits >> 16) as usize),
-            self.bucket_cut.get((bits >> 16) as usize),
-        ) {
-            (Some(&q), Some(&cut)) => q + u8::from(bits >= cut),
-            _ => 0,
-        }
+        let e = self.buckets[usize::from((bits >> 16) as u16)];
+        // A bucket's level is below 255 whenever a level starts in it.
+        (e as u8) + u8::from(bits & 0xFFFF >= e >> 8)
     }
 }
 
@@ -193,5 +187,8 @@ mod tests {
         assert_eq!(q.level(0.0), 0);
         assert_eq!(q.level(f32::NAN), quantize_db(f64::NAN));
         assert_eq!(q.level(f32::INFINITY), 255);
+        for negative in [-0.0, -1e-30, -1.0, f32::NEG_INFINITY] {
+            assert_eq!(q.level(negative), 0, "{negative}");
+        }
     }
 }
