@@ -473,14 +473,7 @@ pub async fn patch(
     };
     let u = load(&state, id).await?;
     if let Some(bundle_id) = u.bundle_id {
-        let open = trips::get_bundle(&state.pool, bundle_id)
-            .await?
-            .is_some_and(|b| b.is_open() && !b.state.is_final());
-        if !open {
-            return Err(UploadError::Locked(format!(
-                "upload {id} belongs to bundle {bundle_id}, which is sealed"
-            )));
-        }
+        locked_unless_open(&state, id, bundle_id).await?;
     }
     if offset != u.offset {
         return Err(UploadError::Offset(format!(
@@ -583,6 +576,10 @@ pub async fn patch(
             AppendOutcome::Conflict => {
                 state.blobs.delete(&key).await?;
                 drop_hasher(id);
+                // The bundle may have been sealed or decided during the PATCH.
+                if let Some(bundle_id) = u.bundle_id {
+                    locked_unless_open(&state, id, bundle_id).await?;
+                }
                 return Err(UploadError::Offset(format!(
                     "upload {id} changed during this PATCH (concurrent request)"
                 )));
@@ -592,6 +589,21 @@ pub async fn patch(
         put_hasher(id, new_offset, h);
     }
     Ok(patched(new_offset, u.expires_at))
+}
+
+/// 423 unless the upload's bundle is open: a sealed or decided bundle's uploads take
+/// no more bytes.
+async fn locked_unless_open(state: &AppState, id: Uuid, bundle_id: i64) -> Result<(), UploadError> {
+    let open = trips::get_bundle(&state.pool, bundle_id)
+        .await?
+        .is_some_and(|b| b.is_open() && !b.state.is_final());
+    if open {
+        Ok(())
+    } else {
+        Err(UploadError::Locked(format!(
+            "upload {id} belongs to bundle {bundle_id}, which is sealed or decided"
+        )))
+    }
 }
 
 fn patched(offset: i64, expires: DateTime<Utc>) -> Response {
@@ -1162,10 +1174,9 @@ async fn stop_ingest(state: &AppState, job_id: Option<i64>) {
 /// a sealed or decided bundle again answers its state (a retry after a lost answer).
 #[utoipa::path(post, path = "/api/v1/bundles/{id}/seal", params(("id" = i64, Path)), request_body = SealBundle, responses(
     (status = 202, body = BundleView),
-    (status = 400, body = Problem, content_type = "application/problem+json"),
     (status = 404, body = Problem, content_type = "application/problem+json"),
-    (status = 409, body = Problem, content_type = "application/problem+json"),
-    (status = 422, body = Problem, content_type = "application/problem+json"),
+    (status = 409, body = Problem, content_type = "application/problem+json", description = "an upload is not complete: the bundle stays open"),
+    (status = 422, body = Problem, content_type = "application/problem+json", description = "a bad body, or a digest that differs from the stored bytes' (the bundle is rejected)"),
 ))]
 pub async fn seal_bundle(
     State(state): State<AppState>,

@@ -309,6 +309,48 @@ mod support {
             .expect("target dir")
     }
 
+    /// `squatwatch serve` on the test's database, with its blobs under `dir/blobs` and
+    /// its log in `dir/serve.log`, once it listens; its port.
+    pub fn serve(bin: &std::path::Path, db_url: &str, dir: &std::path::Path) -> (Kill, u16) {
+        // A port the system has just handed out, not one derived from the pid: that
+        // range overlaps the ephemeral ports other tests' connections use.
+        let port = std::net::TcpListener::bind(("127.0.0.1", 0))
+            .and_then(|l| l.local_addr())
+            .map(|a| a.port())
+            .expect("free port");
+        let log_path = dir.join("serve.log");
+        let mut server = Kill(
+            std::process::Command::new(bin)
+                .arg("serve")
+                .arg("--database-url")
+                .arg(db_url)
+                .arg("--blob-dir")
+                .arg(dir.join("blobs"))
+                .arg("--data-dir")
+                .arg(dir)
+                .arg("--bind")
+                .arg(format!("127.0.0.1:{port}"))
+                .stdout(std::process::Stdio::null())
+                .stderr(std::fs::File::create(&log_path).expect("serve log"))
+                .spawn()
+                .expect("serve"),
+        );
+        let start = std::time::Instant::now();
+        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+            let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
+            if let Ok(Some(status)) = server.0.try_wait() {
+                panic!("server exited ({status}) before listening:\n{}", log());
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(60),
+                "server did not listen within 60 s:\n{}",
+                log()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        (server, port)
+    }
+
     /// A child process killed (SIGKILL) and reaped when dropped.
     pub struct Kill(pub std::process::Child);
     impl Drop for Kill {

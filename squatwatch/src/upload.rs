@@ -277,6 +277,9 @@ impl Client {
             r = r.header("upload-checksum", format!("sha256 {sum}"));
         }
         let r = r.body(c.bytes.clone()).send().await?;
+        if r.status() == reqwest::StatusCode::LOCKED {
+            return Err(anyhow::Error::new(Locked(problem_text(r).await)));
+        }
         if r.status() != reqwest::StatusCode::NO_CONTENT {
             bail!("PATCH at {}: {}", c.offset, problem_text(r).await);
         }
@@ -292,6 +295,19 @@ impl Client {
         let _ = self.req(reqwest::Method::DELETE, url).send().await;
     }
 }
+
+/// The server takes no more bytes for this upload: its bundle was sealed or decided
+/// (e.g. rejected) meanwhile. Not retried; the bundle's state tells the rest.
+#[derive(Debug)]
+struct Locked(String);
+
+impl std::fmt::Display for Locked {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "the upload is locked: {}", self.0)
+    }
+}
+
+impl std::error::Error for Locked {}
 
 async fn problem_text(r: reqwest::Response) -> String {
     let status = r.status();
@@ -343,6 +359,7 @@ async fn send_file(
                         }
                         break;
                     }
+                    Err(e) if e.is::<Locked>() => return Err(e),
                     Err(e) => {
                         tries += 1;
                         if tries > MAX_TRIES {
@@ -464,6 +481,17 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok())
         .unwrap_or_default();
+    // A bundle an earlier run opened may have been decided since (rejected when its
+    // uploads expired, say): then there is nothing to send, only its verdict to report.
+    if let Some(b) = state.bundle_id {
+        match bundle_state(&c, b).await? {
+            None => state.bundle_id = None,
+            Some(s) if matches!(s.as_str(), "accepted" | "duplicate" | "rejected") => {
+                return poll_verdict(&c, b, &state_file, None).await;
+            }
+            Some(_) => {}
+        }
+    }
 
     let style = ProgressStyle::with_template(
         "{msg:10} [{bar:40}] {bytes}/{total_bytes} {binary_bytes_per_sec} ETA {eta}",
@@ -512,8 +540,18 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
             save(&state_file, &state)?;
             bundle_id = Some(b);
         }
-        let sha256 = send_file(&c, url, path, *len, chunk_bytes, args.chunk_checksum, &bar).await?;
-        digests.insert(id.clone(), sha256.into());
+        match send_file(&c, url, path, *len, chunk_bytes, args.chunk_checksum, &bar).await {
+            Ok(sha256) => digests.insert(id.clone(), sha256.into()),
+            // The open bundle was decided without the rest of the bytes (rejected, or
+            // expired): its state says how.
+            Err(e) => match bundle_id {
+                Some(b) if open && e.is::<Locked>() => {
+                    bar.abandon_with_message("stopped");
+                    return poll_verdict(&c, b, &state_file, None).await;
+                }
+                _ => return Err(e),
+            },
+        };
     }
     bar.finish_with_message("uploaded");
     let last_byte = Instant::now();
@@ -536,6 +574,34 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
         }
     };
     eprintln!("bundle {bundle_id}: validating");
+    poll_verdict(&c, bundle_id, &state_file, Some(last_byte)).await
+}
+
+/// The bundle's state, or `None` when the server does not know it.
+async fn bundle_state(c: &Client, bundle_id: i64) -> anyhow::Result<Option<String>> {
+    let mut r = c.http.get(format!("{}/api/v1/bundles/{bundle_id}", c.base));
+    if let Some(t) = &c.token {
+        r = r.bearer_auth(t);
+    }
+    let r = r.send().await?;
+    if r.status() == reqwest::StatusCode::NOT_FOUND {
+        return Ok(None);
+    }
+    if !r.status().is_success() {
+        bail!("bundle {bundle_id}: {}", problem_text(r).await);
+    }
+    let v: serde_json::Value = r.json().await?;
+    Ok(v["state"].as_str().map(str::to_owned))
+}
+
+/// Polls the bundle until its verdict; prints the trip id (and how long after
+/// `last_byte` the verdict came) or the server's list of errors.
+async fn poll_verdict(
+    c: &Client,
+    bundle_id: i64,
+    state_file: &Path,
+    last_byte: Option<Instant>,
+) -> anyhow::Result<()> {
     let asked = Instant::now();
     loop {
         let mut r = c.http.get(format!("{}/api/v1/bundles/{bundle_id}", c.base));
@@ -545,21 +611,23 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
         let v: serde_json::Value = r.send().await?.json().await?;
         match v["state"].as_str().unwrap_or("") {
             "accepted" | "duplicate" => {
-                let _ = std::fs::remove_file(&state_file);
+                let _ = std::fs::remove_file(state_file);
                 let dup = if v["state"] == "duplicate" {
                     " (already uploaded: same content digest)"
                 } else {
                     ""
                 };
                 println!("trip {}{dup}", v["trip_id"]);
-                eprintln!(
-                    "verdict {:.2} s after the last byte",
-                    last_byte.elapsed().as_secs_f64()
-                );
+                if let Some(t) = last_byte {
+                    eprintln!(
+                        "verdict {:.2} s after the last byte",
+                        t.elapsed().as_secs_f64()
+                    );
+                }
                 return Ok(());
             }
             "rejected" => {
-                let _ = std::fs::remove_file(&state_file);
+                let _ = std::fs::remove_file(state_file);
                 let mut msg = format!("bundle {bundle_id} rejected:");
                 for e in v["problem"]["errors"].as_array().into_iter().flatten() {
                     msg.push_str(&format!(

@@ -75,8 +75,9 @@ impl Default for Ingest {
     }
 }
 
-/// [`Ingest::follow_stall`] by default: longer than the depot CLI's first retries
-/// (1, 2, 4, 8, 16 s), so a dropped connection that comes back is still followed.
+/// [`Ingest::follow_stall`] by default: longer than the depot CLI's first four retries
+/// (2, 4, 8 and 16 s apart), so a dropped connection that comes back soon is still
+/// followed.
 pub const FOLLOW_STALL: Duration = Duration::from_secs(40);
 /// The pauses between looks at an upload still arriving: doubling from the first to
 /// the second (a 16 MiB part arrives every ~30 ms on loopback).

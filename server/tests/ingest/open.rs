@@ -459,3 +459,158 @@ async fn an_open_bundle_not_sealed_before_its_uploads_expire_is_rejected() {
     assert_eq!(recording_bytes(&app, id), 0);
     app.stop().await;
 }
+
+/// The state file of a CLI run: the bundle id and each file's upload id.
+fn cli_state(state: &std::path::Path) -> Option<(i64, Vec<uuid::Uuid>)> {
+    let entry = std::fs::read_dir(state)
+        .ok()?
+        .flatten()
+        .find(|e| e.path().extension().is_some_and(|x| x == "json"))?;
+    let v: Value = serde_json::from_slice(&std::fs::read(entry.path()).ok()?).ok()?;
+    let ids = v["uploads"]
+        .as_object()?
+        .values()
+        .filter_map(|u| u[1].as_str()?.rsplit('/').next()?.parse().ok())
+        .collect();
+    Some((v["bundle_id"].as_i64()?, ids))
+}
+
+/// Expires the bundle's trip.json upload (complete, so only the bundle's deadline
+/// moves), then creates an upload, which runs the sweep that rejects the bundle.
+async fn expire_and_sweep(db: &db::testing::TestDb, port: u16, bundle_id: i64) {
+    sqlx::query(
+        "UPDATE upload SET expires_at = now() - interval '1 second'
+          WHERE bundle_id = $1 AND role = 'trip'",
+    )
+    .bind(bundle_id)
+    .execute(&db.pool)
+    .await
+    .expect("expire");
+    let mut http = std::net::TcpStream::connect(("127.0.0.1", port)).expect("connect");
+    std::io::Write::write_all(
+        &mut http,
+        b"POST /api/v1/uploads HTTP/1.1\r\nHost: x\r\nTus-Resumable: 1.0.0\r\nUpload-Length: 1\r\n\
+          Upload-Metadata: filename dHJpcC5qc29u\r\nContent-Length: 0\r\nConnection: close\r\n\r\n",
+    )
+    .expect("request");
+    let mut answer = String::new();
+    std::io::Read::read_to_string(&mut http, &mut answer).expect("answer");
+    assert!(answer.starts_with("HTTP/1.1 201"), "{answer}");
+    let b = db::trips::get_bundle(&db.pool, bundle_id)
+        .await
+        .expect("db")
+        .expect("bundle");
+    assert_eq!(b.state, db::trips::BundleState::Rejected);
+}
+
+/// Waits until the running CLI has opened its bundle and sent 2 MiB of WAV; the bundle.
+async fn opened_and_sending(
+    db: &db::testing::TestDb,
+    state: &std::path::Path,
+    cli: &mut std::process::Child,
+) -> i64 {
+    let t0 = std::time::Instant::now();
+    loop {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "the upload never got going"
+        );
+        if let Some((b, ids)) = cli_state(state) {
+            let mut sent = 0;
+            for id in &ids {
+                if let Some(u) = db::trips::get_upload(&db.pool, *id).await.expect("db")
+                    && u.role == "wav"
+                {
+                    sent += u.offset;
+                }
+            }
+            if sent >= 2 << 20 {
+                return b;
+            }
+        }
+        assert!(
+            cli.try_wait().expect("wait").is_none(),
+            "the CLI ended before the bundle could be decided under it"
+        );
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+}
+
+/// The depot CLI against the real `serve` binary, its open bundle rejected (an upload
+/// expired) while it sends the WAVs, and while it was away (killed): it stops at the
+/// locked upload, or at once on the rerun, instead of retrying; reports the rejection
+/// (exit status 1) within a second; and forgets the bundle, so the next run starts
+/// afresh.
+#[tokio::test]
+async fn the_cli_reports_an_open_bundle_decided_under_it() {
+    let bin = crate::support::squatwatch();
+    let db = db::testing::TestDb::new().await.expect("test database");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (_server, port) = crate::support::serve(&bin, &db.url, dir.path());
+    // 300 s: 96 MB of WAV, long enough to be caught mid-way.
+    let (_, src) = recording(300.0);
+    let folder = dir.path().join("bundle");
+    std::fs::create_dir_all(&folder).expect("mkdir");
+    for (name, bytes) in &src.files {
+        std::fs::write(folder.join(name), bytes).expect("write");
+    }
+    let state = dir.path().join("state");
+    let cli = || {
+        let mut c = std::process::Command::new(&bin);
+        c.arg("upload")
+            .arg(&folder)
+            .args([
+                "--server",
+                &format!("http://127.0.0.1:{port}"),
+                "--chunk-mb",
+                "1",
+            ])
+            .arg("--state-dir")
+            .arg(&state)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null());
+        c
+    };
+    let spawn = || {
+        cli()
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("upload")
+    };
+    // It exits with the rejection within a second (its first retry would wait 2 s),
+    // and without its state file.
+    let reports_rejection =
+        async |cli: std::process::Child, since: std::time::Instant, bundle_id: i64| {
+            let out = tokio::task::spawn_blocking(move || cli.wait_with_output().expect("wait"))
+                .await
+                .expect("join");
+            assert!(
+                since.elapsed() < Duration::from_secs(1),
+                "{:?}",
+                since.elapsed()
+            );
+            let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+            assert_eq!(out.status.code(), Some(1), "{stderr}");
+            assert!(
+                stderr.contains(&format!("bundle {bundle_id} rejected"))
+                    && stderr.contains("not_sealed"),
+                "{stderr}"
+            );
+            assert!(cli_state(&state).is_none(), "the state file is removed");
+        };
+
+    // During the run: the next PATCH is refused (423), and the CLI reports the verdict.
+    let mut running = spawn();
+    let first = opened_and_sending(&db, &state, &mut running).await;
+    expire_and_sweep(&db, port, first).await;
+    reports_rejection(running, std::time::Instant::now(), first).await;
+
+    // While away: killed mid-WAV, the bundle decided, then run again.
+    let mut killed = spawn();
+    let second = opened_and_sending(&db, &state, &mut killed).await;
+    assert_ne!(second, first);
+    let _ = killed.kill();
+    let _ = killed.wait();
+    expire_and_sweep(&db, port, second).await;
+    reports_rejection(spawn(), std::time::Instant::now(), second).await;
+}

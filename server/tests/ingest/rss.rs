@@ -7,13 +7,12 @@
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use base64::Engine;
 use base64::engine::general_purpose::STANDARD as B64;
 
-use crate::support::{Kill, squatwatch};
+use crate::support::{serve, squatwatch};
 
 const FS: u32 = 20_000;
 const NCH: usize = 6;
@@ -113,46 +112,8 @@ async fn two_gigabyte_upload_keeps_the_server_under_200_mb() {
     let bin = squatwatch();
     let db = db::testing::TestDb::new().await.expect("test database");
     let dir = tempfile::tempdir().expect("tempdir");
-    // A port the system has just handed out, not one derived from the pid: that range
-    // overlaps the ephemeral ports other tests' connections use.
-    let port = std::net::TcpListener::bind(("127.0.0.1", 0))
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("free port");
-    let log_path = dir.path().join("serve.log");
-    let common = |cmd: &str| {
-        let mut c = Command::new(&bin);
-        c.arg(cmd)
-            .arg("--database-url")
-            .arg(&db.url)
-            .arg("--blob-dir")
-            .arg(dir.path().join("blobs"))
-            .arg("--data-dir")
-            .arg(dir.path())
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(&log_path).expect("serve log"));
-        c
-    };
-    let mut server = Kill(
-        common("serve")
-            .arg("--bind")
-            .arg(format!("127.0.0.1:{port}"))
-            .spawn()
-            .expect("serve"),
-    );
+    let (server, port) = serve(&bin, &db.url, dir.path());
     let start = Instant::now();
-    while TcpStream::connect(("127.0.0.1", port)).is_err() {
-        let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
-        if let Ok(Some(status)) = server.0.try_wait() {
-            panic!("server exited ({status}) before listening:\n{}", log());
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(60),
-            "server did not listen within 60 s:\n{}",
-            log()
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
 
     let frame_bytes = (NCH * 4) as u64;
     let data_len = WAV_BYTES / frame_bytes * frame_bytes;
