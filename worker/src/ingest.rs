@@ -120,14 +120,20 @@ struct PartsReader {
     /// The upload followed, and how.
     follow: Option<(Uuid, Follow)>,
     pos: u64,
-    buf: bytes::Bytes,
+    /// The range read last, at `buf[buf_range]`, file offset `buf_start`. Two buffers
+    /// alternate (this one, and the one the fetch ahead fills), so the reads touch no
+    /// fresh pages.
+    buf: Vec<u8>,
+    buf_range: std::ops::Range<usize>,
     buf_start: u64,
+    /// The other buffer, while no fetch ahead holds it.
+    spare: Vec<u8>,
     /// The fetch of the range starting at `.0`, in flight.
-    ahead: Option<(
-        u64,
-        tokio::task::JoinHandle<Result<bytes::Bytes, blob::BlobError>>,
-    )>,
+    ahead: Option<(u64, Fetch)>,
 }
+
+/// A ranged read in flight: the buffer it fills and where in it the bytes are.
+type Fetch = tokio::task::JoinHandle<Result<(Vec<u8>, std::ops::Range<usize>), blob::BlobError>>;
 
 impl PartsReader {
     fn new(rt: Handle, blobs: BlobStore, parts: Vec<UploadPart>) -> Self {
@@ -150,8 +156,10 @@ impl PartsReader {
             len,
             follow,
             pos: 0,
-            buf: bytes::Bytes::new(),
+            buf: Vec::new(),
+            buf_range: 0..0,
             buf_start: 0,
+            spare: Vec::new(),
             ahead: None,
         }
     }
@@ -171,36 +179,39 @@ impl PartsReader {
         Ok((part.blob_key.clone(), within..end))
     }
 
-    fn fetch(
-        &self,
-        at: u64,
-    ) -> io::Result<tokio::task::JoinHandle<Result<bytes::Bytes, blob::BlobError>>> {
+    /// Starts the ranged read at file offset `at`, into `into`.
+    fn fetch(&self, at: u64, into: Vec<u8>) -> io::Result<Fetch> {
         let (key, range) = self.range_at(at)?;
         let blobs = self.blobs.clone();
         Ok(self
             .rt
-            .spawn(async move { blobs.get_range_uncached(&key, range).await }))
+            .spawn(async move { blobs.get_range_uncached_into(&key, range, into).await }))
     }
 
     fn fill(&mut self) -> io::Result<()> {
+        // The current buffer is done with: it takes this read, or the next one.
+        let done = std::mem::take(&mut self.buf);
         let pending = match self.ahead.take() {
-            Some((at, h)) if at == self.pos => h,
+            Some((at, h)) if at == self.pos => {
+                self.spare = done;
+                h
+            }
             Some((_, h)) => {
                 h.abort();
-                self.fetch(self.pos)?
+                self.fetch(self.pos, done)?
             }
-            None => self.fetch(self.pos)?,
+            None => self.fetch(self.pos, done)?,
         };
-        let bytes = self
+        let (buf, range) = self
             .rt
             .block_on(pending)
             .map_err(io::Error::other)?
             .map_err(io::Error::other)?;
-        self.buf = bytes;
-        self.buf_start = self.pos;
-        let next = self.pos + self.buf.len() as u64;
-        if next < self.stored && !self.buf.is_empty() {
-            self.ahead = Some((next, self.fetch(next)?));
+        let next = self.pos + range.len() as u64;
+        (self.buf, self.buf_range, self.buf_start) = (buf, range, self.pos);
+        if next < self.stored && !self.buf_range.is_empty() {
+            let spare = std::mem::take(&mut self.spare);
+            self.ahead = Some((next, self.fetch(next, spare)?));
         }
         Ok(())
     }
@@ -260,13 +271,14 @@ impl Read for PartsReader {
         while self.pos >= self.stored {
             self.wait_for_part()?;
         }
-        let buf_end = self.buf_start + self.buf.len() as u64;
+        let buf_end = self.buf_start + self.buf_range.len() as u64;
         if self.pos < self.buf_start || self.pos >= buf_end {
             self.fill()?;
         }
+        let data = &self.buf[self.buf_range.clone()];
         let at = (self.pos - self.buf_start) as usize;
-        let n = out.len().min(self.buf.len() - at);
-        out[..n].copy_from_slice(&self.buf[at..at + n]);
+        let n = out.len().min(data.len() - at);
+        out[..n].copy_from_slice(&data[at..at + n]);
         self.pos += n as u64;
         Ok(n)
     }

@@ -212,6 +212,37 @@ impl BlobStore {
         }
     }
 
+    /// [`get_range_uncached`](Self::get_range_uncached) into `buf`, reused when it has
+    /// the room: a sequential scan that alternates two buffers allocates no fresh pages
+    /// per read. Returns the buffer and where in it the bytes are.
+    pub async fn get_range_uncached_into(
+        &self,
+        key: &str,
+        range: Range<u64>,
+        buf: Vec<u8>,
+    ) -> Result<(Vec<u8>, Range<usize>), BlobError> {
+        if range.is_empty() {
+            path(key)?;
+            return Ok((buf, 0..0));
+        }
+        match &self.local {
+            Some(l) => {
+                let file = l.fs.path_to_filesystem(&path(key)?)?;
+                local::read_range_into(file, range, l.direct_io, buf)
+                    .await
+                    .map_err(|e| io_error(key, e))
+            }
+            None => {
+                let bytes = self.get_range(key, range).await?;
+                let mut buf = buf;
+                buf.clear();
+                buf.extend_from_slice(&bytes);
+                let n = buf.len();
+                Ok((buf, 0..n))
+            }
+        }
+    }
+
     /// Size in bytes, or `None` when absent.
     pub async fn size(&self, key: &str) -> Result<Option<u64>, BlobError> {
         match self.inner.head(&path(key)?).await {
@@ -462,6 +493,25 @@ mod tests {
             store.get_range_uncached("c/absent.bin", 0..10).await,
             Err(BlobError::NotFound { .. })
         ));
+        // Ranges into one buffer passed from read to read: some fit in what it holds,
+        // some make it grow.
+        let mut buf = Vec::new();
+        for r in [
+            4095..4097,
+            0..90_000,
+            99_000..200_000,
+            7..7,
+            50_000..99_999,
+            0..100_000,
+        ] {
+            let end = r.end.min(100_000) as usize;
+            let (b, at) = store
+                .get_range_uncached_into("c/big.bin", r.clone(), buf)
+                .await
+                .expect("uncached range into");
+            assert_eq!(&b[at], &data[(r.start as usize).min(end)..end], "{r:?}");
+            buf = b;
+        }
 
         store.delete("a/b.bin").await.expect("delete");
         assert!(matches!(

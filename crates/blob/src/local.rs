@@ -49,7 +49,17 @@ struct AlignedBuf {
 
 impl AlignedBuf {
     fn new(cap: usize) -> Self {
-        let raw = vec![0u8; cap + ALIGN];
+        Self::reusing(Vec::new(), cap)
+    }
+
+    /// A buffer of `cap` aligned bytes in `raw` when it has the room (only what it
+    /// lacks of `cap` is written), else in a fresh zeroed allocation.
+    fn reusing(mut raw: Vec<u8>, cap: usize) -> Self {
+        if raw.capacity() >= cap + ALIGN {
+            raw.resize(cap + ALIGN, 0);
+        } else {
+            raw = vec![0u8; cap + ALIGN];
+        }
         let start = (ALIGN - raw.as_ptr() as usize % ALIGN) % ALIGN;
         Self {
             raw,
@@ -347,8 +357,21 @@ pub(crate) async fn read_range(
     range: Range<u64>,
     try_direct: bool,
 ) -> io::Result<Bytes> {
+    let (raw, at) = read_range_into(path, range, try_direct, Vec::new()).await?;
+    Ok(Bytes::from(raw).slice(at))
+}
+
+/// [`read_range`] into `raw`, reused when it has the room: a scan that alternates two
+/// buffers touches no fresh pages (a fresh 8 MiB buffer is 2048 page faults and their
+/// zeroing). Returns the buffer and where in it the bytes are.
+pub(crate) async fn read_range_into(
+    path: PathBuf,
+    range: Range<u64>,
+    try_direct: bool,
+    raw: Vec<u8>,
+) -> io::Result<(Vec<u8>, Range<usize>)> {
     if range.is_empty() {
-        return Ok(Bytes::new());
+        return Ok((raw, 0..0));
     }
     tokio::task::spawn_blocking(move || {
         let file = File::open(&path)?;
@@ -369,7 +392,7 @@ pub(crate) async fn read_range(
         let first = range.start / ALIGN as u64 * ALIGN as u64;
         let want = usize::try_from(end.next_multiple_of(ALIGN as u64) - first)
             .map_err(io::Error::other)?;
-        let mut buf = AlignedBuf::new(want);
+        let mut buf = AlignedBuf::reusing(raw, want);
         let mut got = 0;
         while first + (got as u64) < end {
             let at = buf.start + got;
@@ -390,7 +413,7 @@ pub(crate) async fn read_range(
             ));
         }
         let from = buf.start + skip;
-        Ok(Bytes::from(buf.raw).slice(from..from + len))
+        Ok((buf.raw, from..from + len))
     })
     .await
     .map_err(join_error)?
