@@ -484,9 +484,14 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
     // A bundle an earlier run opened may have been decided since (rejected when its
     // uploads expired, say): then there is nothing to send, only its verdict to report.
     if let Some(b) = state.bundle_id {
-        match bundle_state(&c, b).await? {
+        match get_bundle(&c, b).await? {
             None => state.bundle_id = None,
-            Some(s) if matches!(s.as_str(), "accepted" | "duplicate" | "rejected") => {
+            Some(v)
+                if matches!(
+                    v["state"].as_str(),
+                    Some("accepted" | "duplicate" | "rejected")
+                ) =>
+            {
                 return poll_verdict(&c, b, &state_file, None).await;
             }
             Some(_) => {}
@@ -577,21 +582,40 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
     poll_verdict(&c, bundle_id, &state_file, Some(last_byte)).await
 }
 
-/// The bundle's state, or `None` when the server does not know it.
-async fn bundle_state(c: &Client, bundle_id: i64) -> anyhow::Result<Option<String>> {
-    let mut r = c.http.get(format!("{}/api/v1/bundles/{bundle_id}", c.base));
-    if let Some(t) = &c.token {
-        r = r.bearer_auth(t);
+/// The bundle as the server shows it, or `None` when it does not know it. A request
+/// that fails in transit is sent again (10 tries, with backoff from the second): a
+/// connection the server closed (after it refused a PATCH body, say) may still be in
+/// the client's pool.
+async fn get_bundle(c: &Client, bundle_id: i64) -> anyhow::Result<Option<serde_json::Value>> {
+    let mut tries = 0;
+    loop {
+        let mut r = c.http.get(format!("{}/api/v1/bundles/{bundle_id}", c.base));
+        if let Some(t) = &c.token {
+            r = r.bearer_auth(t);
+        }
+        let r = match r.send().await {
+            Ok(r) => r,
+            Err(_) if tries < MAX_TRIES => {
+                if tries > 0 {
+                    tokio::time::sleep(backoff(tries)).await;
+                }
+                tries += 1;
+                continue;
+            }
+            Err(e) => {
+                return Err(
+                    anyhow::Error::new(e).context(format!("giving up after {MAX_TRIES} retries"))
+                );
+            }
+        };
+        if r.status() == reqwest::StatusCode::NOT_FOUND {
+            return Ok(None);
+        }
+        if !r.status().is_success() {
+            bail!("bundle {bundle_id}: {}", problem_text(r).await);
+        }
+        return Ok(Some(r.json().await?));
     }
-    let r = r.send().await?;
-    if r.status() == reqwest::StatusCode::NOT_FOUND {
-        return Ok(None);
-    }
-    if !r.status().is_success() {
-        bail!("bundle {bundle_id}: {}", problem_text(r).await);
-    }
-    let v: serde_json::Value = r.json().await?;
-    Ok(v["state"].as_str().map(str::to_owned))
 }
 
 /// Polls the bundle until its verdict; prints the trip id (and how long after
@@ -604,11 +628,9 @@ async fn poll_verdict(
 ) -> anyhow::Result<()> {
     let asked = Instant::now();
     loop {
-        let mut r = c.http.get(format!("{}/api/v1/bundles/{bundle_id}", c.base));
-        if let Some(t) = &c.token {
-            r = r.bearer_auth(t);
-        }
-        let v: serde_json::Value = r.send().await?.json().await?;
+        let v = get_bundle(c, bundle_id)
+            .await?
+            .with_context(|| format!("bundle {bundle_id} is unknown to the server"))?;
         match v["state"].as_str().unwrap_or("") {
             "accepted" | "duplicate" => {
                 let _ = std::fs::remove_file(state_file);
