@@ -932,13 +932,7 @@ pub async fn create_bundle(
     State(state): State<AppState>,
     body: axum::extract::Json<Value>,
 ) -> Result<Response, ApiError> {
-    let req: NewBundle = serde_json::from_value(body.0).map_err(|e| ApiError::BadRequest {
-        detail: format!("body: {e}"),
-        errors: vec![ProblemItem {
-            location: "body".into(),
-            reason: e.to_string(),
-        }],
-    })?;
+    let req: NewBundle = parse_body(body.0)?;
     let mut errors = Vec::new();
     let mut parts = Vec::new();
     let mut shas = Vec::new();
@@ -1184,13 +1178,7 @@ pub async fn seal_bundle(
     body: axum::extract::Json<Value>,
 ) -> Result<Response, ApiError> {
     let id = parse_bundle_id(&raw)?;
-    let req: SealBundle = serde_json::from_value(body.0).map_err(|e| ApiError::BadRequest {
-        detail: format!("body: {e}"),
-        errors: vec![ProblemItem {
-            location: "body".into(),
-            reason: e.to_string(),
-        }],
-    })?;
+    let req: SealBundle = parse_body(body.0)?;
     let mut tx = state.pool.begin().await.map_err(db::DbError::from)?;
     let b = trips::lock_bundle(&mut tx, id)
         .await?
@@ -1284,6 +1272,17 @@ pub async fn seal_bundle(
         stop_ingest(&state, b.job_id).await;
     }
     accepted_view(&state, id).await
+}
+
+/// A JSON body as `T`, or a problem naming what is wrong with it.
+fn parse_body<T: serde::de::DeserializeOwned>(body: Value) -> Result<T, ApiError> {
+    serde_json::from_value(body).map_err(|e| ApiError::BadRequest {
+        detail: format!("body: {e}"),
+        errors: vec![ProblemItem {
+            location: "body".into(),
+            reason: e.to_string(),
+        }],
+    })
 }
 
 fn parse_bundle_id(raw: &str) -> Result<i64, ApiError> {

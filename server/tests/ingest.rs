@@ -351,6 +351,33 @@ mod support {
         (server, port)
     }
 
+    /// Truth: the fixture's closed-form samples × scale, against every stored sample of
+    /// the recording under `prefix` (f32 storage: relative error ≤ 2^-24 of |v| ≤ 0.5).
+    /// Returns the channels read.
+    pub async fn stored_samples_are(
+        blobs: &blob::BlobStore,
+        prefix: &str,
+        spec: &bundle::fixture::FixtureSpec,
+    ) -> Vec<Vec<f32>> {
+        let mut channels = Vec::new();
+        for ch in 0..spec.channels {
+            let raw = blobs
+                .get(&format!("{prefix}/ch{ch}.f32"))
+                .await
+                .expect("sample blob");
+            let x = bundle::store::read_samples(&raw, 0, spec.n_frames() as u64).expect("decode");
+            for (i, &v) in x.iter().enumerate() {
+                let want = spec.wav_value(ch, i) * spec.scale();
+                assert!(
+                    (f64::from(v) - want).abs() < 1e-7,
+                    "ch{ch}[{i}]: {v} vs {want}"
+                );
+            }
+            channels.push(x);
+        }
+        channels
+    }
+
     /// A child process killed (SIGKILL) and reaped when dropped.
     pub struct Kill(pub std::process::Child);
     impl Drop for Kill {

@@ -31,20 +31,8 @@ async fn accepted_bundle_is_converted_and_a_second_upload_is_a_duplicate() {
         .expect("db")
         .expect("trip");
     assert_eq!(trip.n_frames as usize, spec.n_frames());
-    for ch in 0..spec.channels {
-        let raw = blobs
-            .get(&format!("{}/ch{ch}.f32", trip.blob_prefix))
-            .await
-            .expect("sample blob");
-        let x = bundle::store::read_samples(&raw, 0, spec.n_frames() as u64).expect("decode");
-        for (i, &v) in x.iter().enumerate() {
-            let want = spec.wav_value(ch, i) * spec.scale();
-            // f32 storage: relative error <= 2^-24 of |v| <= 0.5.
-            assert!(
-                (f64::from(v) - want).abs() < 1e-7,
-                "ch{ch}[{i}]: {v} vs {want}"
-            );
-        }
+    let channels = crate::support::stored_samples_are(&blobs, &trip.blob_prefix, &spec).await;
+    for (ch, x) in channels.iter().enumerate() {
         // Envelope level 1 against a direct min/max over each block of 16 samples.
         let env = blobs
             .get(&format!("{}/ch{ch}.env1", trip.blob_prefix))

@@ -89,6 +89,21 @@ async fn open_bundle(app: &App, files: &[File], sha256: Value) -> (StatusCode, V
     .await
 }
 
+/// Creates the uploads, sends the small files whole and opens the bundle, as the
+/// depot CLI does: the files, the bundle id and its ingest job.
+async fn opened(app: &App, src: &MemorySource) -> (Vec<File>, i64, i64) {
+    let files = create_uploads(app, src).await;
+    for f in files.iter().filter(|f| !f.is_wav()) {
+        send_whole(app, f).await;
+    }
+    let (status, v) = open_bundle(app, &files, json!({})).await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{v}");
+    assert_eq!(v["open"], true);
+    let id = v["id"].as_i64().expect("bundle id");
+    let job = v["job_id"].as_i64().expect("job id");
+    (files, id, job)
+}
+
 async fn seal(app: &App, bundle: i64, sha256: Value) -> (StatusCode, Value) {
     app.post_json(
         &format!("/api/v1/bundles/{bundle}/seal"),
@@ -167,20 +182,7 @@ async fn assert_trip_is(app: &App, v: &Value, spec: &FixtureSpec, src: &MemorySo
         .expect("trip");
     assert_eq!(trip.n_frames as usize, spec.n_frames());
     let blobs = crate::support::blob_store(&app.dir);
-    for ch in 0..spec.channels {
-        let raw = blobs
-            .get(&format!("{}/ch{ch}.f32", trip.blob_prefix))
-            .await
-            .expect("sample blob");
-        let x = bundle::store::read_samples(&raw, 0, spec.n_frames() as u64).expect("decode");
-        for (i, &s) in x.iter().enumerate() {
-            let want = spec.wav_value(ch, i) * spec.scale();
-            assert!(
-                (f64::from(s) - want).abs() < 1e-7,
-                "ch{ch}[{i}]: {s} vs {want}"
-            );
-        }
-    }
+    crate::support::stored_samples_are(&blobs, &trip.blob_prefix, spec).await;
 }
 
 /// The ingest starts when the bundle opens and converts the WAVs as they arrive: part
@@ -190,14 +192,7 @@ async fn assert_trip_is(app: &App, v: &Value, spec: &FixtureSpec, src: &MemorySo
 async fn an_open_bundle_is_converted_while_its_wavs_arrive() {
     let app = App::new().await;
     let (spec, src) = recording(20.0);
-    let files = create_uploads(&app, &src).await;
-    for f in files.iter().filter(|f| !f.is_wav()) {
-        send_whole(&app, f).await;
-    }
-    let (status, v) = open_bundle(&app, &files, json!({})).await;
-    assert_eq!(status, StatusCode::ACCEPTED, "{v}");
-    assert_eq!(v["open"], true);
-    let id = v["id"].as_i64().expect("bundle id");
+    let (files, id, _) = opened(&app, &src).await;
     let wavs: Vec<&File> = files.iter().filter(|f| f.is_wav()).collect();
     assert_eq!(wavs.len(), 2);
     for (k, f) in wavs.iter().enumerate() {
@@ -237,15 +232,7 @@ async fn an_open_bundle_left_waiting_is_ingested_whole_after_its_seal() {
     // Two bundles, different recordings: stalled mid-WAV, and complete but unsealed.
     for (duration_s, stop_at_half) in [(10.0, true), (11.0, false)] {
         let (spec, src) = recording(duration_s);
-        let files = create_uploads(&app, &src).await;
-        for f in files.iter().filter(|f| !f.is_wav()) {
-            send_whole(&app, f).await;
-        }
-        let (_, v) = open_bundle(&app, &files, json!({})).await;
-        let (id, first_job) = (
-            v["id"].as_i64().expect("id"),
-            v["job_id"].as_i64().expect("job"),
-        );
+        let (files, id, first_job) = opened(&app, &src).await;
         let wav = files.iter().find(|f| f.is_wav()).expect("wav");
         let half = wav.data.len() / 2;
         send(&app, wav, 0, half).await;
@@ -299,15 +286,7 @@ async fn an_open_bundle_left_waiting_is_ingested_whole_after_its_seal() {
 async fn a_digest_mismatch_at_the_seal_rejects_the_bundle_and_leaves_only_the_rejection() {
     let app = App::with_follow_stall(Duration::from_secs(20)).await;
     let (_, src) = recording(10.0);
-    let files = create_uploads(&app, &src).await;
-    for f in files.iter().filter(|f| !f.is_wav()) {
-        send_whole(&app, f).await;
-    }
-    let (_, v) = open_bundle(&app, &files, json!({})).await;
-    let (id, job) = (
-        v["id"].as_i64().expect("id"),
-        v["job_id"].as_i64().expect("job"),
-    );
+    let (files, id, job) = opened(&app, &src).await;
     for f in files.iter().filter(|f| f.is_wav()) {
         send_whole(&app, f).await;
     }
@@ -421,15 +400,7 @@ async fn a_bundle_seals_once_every_byte_is_in_and_then_takes_no_more() {
 async fn an_open_bundle_not_sealed_before_its_uploads_expire_is_rejected() {
     let app = App::with_follow_stall(Duration::from_secs(20)).await;
     let (_, src) = recording(10.0);
-    let files = create_uploads(&app, &src).await;
-    for f in files.iter().filter(|f| !f.is_wav()) {
-        send_whole(&app, f).await;
-    }
-    let (_, v) = open_bundle(&app, &files, json!({})).await;
-    let (id, job) = (
-        v["id"].as_i64().expect("id"),
-        v["job_id"].as_i64().expect("job"),
-    );
+    let (files, id, job) = opened(&app, &src).await;
     let wav = files.iter().find(|f| f.is_wav()).expect("wav");
     send(&app, wav, 0, wav.data.len() / 3).await;
     // Time passes: the first WAV's upload expires (the clock is the database's).
