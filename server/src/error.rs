@@ -82,9 +82,17 @@ impl IntoResponse for ApiError {
                     vec![],
                 )
             }
+            ApiError::Db(e) if e.is_transient() => {
+                tracing::warn!(error = %e, "database out of reach");
+                return unavailable("the database is out of reach");
+            }
             ApiError::Db(e) => {
                 tracing::error!(error = %e, "database error");
                 (StatusCode::INTERNAL_SERVER_ERROR, "internal", None, vec![])
+            }
+            ApiError::Blob(e @ (blob::BlobError::Store(_) | blob::BlobError::Io { .. })) => {
+                tracing::warn!(error = %e, "blob store failed");
+                return unavailable("the blob store failed");
             }
             ApiError::Blob(e) => {
                 tracing::error!(error = %e, "blob store error");
@@ -93,6 +101,20 @@ impl IntoResponse for ApiError {
         };
         problem_response(status, slug, detail, errors)
     }
+}
+
+/// 503 with `Retry-After`: a store behind the server is out of reach for now (no
+/// internals in the answer; the log has them).
+fn unavailable(what: &str) -> Response {
+    let mut r = problem_response(
+        StatusCode::SERVICE_UNAVAILABLE,
+        "unavailable",
+        Some(format!("{what}; try again shortly")),
+        vec![],
+    );
+    r.headers_mut()
+        .insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+    r
 }
 
 /// Builds a problem+json response.

@@ -7,12 +7,13 @@
 //! - errors are RFC 9457 problem+json ([`error`]); every response carries an
 //!   `x-request-id`, which is also on every log line of the request.
 
+mod bundles;
 pub mod error;
 mod jobs;
 mod metrics;
 mod tiles;
 mod trips;
-mod uploads;
+mod tus;
 mod web;
 
 use std::sync::Arc;
@@ -63,14 +64,14 @@ impl AppState {
         readyz,
         jobs::get_job,
         jobs::cancel_job,
-        uploads::options,
-        uploads::create,
-        uploads::head,
-        uploads::patch,
-        uploads::delete,
-        uploads::create_bundle,
-        uploads::get_bundle,
-        uploads::seal_bundle,
+        tus::options,
+        tus::create,
+        tus::head,
+        tus::patch,
+        tus::delete,
+        bundles::create_bundle,
+        bundles::get_bundle,
+        bundles::seal_bundle,
         trips::list_trips,
         tiles::get_trip,
         tiles::tile,
@@ -81,9 +82,9 @@ impl AppState {
         ProblemItem,
         jobs::JobView,
         jobs::CancelView,
-        uploads::NewBundle,
-        uploads::SealBundle,
-        uploads::BundleView,
+        bundles::NewBundle,
+        bundles::SealBundle,
+        bundles::BundleView,
         trips::TripList,
         trips::TripListItem,
         tiles::TripView,
@@ -108,19 +109,19 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs/{id}/cancel", axum::routing::post(jobs::cancel_job))
         .route(
             "/uploads",
-            axum::routing::options(uploads::options).post(uploads::create),
+            axum::routing::options(tus::options).post(tus::create),
         )
         .route(
             "/uploads/{id}",
-            axum::routing::head(uploads::head)
-                .patch(uploads::patch)
-                .delete(uploads::delete),
+            axum::routing::head(tus::head)
+                .patch(tus::patch)
+                .delete(tus::delete),
         )
-        .route("/bundles", axum::routing::post(uploads::create_bundle))
-        .route("/bundles/{id}", get(uploads::get_bundle))
+        .route("/bundles", axum::routing::post(bundles::create_bundle))
+        .route("/bundles/{id}", get(bundles::get_bundle))
         .route(
             "/bundles/{id}/seal",
-            axum::routing::post(uploads::seal_bundle),
+            axum::routing::post(bundles::seal_bundle),
         )
         .route("/trips", get(trips::list_trips))
         .route("/trips/{trip}", get(tiles::get_trip))

@@ -238,7 +238,7 @@ mod support {
                 if matches!(state, "accepted" | "rejected" | "duplicate") {
                     // Wait for ingest_cleanup to remove the uploads.
                     for _ in 0..400 {
-                        if db::trips::count_uploads(&self.db.pool)
+                        if db::uploads::count_uploads(&self.db.pool)
                             .await
                             .expect("count")
                             == 0

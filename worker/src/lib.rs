@@ -264,13 +264,15 @@ impl Worker {
                 .map(|m| m.values().cloned().collect())
                 .unwrap_or_default();
             for (lease, cancel) in left {
-                cancel.set();
+                // Handed back first: a job that sees its flag before the lease is back
+                // would record itself cancelled (and its bundle failed).
                 match queue::release(&self.shared.pool, lease).await {
                     Ok(_) => tracing::info!(job_id = lease.job_id, "lease handed back at shutdown"),
                     Err(e) => {
                         tracing::warn!(job_id = lease.job_id, error = %e, "could not hand back lease")
                     }
                 }
+                cancel.set();
             }
         }
         // Every completion queued so far is written before the flush is acknowledged.
@@ -573,7 +575,7 @@ async fn housekeeping(shared: Arc<Shared>, mut stop: watch::Receiver<bool>) {
             _ = stop.changed() => return,
             _ = tokio::time::sleep(shared.config.rescue_interval) => {}
         }
-        match queue::rescue_expired(&shared.pool).await {
+        match queue::rescue_expired(&shared.pool, &shared.config.retry).await {
             Ok(0) => {}
             Ok(n) => {
                 tracing::warn!(jobs = n, "rescued jobs with expired leases");

@@ -117,7 +117,7 @@ pub fn parse_defects(
     let mut out: Vec<Defect> = Vec::new();
     let mut ids: Vec<(String, u64)> = Vec::new();
     for rec in rdr.records() {
-        let Some((ln, rec)) = well_formed_record(f, header.len(), rec, &mut issues) else {
+        let Some((ln, rec)) = well_formed_record(f, &header, rec, &mut issues) else {
             continue;
         };
         let field = |i: usize| cols[i].and_then(|c| rec.get(c)).unwrap_or("");

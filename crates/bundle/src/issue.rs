@@ -81,6 +81,16 @@ pub enum Reason {
         /// What is allowed.
         expected: String,
     },
+    /// A name, id or text field holds a control character (NUL, ESC, …).
+    #[error(
+        "holds the control character {character} at character {at_char}: only printable text is allowed"
+    )]
+    ControlCharacter {
+        /// The character, `U+XXXX`.
+        character: String,
+        /// Its 0-based character index in the value.
+        at_char: u64,
+    },
     /// `format` is not `smw-trip/1`.
     #[error("unknown format {found:?}, expected \"smw-trip/1\"")]
     UnknownFormat {

@@ -39,11 +39,14 @@ pub mod layout;
 mod position;
 mod source;
 pub mod store;
+mod text;
 pub mod trajectory;
 mod trip;
 mod wav;
 
+use std::cell::Cell;
 use std::io::{self, Read};
+use std::rc::Rc;
 
 use serde::Serialize;
 use sha2::{Digest, Sha256};
@@ -55,7 +58,7 @@ pub use position::{
     ODOMETER_WINDOW_S, POSITION_FILE, SLOW_SPEED_M_S, check_coverage, continuous_runs,
     is_discontinuity, parse_positions,
 };
-pub use source::{BundleSource, MemorySource, TAR_FILE, TarSource};
+pub use source::{BundleSource, MemorySource, SourceFault, TAR_FILE, TarSource, source_fault};
 pub use trip::{Axis, Channel, FORMAT, Orientation, Side, TRIP_FILE, TripJson, parse_trip};
 pub use wav::{SampleFormat, WavFormat, read_wav_format};
 
@@ -71,6 +74,16 @@ pub enum BundleError {
     /// The caller's sink failed; validation was aborted.
     #[error("sample sink failed: {0}")]
     Sink(io::Error),
+    /// The source could not deliver a file's bytes for a reason outside the bundle
+    /// (a [`SourceFault`]: the store or database behind it failed); validation was
+    /// aborted and says nothing about the bundle. Try again later.
+    #[error("{file}: the source failed: {detail}")]
+    Unavailable {
+        /// The file being read.
+        file: String,
+        /// The source's error.
+        detail: String,
+    },
 }
 
 /// One WAV segment of a validated bundle.
@@ -107,6 +120,76 @@ pub struct ValidatedBundle {
     pub file_sha256: Vec<(String, String)>,
     /// Content digest (see crate docs), hex.
     pub digest: String,
+}
+
+/// The source as validation reads it: every error of the source is looked at, and a
+/// [`SourceFault`] among them is kept, so that validation stops with
+/// [`BundleError::Unavailable`] instead of finding the file unreadable.
+struct Watched<'s, S: ?Sized> {
+    src: &'s mut S,
+    fault: Rc<Cell<Option<BundleError>>>,
+}
+
+/// A reader of a [`Watched`] source.
+struct WatchedRead<'r> {
+    inner: Box<dyn Read + 'r>,
+    name: String,
+    fault: Rc<Cell<Option<BundleError>>>,
+}
+
+/// Keeps the first fault among the errors that pass.
+fn note_fault(fault: &Cell<Option<BundleError>>, name: &str, e: io::Error) -> io::Error {
+    if let Some(f) = source_fault(&e) {
+        let first = fault.take().unwrap_or(BundleError::Unavailable {
+            file: name.to_owned(),
+            detail: f.to_string(),
+        });
+        fault.set(Some(first));
+    }
+    e
+}
+
+impl Read for WatchedRead<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        self.inner
+            .read(buf)
+            .map_err(|e| note_fault(&self.fault, &self.name, e))
+    }
+}
+
+impl<S: BundleSource + ?Sized> Watched<'_, S> {
+    /// `Err` once a read of the source failed with a fault.
+    fn check(&self) -> Result<(), BundleError> {
+        match self.fault.take() {
+            Some(f) => Err(f),
+            None => Ok(()),
+        }
+    }
+}
+
+impl<S: BundleSource + ?Sized> BundleSource for Watched<'_, S> {
+    fn list(&self) -> Vec<String> {
+        self.src.list()
+    }
+    fn open(&mut self, name: &str) -> io::Result<Box<dyn Read + '_>> {
+        let fault = self.fault.clone();
+        match self.src.open(name) {
+            Ok(inner) => Ok(Box::new(WatchedRead {
+                inner,
+                name: name.to_owned(),
+                fault,
+            })),
+            Err(e) => Err(note_fault(&fault, name, e)),
+        }
+    }
+    fn vouches_sha256(&self, name: &str) -> bool {
+        self.src.vouches_sha256(name)
+    }
+    fn verified_sha256(&self, name: &str) -> io::Result<Option<[u8; 32]>> {
+        self.src
+            .verified_sha256(name)
+            .map_err(|e| note_fault(&self.fault, name, e))
+    }
 }
 
 /// Segment files named per the spec, in recording order, or naming issues.
@@ -210,7 +293,9 @@ fn read_text<S: BundleSource + ?Sized>(
         ));
     }
     let h = if vouched {
-        src.verified_sha256(name).ok_or_else(|| unvouched(name))?
+        src.verified_sha256(name)
+            .map_err(unreadable)?
+            .ok_or_else(|| unvouched(name))?
     } else {
         Sha256::digest(&buf).into()
     };
@@ -248,6 +333,10 @@ where
     S: BundleSource + ?Sized,
     F: FnMut(usize, &[f32]) -> io::Result<()>,
 {
+    let src = &mut Watched {
+        src,
+        fault: Rc::default(),
+    };
     let mut issues: Vec<Issue> = Vec::new();
     let mut warnings: Vec<Warning> = Vec::new();
     let mut hashes: Vec<(String, [u8; 32])> = Vec::new();
@@ -295,6 +384,7 @@ where
     } else {
         None
     };
+    src.check()?;
     let scales: Option<Vec<f32>> = trip.as_ref().map(|t| {
         #[allow(clippy::cast_possible_truncation)]
         t.channels.iter().map(|c| c.scale as f32).collect()
@@ -310,6 +400,7 @@ where
             for seg in segs {
                 let mut seg_issues = Vec::new();
                 let vouched = src.vouches_sha256(&seg);
+                src.check()?;
                 let reader = match src.open(&seg) {
                     Ok(r) => r,
                     Err(e) => {
@@ -390,12 +481,25 @@ where
                     None
                 };
                 let read = wav::read_segment(&seg, reader, !vouched, feed, &check, &mut sink);
+                src.check()?;
                 match read {
                     Ok((summary, mut fmt_issues)) => {
                         seg_issues.append(&mut fmt_issues);
-                        match summary.sha256.or_else(|| src.verified_sha256(&seg)) {
-                            Some(h) => hashes.push((seg.clone(), h)),
-                            None => seg_issues.push(unvouched(&seg)),
+                        let verified = match summary.sha256 {
+                            Some(h) => Ok(Some(h)),
+                            None => src.verified_sha256(&seg),
+                        };
+                        src.check()?;
+                        match verified {
+                            Ok(Some(h)) => hashes.push((seg.clone(), h)),
+                            Ok(None) => seg_issues.push(unvouched(&seg)),
+                            Err(e) => seg_issues.push(Issue::new(
+                                seg.as_str(),
+                                Location::File,
+                                Reason::Unreadable {
+                                    detail: e.to_string(),
+                                },
+                            )),
                         }
                         if first.is_none() {
                             first = Some((seg.clone(), summary.format));
@@ -414,6 +518,7 @@ where
             }
         }
     }
+    src.check()?;
 
     // position.csv
     let mut fixes = None;
@@ -428,6 +533,7 @@ where
             }
             Err(e) => issues.push(e),
         }
+        src.check()?;
     }
 
     // defects.csv (optional)
@@ -443,6 +549,7 @@ where
             }
             Err(e) => issues.push(e),
         }
+        src.check()?;
     }
 
     let wav_ok = first.is_some() && !issues.iter().any(|i| i.file.starts_with("aba"));
@@ -458,12 +565,7 @@ where
     match (trip, first, fixes) {
         (Some(trip), Some((_, wav_format)), Some(fixes)) if issues.is_empty() => {
             hashes.sort_by(|a, b| a.0.cmp(&b.0));
-            let mut d = Sha256::new();
-            for (n, h) in &hashes {
-                d.update(n.as_bytes());
-                d.update([0u8]);
-                d.update(h);
-            }
+            let digest = content_digest(hashes.iter().map(|(n, h)| (n.as_str(), *h)));
             Ok(ValidatedBundle {
                 trip,
                 wav_format,
@@ -477,11 +579,25 @@ where
                     .iter()
                     .map(|(n, h)| (n.clone(), hex::encode(h)))
                     .collect(),
-                digest: hex::encode(d.finalize()),
+                digest,
             })
         }
         _ => Err(BundleError::Invalid(BundleErrors { errors: issues })),
     }
+}
+
+/// The content digest (crate docs) of the bundle files `(name, SHA-256 of content)`,
+/// in any order, hex.
+pub fn content_digest<'a>(files: impl IntoIterator<Item = (&'a str, [u8; 32])>) -> String {
+    let mut files: Vec<(&str, [u8; 32])> = files.into_iter().collect();
+    files.sort_by(|a, b| a.0.cmp(b.0));
+    let mut d = Sha256::new();
+    for (name, h) in files {
+        d.update(name.as_bytes());
+        d.update([0u8]);
+        d.update(h);
+    }
+    hex::encode(d.finalize())
 }
 
 /// [`validate_bundle`] of an uncompressed `.tar` of the bundle folder.
@@ -490,6 +606,6 @@ where
     R: Read + io::Seek,
     F: FnMut(usize, &[f32]) -> io::Result<()>,
 {
-    let mut src = TarSource::new(reader).map_err(BundleError::Invalid)?;
+    let mut src = TarSource::new(reader)?;
     validate_bundle(&mut src, sink)
 }

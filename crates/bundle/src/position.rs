@@ -68,7 +68,15 @@ pub(crate) fn resolve_header(
     let mut issues = Vec::new();
     let names: Vec<&str> = header.iter().collect();
     for (i, n) in names.iter().enumerate() {
-        if names[..i].contains(n) {
+        if let Some(r) = crate::text::control_reason(n, false) {
+            issues.push(Issue::new(
+                file,
+                Location::Column {
+                    column: crate::text::excerpt(n),
+                },
+                r,
+            ));
+        } else if names[..i].contains(n) {
             issues.push(Issue::new(
                 file,
                 Location::Column {
@@ -127,20 +135,32 @@ pub(crate) fn csv_reader<R: Read>(r: R) -> csv::Reader<R> {
 }
 
 /// A record of a CSV file with its line number, or `None` (and the issue recorded)
-/// when it is malformed or has another number of fields than the header.
+/// when it is malformed, has another number of fields than the header, or a field
+/// holds a control character (a field of one line: names, ids and numbers are text
+/// without them).
 pub(crate) fn well_formed_record(
     f: &str,
-    header_len: usize,
+    header: &csv::StringRecord,
     rec: Result<csv::StringRecord, csv::Error>,
     issues: &mut Vec<Issue>,
 ) -> Option<(u64, csv::StringRecord)> {
     let (line, detail) = match rec {
         Err(e) => (e.position().map_or(0, csv::Position::line), e.to_string()),
-        Ok(r) if r.len() != header_len => (
+        Ok(r) if r.len() != header.len() => (
             r.position().map_or(0, csv::Position::line),
-            format!("{} fields, the header has {}", r.len(), header_len),
+            format!("{} fields, the header has {}", r.len(), header.len()),
         ),
-        Ok(r) => return Some((r.position().map_or(0, csv::Position::line), r)),
+        Ok(r) => {
+            let line = r.position().map_or(0, csv::Position::line);
+            let control = r.iter().zip(header.iter()).find_map(|(v, col)| {
+                crate::text::control_reason(v, false).map(|reason| (col, reason))
+            });
+            let Some((col, reason)) = control else {
+                return Some((line, r));
+            };
+            push_capped(issues, row_issue(f, line, Some(col), reason));
+            return None;
+        }
     };
     push_capped(
         issues,
@@ -168,10 +188,8 @@ pub(crate) fn row_issue(file: &str, line: u64, column: Option<&str>, reason: Rea
 }
 
 pub(crate) fn invalid(found: &str, expected: &str) -> Reason {
-    let mut f = found.to_owned();
-    f.truncate(80);
     Reason::Invalid {
-        found: f,
+        found: crate::text::excerpt(found),
         expected: expected.to_owned(),
     }
 }
@@ -218,7 +236,7 @@ pub fn parse_positions(
     let mut fixes: Vec<Fix> = Vec::new();
     let mut last_t: Option<f64> = None;
     for rec in rdr.records() {
-        let Some((line_no, rec)) = well_formed_record(f, header.len(), rec, &mut issues) else {
+        let Some((line_no, rec)) = well_formed_record(f, &header, rec, &mut issues) else {
             continue;
         };
         let field = |i: usize| cols[i].and_then(|c| rec.get(c)).unwrap_or("");

@@ -26,10 +26,44 @@ pub trait BundleSource {
     }
     /// The SHA-256 the source vouches for, asked after the file was read to its end:
     /// an upload still arriving when it was opened has its digest only then. `None`
-    /// from a source that vouched makes the file unreadable.
-    fn verified_sha256(&self, _name: &str) -> Option<[u8; 32]> {
-        None
+    /// from a source that vouched makes the file unreadable; an error wrapping a
+    /// [`SourceFault`] stops the validation as any read of the source would.
+    fn verified_sha256(&self, _name: &str) -> io::Result<Option<[u8; 32]>> {
+        Ok(None)
     }
+}
+
+/// A failure of the source itself, not of the bundle: the store or the database
+/// behind it is unreachable, timed out or restarted, so the bytes could not be had
+/// *now*. A source returns such errors as [`SourceFault::io`]; validation then stops
+/// with [`crate::BundleError::Unavailable`] instead of finding the file unreadable,
+/// and the caller tries again later. Any other read error is about the file.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct SourceFault(pub Box<dyn std::error::Error + Send + Sync>);
+
+impl SourceFault {
+    /// `e` as the I/O error a source's reader returns.
+    pub fn io(e: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> io::Error {
+        io::Error::other(SourceFault(e.into()))
+    }
+}
+
+/// The [`SourceFault`] behind `e`, however deeply wrapped (the tar reader, for one,
+/// wraps the errors of the reader under it).
+pub fn source_fault(e: &io::Error) -> Option<&SourceFault> {
+    let mut at: Option<&(dyn std::error::Error + 'static)> = e.get_ref().map(|e| e as _);
+    while let Some(err) = at {
+        if let Some(f) = err.downcast_ref::<SourceFault>() {
+            return Some(f);
+        }
+        // `io::Error::source` skips the error it wraps: step into it instead.
+        at = match err.downcast_ref::<io::Error>() {
+            Some(io) => io.get_ref().map(|e| e as _),
+            None => err.source(),
+        };
+    }
+    None
 }
 
 /// Files held in memory (tests, small uploads).
@@ -88,21 +122,28 @@ fn tar_issue(offset: u64, path: &str, detail: &str) -> Issue {
         TAR_FILE,
         Location::Offset { offset },
         Reason::TarEntry {
-            path: path.to_owned(),
+            path: crate::text::excerpt(path),
             detail: detail.to_owned(),
         },
     )
 }
 
 impl<R: Read + Seek> TarSource<R> {
-    /// Index the archive, listing every rejected entry.
-    pub fn new(mut reader: R) -> Result<Self, BundleErrors> {
+    /// Index the archive, listing every rejected entry; a [`SourceFault`] of `reader`
+    /// stops it with [`crate::BundleError::Unavailable`].
+    pub fn new(mut reader: R) -> Result<Self, crate::BundleError> {
         let mut issues = Vec::new();
         let mut folder: Option<String> = None;
         let mut files: BTreeMap<String, TarFile> = BTreeMap::new();
         let mut dirs: Vec<String> = Vec::new();
         {
             let mut archive = tar::Archive::new(&mut reader);
+            let unavailable = |e: &io::Error| {
+                source_fault(e).map(|f| crate::BundleError::Unavailable {
+                    file: TAR_FILE.to_owned(),
+                    detail: f.to_string(),
+                })
+            };
             let io_err = |e: io::Error| {
                 Issue::new(
                     TAR_FILE,
@@ -115,15 +156,20 @@ impl<R: Read + Seek> TarSource<R> {
             let entries = match archive.entries_with_seek() {
                 Ok(e) => e,
                 Err(e) => {
-                    return Err(BundleErrors {
-                        errors: vec![io_err(e)],
-                    });
+                    return Err(unavailable(&e).unwrap_or_else(|| {
+                        crate::BundleError::Invalid(BundleErrors {
+                            errors: vec![io_err(e)],
+                        })
+                    }));
                 }
             };
             for entry in entries {
                 let entry = match entry {
                     Ok(e) => e,
                     Err(e) => {
+                        if let Some(fault) = unavailable(&e) {
+                            return Err(fault);
+                        }
                         issues.push(io_err(e));
                         break;
                     }
@@ -137,6 +183,10 @@ impl<R: Read + Seek> TarSource<R> {
                     ));
                     continue;
                 };
+                if crate::text::control_char(&path, false).is_some() {
+                    issues.push(tar_issue(at, &path, "the path holds a control character"));
+                    continue;
+                }
                 let kind = entry.header().entry_type();
                 if kind.is_symlink() || kind.is_hard_link() {
                     issues.push(tar_issue(at, &path, "links are not allowed"));
@@ -198,7 +248,7 @@ impl<R: Read + Seek> TarSource<R> {
                             Location::Offset { offset: at },
                             Reason::Duplicate {
                                 what: "tar entry".to_owned(),
-                                name: path.clone(),
+                                name: crate::text::excerpt(&path),
                             },
                         ));
                     }
@@ -227,7 +277,7 @@ impl<R: Read + Seek> TarSource<R> {
         }
         let Some(folder) = folder else {
             issues.push(Issue::new(TAR_FILE, Location::File, Reason::Empty));
-            return Err(BundleErrors { errors: issues });
+            return Err(crate::BundleError::Invalid(BundleErrors { errors: issues }));
         };
         if issues.is_empty() {
             Ok(Self {
@@ -236,7 +286,7 @@ impl<R: Read + Seek> TarSource<R> {
                 files,
             })
         } else {
-            Err(BundleErrors { errors: issues })
+            Err(crate::BundleError::Invalid(BundleErrors { errors: issues }))
         }
     }
 

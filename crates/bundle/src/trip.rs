@@ -111,8 +111,7 @@ impl Ctx<'_> {
     }
 
     fn invalid(&mut self, path: &str, v: &Value, expected: &str) {
-        let mut found = v.to_string();
-        found.truncate(80);
+        let found = crate::text::excerpt(&v.to_string());
         self.push(
             path,
             Reason::Invalid {
@@ -134,7 +133,13 @@ impl Ctx<'_> {
     fn string(&mut self, obj: &Map<String, Value>, path: &str, key: &str) -> Option<String> {
         let v = self.get(obj, path, key)?;
         match v.as_str() {
-            Some(s) if !s.trim().is_empty() => Some(s.to_owned()),
+            Some(s) if !s.trim().is_empty() => match crate::text::control_reason(s, false) {
+                Some(r) => {
+                    self.push(path, r);
+                    None
+                }
+                None => Some(s.to_owned()),
+            },
             Some(_) => {
                 self.push(path, Reason::Missing);
                 None
@@ -325,7 +330,13 @@ pub fn parse_trip(text: &str, warnings: &mut Vec<Warning>) -> Result<TripJson, V
     );
     let notes = match obj.get("notes") {
         None | Some(Value::Null) => None,
-        Some(Value::String(s)) => Some(s.clone()),
+        Some(Value::String(s)) => match crate::text::control_reason(s, true) {
+            Some(r) => {
+                c.push("notes", r);
+                None
+            }
+            None => Some(s.clone()),
+        },
         Some(v) => {
             c.invalid("notes", v, "a string");
             None

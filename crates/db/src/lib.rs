@@ -3,15 +3,18 @@
 //! - [`connect`] opens a pool and applies the migrations of `migrations/` (embedded at
 //!   compile time; applied ones are never edited);
 //! - [`queue`] is the job queue;
-//! - [`trips`] writes uploads, bundles and trips; [`catalog`] lists trips;
+//! - [`uploads`] holds tus uploads and their parts; [`bundles`] a bundle's states and
+//!   transitions; [`trips`] writes trips; [`catalog`] lists them;
 //! - [`embedded`] starts a private PostgreSQL cluster when no `DATABASE_URL` is given;
 //! - [`testing`] gives each test a fresh database on a real server.
 
+pub mod bundles;
 pub mod catalog;
 pub mod embedded;
 pub mod queue;
 pub mod testing;
 pub mod trips;
+pub mod uploads;
 
 use std::time::Duration;
 
@@ -35,6 +38,61 @@ pub enum DbError {
     Invalid(String),
     #[error("DATABASE_URL is not a valid PostgreSQL URL: {0}")]
     BadUrl(String),
+}
+
+impl DbError {
+    /// Whether the error is the database's being out of reach (connection refused or
+    /// lost, the pool timed out, the server shutting down), which passes, rather than
+    /// anything about the request.
+    pub fn is_transient(&self) -> bool {
+        let DbError::Sqlx(e) = self else {
+            return false;
+        };
+        match e {
+            sqlx::Error::Io(_)
+            | sqlx::Error::PoolTimedOut
+            | sqlx::Error::PoolClosed
+            | sqlx::Error::WorkerCrashed
+            | sqlx::Error::Tls(_)
+            | sqlx::Error::Protocol(_) => true,
+            // 57P01 admin_shutdown, 57P02 crash_shutdown, 57P03 cannot_connect_now,
+            // 08xxx connection exceptions, 40001 / 40P01 serialisation and deadlock.
+            sqlx::Error::Database(d) => d.code().is_some_and(|c| {
+                c.starts_with("08") || c.starts_with("57P") || c == "40001" || c == "40P01"
+            }),
+            _ => false,
+        }
+    }
+}
+
+/// `v` as PostgreSQL can store it: `jsonb`, like `text`, cannot hold U+0000, so each
+/// is written as the six characters `\u0000` (in keys too). Everything else is kept.
+/// Validation rejects control characters in what it accepts; this guards the text it
+/// quotes back (findings, warnings) and anything else taken from a client.
+pub fn storable_json(v: &serde_json::Value) -> std::borrow::Cow<'_, serde_json::Value> {
+    use serde_json::Value;
+    fn has_nul(v: &Value) -> bool {
+        match v {
+            Value::String(s) => s.contains('\0'),
+            Value::Array(a) => a.iter().any(has_nul),
+            Value::Object(o) => o.iter().any(|(k, v)| k.contains('\0') || has_nul(v)),
+            _ => false,
+        }
+    }
+    fn clean(v: &Value) -> Value {
+        let s = |s: &str| s.replace('\0', "\\u0000");
+        match v {
+            Value::String(t) => Value::String(s(t)),
+            Value::Array(a) => Value::Array(a.iter().map(clean).collect()),
+            Value::Object(o) => Value::Object(o.iter().map(|(k, v)| (s(k), clean(v))).collect()),
+            other => other.clone(),
+        }
+    }
+    if has_nul(v) {
+        std::borrow::Cow::Owned(clean(v))
+    } else {
+        std::borrow::Cow::Borrowed(v)
+    }
 }
 
 /// Opens a pool on `url` (without applying migrations).

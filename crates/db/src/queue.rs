@@ -562,22 +562,31 @@ pub async fn acknowledge_cancel(pool: &PgPool, lease: Lease) -> Result<bool, DbE
 }
 
 /// Rescues running jobs whose lease expired (their worker died or hung): back to
-/// `available` while attempts remain, else `discarded`; a job whose cancellation was
-/// requested becomes `cancelled`. Returns the number of rows rescued.
-pub async fn rescue_expired(pool: &PgPool) -> Result<u64, DbError> {
+/// `available` after the policy's delay for the attempt while attempts remain, as
+/// after a failure (a job that kills its worker does not run again at once), else
+/// `discarded`; a job whose cancellation was requested becomes `cancelled`. Returns
+/// the number of rows rescued.
+pub async fn rescue_expired(pool: &PgPool, policy: &RetryPolicy) -> Result<u64, DbError> {
+    // RetryPolicy::delay in SQL: min(max, base · 2^(attempt−1)) · (1 + j), j uniform
+    // in [−jitter, +jitter].
     let done = sqlx::query(
         "UPDATE job SET
              state = CASE WHEN cancel_requested THEN 'cancelled'::job_state
                           WHEN attempt >= max_attempts THEN 'discarded'::job_state
                           ELSE 'available'::job_state END,
              finalized_at = CASE WHEN cancel_requested OR attempt >= max_attempts THEN now() END,
-             scheduled_at = now(),
+             scheduled_at = now() + make_interval(secs =>
+                 least($2::float8, $1::float8 * power(2::float8, least(greatest(attempt - 1, 0), 40)))
+                 * (1 + $3::float8 * (2 * random() - 1))),
              errors = errors || jsonb_build_array(jsonb_build_object(
                  'attempt', attempt, 'at', now(),
                  'error', 'lease expired: worker ' || coalesce(worker_id, '?') || ' stopped heartbeating')),
              lease_token = NULL, lease_expires_at = NULL
           WHERE state = 'running' AND lease_expires_at < now()",
     )
+    .bind(policy.base.as_secs_f64())
+    .bind(policy.max.as_secs_f64())
+    .bind(policy.jitter.clamp(0.0, 0.3))
     .execute(pool)
     .await?;
     Ok(done.rows_affected())

@@ -13,6 +13,64 @@ async fn fresh() -> TestDb {
 
 const LEASE: Duration = Duration::from_secs(30);
 
+/// A rescued job waits the retry policy's delay for its attempt, as after a failure
+/// (truth: base · 2^(attempt−1) · (1 ± jitter), capped at max), so a job that kills
+/// its worker does not run again at once; with attempts used up it is discarded.
+#[tokio::test]
+async fn a_rescued_job_backs_off_like_a_failed_one() {
+    let t = fresh().await;
+    let policy = queue::RetryPolicy {
+        base: Duration::from_secs(3),
+        max: Duration::from_secs(20),
+        jitter: 0.1,
+    };
+    let mut conn = t.pool.acquire().await.expect("conn");
+    let mut ids = Vec::new();
+    for _ in 0..4 {
+        let job = NewJob::new("sleep", json!({})).max_attempts(4);
+        ids.push(queue::enqueue(&mut conn, &job).await.expect("enqueue"));
+    }
+    // Attempts 1..4 used, as by earlier claims; every lease expired.
+    for (i, id) in ids.iter().enumerate() {
+        sqlx::query(
+            "UPDATE job SET state = 'running', attempt = $2, lease_token = gen_random_uuid(),
+                            lease_expires_at = now() - interval '1 s' WHERE id = $1",
+        )
+        .bind(id)
+        .bind(i as i32 + 1)
+        .execute(&t.pool)
+        .await
+        .expect("expire");
+    }
+    assert_eq!(
+        queue::rescue_expired(&t.pool, &policy)
+            .await
+            .expect("rescue"),
+        4
+    );
+    for (i, id) in ids.iter().enumerate() {
+        let row: (JobState, f64) = sqlx::query_as(
+            "SELECT state, extract(epoch FROM scheduled_at - now())::float8 FROM job WHERE id = $1",
+        )
+        .bind(id)
+        .fetch_one(&t.pool)
+        .await
+        .expect("row");
+        if i == 3 {
+            assert_eq!(row.0, JobState::Discarded);
+            continue;
+        }
+        let nominal = (3.0 * 2f64.powi(i as i32)).min(20.0);
+        assert_eq!(row.0, JobState::Available);
+        assert!(
+            row.1 >= nominal * 0.9 - 0.5 && row.1 <= nominal * 1.1,
+            "attempt {}: delay {} s, nominal {nominal} s",
+            i + 1,
+            row.1
+        );
+    }
+}
+
 #[tokio::test]
 async fn completion_with_a_stale_lease_token_is_rejected_and_changes_nothing() {
     let t = fresh().await;
@@ -31,7 +89,16 @@ async fn completion_with_a_stale_lease_token_is_rejected_and_changes_nothing() {
         .execute(&t.pool)
         .await
         .expect("expire");
-    assert_eq!(queue::rescue_expired(&t.pool).await.expect("rescue"), 1);
+    let at_once = queue::RetryPolicy {
+        base: Duration::ZERO,
+        ..Default::default()
+    };
+    assert_eq!(
+        queue::rescue_expired(&t.pool, &at_once)
+            .await
+            .expect("rescue"),
+        1
+    );
     let second = queue::claim(&t.pool, &["default".into()], 1, LEASE, "w2")
         .await
         .expect("claim");

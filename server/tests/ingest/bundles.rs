@@ -331,12 +331,15 @@ async fn every_validation_rule_gives_its_error_and_leaves_only_the_rejection() {
         // Nothing stored: no blobs at all, no trips, no uploads; the record remains.
         assert_eq!(app.blob_files(), Vec::<String>::new(), "{what}: blobs left");
         assert_eq!(db::trips::count_trips(&app.db.pool).await.expect("db"), 0);
-        assert_eq!(db::trips::count_uploads(&app.db.pool).await.expect("db"), 0);
-        let rec = db::trips::get_bundle(&app.db.pool, b)
+        assert_eq!(
+            db::uploads::count_uploads(&app.db.pool).await.expect("db"),
+            0
+        );
+        let rec = db::bundles::get(&app.db.pool, b)
             .await
             .expect("db")
             .expect("rejection record");
-        assert_eq!(rec.state, db::trips::BundleState::Rejected);
+        assert_eq!(rec.state, db::bundles::BundleState::Rejected);
     }
     app.stop().await;
 }

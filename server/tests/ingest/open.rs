@@ -467,11 +467,11 @@ async fn expire_and_sweep(db: &db::testing::TestDb, port: u16, bundle_id: i64) {
     let mut answer = String::new();
     std::io::Read::read_to_string(&mut http, &mut answer).expect("answer");
     assert!(answer.starts_with("HTTP/1.1 201"), "{answer}");
-    let b = db::trips::get_bundle(&db.pool, bundle_id)
+    let b = db::bundles::get(&db.pool, bundle_id)
         .await
         .expect("db")
         .expect("bundle");
-    assert_eq!(b.state, db::trips::BundleState::Rejected);
+    assert_eq!(b.state, db::bundles::BundleState::Rejected);
 }
 
 /// Waits until the running CLI has opened its bundle and sent 2 MiB of WAV; the bundle.
@@ -489,7 +489,7 @@ async fn opened_and_sending(
         if let Some((b, ids)) = cli_state(state) {
             let mut sent = 0;
             for id in &ids {
-                if let Some(u) = db::trips::get_upload(&db.pool, *id).await.expect("db")
+                if let Some(u) = db::uploads::get_upload(&db.pool, *id).await.expect("db")
                     && u.role == "wav"
                 {
                     sent += u.offset;

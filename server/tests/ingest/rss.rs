@@ -196,6 +196,6 @@ async fn two_gigabyte_upload_keeps_the_server_under_200_mb() {
     assert!(server_mb < RSS_LIMIT_MB, "server VmHWM {server_mb:.0} MB");
     // The upload landed whole: the stored parts add up to the declared length.
     let id = uuid::Uuid::parse_str(&ids[0]).expect("uuid");
-    let parts = db::trips::upload_parts(&db.pool, id).await.expect("db");
+    let parts = db::uploads::upload_parts(&db.pool, id).await.expect("db");
     assert_eq!(parts.iter().map(|p| p.length as u64).sum::<u64>(), total);
 }

@@ -90,7 +90,7 @@ async fn upload_interrupted_at_ten_random_offsets_resumes_to_the_same_bytes_and_
     let id = path.rsplit('/').next().expect("id").to_owned();
 
     // Truth: the reassembled parts hash to the original's SHA-256.
-    let parts = db::trips::upload_parts(&app.db.pool, uuid::Uuid::parse_str(&id).expect("uuid"))
+    let parts = db::uploads::upload_parts(&app.db.pool, uuid::Uuid::parse_str(&id).expect("uuid"))
         .await
         .expect("db");
     let blobs = blob::BlobStore::open(&blob::BlobConfig::Local {
@@ -258,7 +258,7 @@ async fn the_server_records_each_files_digest_and_checks_the_clients_at_bundle_c
             .patch(&path, half, Body::from(data[half..].to_vec()))
             .await;
         assert_eq!(r.status(), StatusCode::NO_CONTENT);
-        let rec = db::trips::get_upload(&app.db.pool, uuid::Uuid::parse_str(&id).expect("uuid"))
+        let rec = db::uploads::get_upload(&app.db.pool, uuid::Uuid::parse_str(&id).expect("uuid"))
             .await
             .expect("db")
             .expect("upload");
@@ -325,7 +325,7 @@ async fn an_empty_upload_carries_the_empty_digest() {
     let app = App::new().await;
     let path = app.create_upload("defects.csv", 0, None).await;
     let id = uuid::Uuid::parse_str(path.rsplit('/').next().expect("id")).expect("uuid");
-    let rec = db::trips::get_upload(&app.db.pool, id)
+    let rec = db::uploads::get_upload(&app.db.pool, id)
         .await
         .expect("db")
         .expect("upload");

@@ -24,7 +24,7 @@ use bundle::layout;
 use signal::{SignalError, Stft, StftScratch};
 use tokio::runtime::Handle;
 
-use super::{ChannelBlobs, Out, WRITE_CHUNK};
+use super::convert::{ChannelBlobs, Out, WRITE_CHUNK};
 
 /// Bytes of rows handed to a level's writer at a time: the writer buffers a whole
 /// write itself, so a small chunk spares a second megabyte per level.

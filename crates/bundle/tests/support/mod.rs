@@ -22,7 +22,7 @@ pub fn errors<S: BundleSource>(src: &mut S) -> Vec<Issue> {
             assert!(!e.errors.is_empty(), "Invalid with no errors");
             e.errors
         }
-        Err(BundleError::Sink(e)) => panic!("sink error {e}"),
+        Err(e) => panic!("{e}"),
         Ok(_) => panic!("bundle unexpectedly accepted"),
     }
 }

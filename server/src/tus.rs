@@ -1,0 +1,836 @@
+//! Resumable uploads, tus 1.0 (core, creation, checksum, termination, expiration).
+//! Protocol and design: `docs/upload.md`.
+//!
+//! * `OPTIONS /api/v1/uploads` — capabilities.
+//! * `POST /api/v1/uploads` — creation: `Upload-Length`, `Upload-Metadata` with
+//!   `filename`, `role` (trip, position, defects, wav, tar) and optionally `sha256`
+//!   (hex, whole file; checked when the last byte arrives).
+//! * `HEAD|PATCH|DELETE /api/v1/uploads/{id}` — offset, append, terminate.
+//!
+//! A PATCH claims its upload for as long as it runs (`db::uploads::claim_patch`): a
+//! second PATCH meanwhile is answered 409, and the client asks `HEAD` again. Its body
+//! streams to a blob of its own (`db::uploads::part_key`), which it records as a part,
+//! or deletes; nothing it does touches another PATCH's bytes. It runs as a task of its
+//! own, so a client that goes away mid-body still leaves the claim released and the
+//! bytes that arrived kept (without a chunk checksum: tus core) or deleted.
+//! `Upload-Checksum: sha256 <base64>` verifies the chunk (hashed as it streams).
+//!
+//! Whole-file SHA-256: the running hasher of each upload is kept in memory beside its
+//! offset; when the last chunk arrives and the cached state matches the stored offset,
+//! it is finalised at no cost; otherwise (server restart, another instance took earlier
+//! chunks) the parts are read back once from the blob store and hashed. The digest is
+//! checked against a declared one and recorded with the upload's completion, so every
+//! complete upload carries the server's own digest: bundle creation compares the
+//! client's with it, and the ingest takes it instead of hashing the file again.
+
+use std::collections::HashMap;
+use std::sync::{LazyLock, Mutex};
+use std::time::{Duration, Instant};
+
+use axum::body::{Body, Bytes};
+use axum::extract::{Path, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use base64::Engine;
+use base64::engine::general_purpose::STANDARD as B64;
+use chrono::{DateTime, Duration as ChronoDuration, Utc};
+use db::bundles::{self, FileRole};
+use db::uploads::{self, AppendOutcome, NewUpload, PatchClaim, UploadPart, UploadRecord};
+use futures_util::StreamExt;
+use serde_json::Value;
+use sha2::{Digest, Sha256};
+use uuid::Uuid;
+
+use crate::error::problem_response;
+use crate::{ApiError, AppState, Problem, ProblemItem};
+
+/// tus protocol version spoken.
+pub const TUS_VERSION: &str = "1.0.0";
+/// Largest upload accepted, bytes (a bundle's segments are at most 4 GiB each; a tar
+/// of a long run can be larger).
+pub const MAX_UPLOAD_BYTES: u64 = 64 << 30;
+/// An incomplete upload expires this long after its creation.
+pub const UPLOAD_LIFETIME_H: i64 = 72;
+/// Longest file name, bytes.
+const MAX_FILENAME_BYTES: usize = 255;
+/// A PATCH's claim on its upload lasts this long unless renewed; it is renewed every
+/// third of it while the body streams. A claim whose server died lapses after it.
+const PATCH_LEASE: Duration = Duration::from_secs(30);
+/// A PATCH body that sends no byte for this long is taken as interrupted: the bytes
+/// that arrived are kept (without a chunk checksum), and the claim ends.
+const BODY_IDLE: Duration = Duration::from_secs(60);
+
+/// Errors of the upload endpoints; all answered as problem+json.
+#[derive(Debug, thiserror::Error)]
+pub enum UploadError {
+    #[error(transparent)]
+    Api(#[from] ApiError),
+    #[error("Tus-Resumable must be {TUS_VERSION}")]
+    Version,
+    #[error("{0}")]
+    Offset(String),
+    #[error("{0}")]
+    Gone(String),
+    #[error("{0}")]
+    TooLarge(String),
+    #[error("Content-Type must be application/offset+octet-stream")]
+    MediaType,
+    #[error("{0}")]
+    Checksum(String),
+    #[error("{0}")]
+    Locked(String),
+}
+
+impl From<db::DbError> for UploadError {
+    fn from(e: db::DbError) -> Self {
+        UploadError::Api(e.into())
+    }
+}
+impl From<blob::BlobError> for UploadError {
+    fn from(e: blob::BlobError) -> Self {
+        UploadError::Api(e.into())
+    }
+}
+
+impl IntoResponse for UploadError {
+    fn into_response(self) -> Response {
+        let this = match self {
+            UploadError::Api(e) => return with_tus(e.into_response()),
+            other => other,
+        };
+        let (status, slug) = match &this {
+            UploadError::Api(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
+            UploadError::Version => (StatusCode::PRECONDITION_FAILED, "tus-version"),
+            UploadError::Offset(_) => (StatusCode::CONFLICT, "upload-offset"),
+            UploadError::Gone(_) => (StatusCode::GONE, "upload-expired"),
+            UploadError::TooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, "upload-too-large"),
+            UploadError::MediaType => (StatusCode::UNSUPPORTED_MEDIA_TYPE, "media-type"),
+            // tus checksum extension: 460 Checksum Mismatch.
+            UploadError::Checksum(_) => (
+                StatusCode::from_u16(460).unwrap_or(StatusCode::BAD_REQUEST),
+                "checksum-mismatch",
+            ),
+            UploadError::Locked(_) => (StatusCode::LOCKED, "upload-locked"),
+        };
+        let mut r = problem_response(status, slug, Some(this.to_string()), vec![]);
+        if status == StatusCode::PRECONDITION_FAILED {
+            r.headers_mut()
+                .insert("tus-version", HeaderValue::from_static(TUS_VERSION));
+        }
+        with_tus(r)
+    }
+}
+
+fn with_tus(mut r: Response) -> Response {
+    r.headers_mut()
+        .insert("tus-resumable", HeaderValue::from_static(TUS_VERSION));
+    r
+}
+
+fn bad(location: &str, reason: impl Into<String>) -> UploadError {
+    let reason = reason.into();
+    UploadError::Api(ApiError::BadRequest {
+        detail: format!("{location}: {reason}"),
+        errors: vec![ProblemItem {
+            location: location.into(),
+            reason,
+        }],
+    })
+}
+
+fn header_str<'a>(h: &'a HeaderMap, name: &str) -> Option<&'a str> {
+    h.get(name).and_then(|v| v.to_str().ok())
+}
+
+fn check_version(h: &HeaderMap) -> Result<(), UploadError> {
+    match header_str(h, "tus-resumable") {
+        Some(TUS_VERSION) => Ok(()),
+        _ => Err(UploadError::Version),
+    }
+}
+
+fn http_date(t: DateTime<Utc>) -> HeaderValue {
+    HeaderValue::from_str(&t.format("%a, %d %b %Y %H:%M:%S GMT").to_string())
+        .unwrap_or_else(|_| HeaderValue::from_static("Thu, 01 Jan 1970 00:00:00 GMT"))
+}
+
+fn num(v: i64) -> HeaderValue {
+    HeaderValue::from(v)
+}
+
+/// Parses `Upload-Metadata`: `key base64value,key2 base64value2` (value optional).
+pub fn parse_metadata(raw: &str) -> Result<HashMap<String, String>, String> {
+    let mut out = HashMap::new();
+    for pair in raw.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let mut it = pair.splitn(2, ' ');
+        let key = it.next().unwrap_or_default();
+        if key.is_empty() || !key.bytes().all(|b| b.is_ascii_graphic()) {
+            return Err(format!("invalid key {key:?}"));
+        }
+        let value = match it.next() {
+            None => String::new(),
+            Some(v) => {
+                let bytes = B64
+                    .decode(v.trim())
+                    .map_err(|_| format!("value of {key:?} is not base64"))?;
+                let v = String::from_utf8(bytes)
+                    .map_err(|_| format!("value of {key:?} is not UTF-8"))?;
+                // Shown and stored as text (PostgreSQL cannot hold U+0000 at all).
+                if let Some(c) = v.chars().find(|c| c.is_control()) {
+                    return Err(format!(
+                        "value of {key:?} holds the control character U+{:04X}",
+                        u32::from(c)
+                    ));
+                }
+                v
+            }
+        };
+        if out.insert(key.to_owned(), value).is_some() {
+            return Err(format!("duplicate key {key:?}"));
+        }
+    }
+    Ok(out)
+}
+
+/// The role a file name implies, if it is a bundle file at all.
+pub fn role_of(filename: &str) -> Option<FileRole> {
+    match filename {
+        bundle::TRIP_FILE => Some(FileRole::Trip),
+        bundle::POSITION_FILE => Some(FileRole::Position),
+        bundle::DEFECTS_FILE => Some(FileRole::Defects),
+        f if f.starts_with("aba") && f.ends_with(".wav") => Some(FileRole::Wav),
+        f if f.ends_with(".tar") => Some(FileRole::Tar),
+        _ => None,
+    }
+}
+
+/// Running whole-file hashers: upload → (offset hashed up to, state).
+static HASHERS: LazyLock<Mutex<HashMap<Uuid, (i64, Sha256)>>> =
+    LazyLock::new(|| Mutex::new(HashMap::new()));
+
+fn take_hasher(id: Uuid, offset: i64) -> Option<Sha256> {
+    let mut m = HASHERS.lock().ok()?;
+    match m.remove(&id) {
+        Some((o, h)) if o == offset => Some(h),
+        _ => None,
+    }
+}
+
+fn put_hasher(id: Uuid, offset: i64, h: Sha256) {
+    if let Ok(mut m) = HASHERS.lock() {
+        m.insert(id, (offset, h));
+    }
+}
+
+fn drop_hasher(id: Uuid) {
+    if let Ok(mut m) = HASHERS.lock() {
+        m.remove(&id);
+    }
+}
+
+/// A SHA-256 advanced on a blocking thread: the PATCH loop hands it each body frame
+/// (a reference-counted `Bytes`, no copy), so hashing overlaps receiving and writing.
+struct BackgroundHash {
+    tx: tokio::sync::mpsc::Sender<Bytes>,
+    task: tokio::task::JoinHandle<Sha256>,
+}
+
+impl BackgroundHash {
+    fn start(mut h: Sha256) -> Self {
+        let (tx, mut rx) = tokio::sync::mpsc::channel::<Bytes>(64);
+        let task = tokio::task::spawn_blocking(move || {
+            while let Some(b) = rx.blocking_recv() {
+                h.update(&b);
+            }
+            h
+        });
+        Self { tx, task }
+    }
+
+    async fn update(&self, b: Bytes) {
+        // The receiver lives until `finish`; a failed send shows there as a failed join.
+        let _ = self.tx.send(b).await;
+    }
+
+    /// The state after every frame sent; `None` if the hashing thread failed.
+    async fn finish(self) -> Option<Sha256> {
+        drop(self.tx);
+        self.task.await.ok()
+    }
+}
+
+fn parse_upload_id(raw: &str) -> Result<Uuid, UploadError> {
+    Uuid::parse_str(raw).map_err(|_| bad("path.id", "not an upload id (UUID)"))
+}
+
+async fn load(state: &AppState, id: Uuid) -> Result<UploadRecord, UploadError> {
+    let u = uploads::get_upload(&state.pool, id)
+        .await?
+        .ok_or_else(|| UploadError::Api(ApiError::not_found(format!("upload {id}"))))?;
+    if u.completed_at.is_none() && u.expires_at <= Utc::now() {
+        return Err(UploadError::Gone(format!("upload {id} expired")));
+    }
+    Ok(u)
+}
+
+/// tus capabilities.
+#[utoipa::path(options, path = "/api/v1/uploads", responses((status = 204, description = "tus capabilities in headers")))]
+pub async fn options() -> Response {
+    let mut r = StatusCode::NO_CONTENT.into_response();
+    let h = r.headers_mut();
+    h.insert("tus-version", HeaderValue::from_static(TUS_VERSION));
+    h.insert(
+        "tus-extension",
+        HeaderValue::from_static("creation,checksum,termination,expiration"),
+    );
+    h.insert("tus-max-size", HeaderValue::from(MAX_UPLOAD_BYTES));
+    h.insert("tus-checksum-algorithm", HeaderValue::from_static("sha256"));
+    with_tus(r)
+}
+
+/// Creates an upload (tus creation).
+#[utoipa::path(post, path = "/api/v1/uploads", responses(
+    (status = 201, description = "created; Location names the upload"),
+    (status = 412, body = Problem, content_type = "application/problem+json"),
+    (status = 413, body = Problem, content_type = "application/problem+json"),
+    (status = 422, body = Problem, content_type = "application/problem+json"),
+))]
+pub async fn create(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+) -> Result<Response, UploadError> {
+    check_version(&headers)?;
+    sweep_expired(&state).await;
+    let mut errors = Vec::new();
+    let length = match header_str(&headers, "upload-length").map(str::parse::<u64>) {
+        Some(Ok(n)) => Some(n),
+        Some(Err(_)) => {
+            errors.push((
+                "header.Upload-Length",
+                "not a non-negative integer".to_owned(),
+            ));
+            None
+        }
+        None => {
+            errors.push((
+                "header.Upload-Length",
+                "required (Upload-Defer-Length is not supported)".to_owned(),
+            ));
+            None
+        }
+    };
+    if let Some(n) = length
+        && n > MAX_UPLOAD_BYTES
+    {
+        return Err(UploadError::TooLarge(format!(
+            "Upload-Length {n} exceeds Tus-Max-Size {MAX_UPLOAD_BYTES}"
+        )));
+    }
+    let meta = match parse_metadata(header_str(&headers, "upload-metadata").unwrap_or("")) {
+        Ok(m) => m,
+        Err(e) => {
+            errors.push(("header.Upload-Metadata", e));
+            HashMap::new()
+        }
+    };
+    let filename = meta.get("filename").cloned().unwrap_or_default();
+    if filename.is_empty() || filename.contains('/') || filename.contains('\\') {
+        errors.push((
+            "metadata.filename",
+            "required: the file's name within the bundle (no folders)".to_owned(),
+        ));
+    }
+    if filename.len() > MAX_FILENAME_BYTES {
+        errors.push((
+            "metadata.filename",
+            format!("at most {MAX_FILENAME_BYTES} bytes"),
+        ));
+    }
+    let role = match meta.get("role") {
+        Some(r) => FileRole::parse(r).ok_or_else(|| r.clone()),
+        None => role_of(&filename).ok_or_else(String::new),
+    };
+    match &role {
+        Err(r) => {
+            let names: Vec<&str> = FileRole::ALL.iter().map(|r| r.as_str()).collect();
+            errors.push((
+                "metadata.role",
+                format!("must be one of {} (got {r:?})", names.join(", ")),
+            ));
+        }
+        Ok(role) if !filename.is_empty() && role_of(&filename) != Some(*role) => {
+            errors.push((
+                "metadata.role",
+                format!(
+                    "role {:?} does not fit file name {filename:?}",
+                    role.as_str()
+                ),
+            ));
+        }
+        Ok(_) => {}
+    }
+    let mut sha256 = meta.get("sha256").map(|s| s.to_ascii_lowercase());
+    if let Some(s) = &sha256
+        && (s.len() != 64 || !s.bytes().all(|b| b.is_ascii_hexdigit()))
+    {
+        errors.push(("metadata.sha256", "must be 64 hex digits".to_owned()));
+    }
+    if length == Some(0) {
+        // Complete at creation: the digest is known, and a declared one must be it.
+        let empty = hex::encode(Sha256::digest(b""));
+        if sha256.as_ref().is_some_and(|s| *s != empty) {
+            errors.push((
+                "metadata.sha256",
+                format!("an empty file's SHA-256 is {empty}"),
+            ));
+        }
+        sha256 = Some(empty);
+    }
+    if !errors.is_empty() {
+        return Err(UploadError::Api(ApiError::BadRequest {
+            detail: format!("{} invalid upload parameter(s)", errors.len()),
+            errors: errors
+                .into_iter()
+                .map(|(l, r)| ProblemItem {
+                    location: l.into(),
+                    reason: r,
+                })
+                .collect(),
+        }));
+    }
+    let length = length.unwrap_or(0);
+    let id = Uuid::new_v4();
+    let metadata = serde_json::to_value(&meta).unwrap_or(Value::Null);
+    let rec = uploads::create_upload(
+        &state.pool,
+        &NewUpload {
+            id,
+            length: i64::try_from(length).unwrap_or(i64::MAX),
+            filename,
+            role: role.map_or_else(|_| String::new(), |r| r.as_str().to_owned()),
+            sha256,
+            metadata,
+            expires_at: Utc::now() + ChronoDuration::hours(UPLOAD_LIFETIME_H),
+        },
+    )
+    .await?;
+    put_hasher(id, 0, Sha256::new());
+    let mut r = StatusCode::CREATED.into_response();
+    let h = r.headers_mut();
+    if let Ok(v) = HeaderValue::from_str(&format!("/api/v1/uploads/{id}")) {
+        h.insert(header::LOCATION, v);
+    }
+    h.insert("upload-expires", http_date(rec.expires_at));
+    h.insert("upload-offset", num(0));
+    Ok(with_tus(r))
+}
+
+/// The upload's offset (tus core).
+#[utoipa::path(head, path = "/api/v1/uploads/{id}", params(("id" = String, Path)), responses(
+    (status = 200, description = "Upload-Offset and Upload-Length in headers"),
+    (status = 404), (status = 410)))]
+pub async fn head(
+    State(state): State<AppState>,
+    Path(raw): Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, UploadError> {
+    check_version(&headers)?;
+    let u = load(&state, parse_upload_id(&raw)?).await?;
+    let mut r = StatusCode::OK.into_response();
+    let h = r.headers_mut();
+    h.insert("upload-offset", num(u.offset));
+    h.insert("upload-length", num(u.length));
+    h.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-store"));
+    if u.completed_at.is_none() {
+        h.insert("upload-expires", http_date(u.expires_at));
+    }
+    if let Some(m) = u.metadata.as_object() {
+        let enc: Vec<String> = m
+            .iter()
+            .filter_map(|(k, v)| v.as_str().map(|v| format!("{k} {}", B64.encode(v))))
+            .collect();
+        if let Ok(v) = HeaderValue::from_str(&enc.join(",")) {
+            h.insert("upload-metadata", v);
+        }
+    }
+    Ok(with_tus(r))
+}
+
+/// Appends a chunk (tus core + checksum). One PATCH at a time per upload: a second
+/// one while the first runs is answered 409.
+#[utoipa::path(patch, path = "/api/v1/uploads/{id}", params(("id" = String, Path)), request_body(content = Vec<u8>, content_type = "application/offset+octet-stream"), responses(
+    (status = 204, description = "appended; new Upload-Offset in headers"),
+    (status = 409, body = Problem, content_type = "application/problem+json", description = "Upload-Offset is not the upload's, or another PATCH of it is in flight: ask HEAD and resume"),
+    (status = 423, body = Problem, content_type = "application/problem+json", description = "its bundle was sealed or decided"),
+    (status = 460, body = Problem, content_type = "application/problem+json"),
+))]
+pub async fn patch(
+    State(state): State<AppState>,
+    Path(raw): Path<String>,
+    headers: HeaderMap,
+    body: Body,
+) -> Result<Response, UploadError> {
+    check_version(&headers)?;
+    if header_str(&headers, "content-type") != Some("application/offset+octet-stream") {
+        return Err(UploadError::MediaType);
+    }
+    let id = parse_upload_id(&raw)?;
+    let offset: i64 = header_str(&headers, "upload-offset")
+        .and_then(|v| v.parse().ok())
+        .filter(|o| *o >= 0)
+        .ok_or_else(|| bad("header.Upload-Offset", "required non-negative integer"))?;
+    let checksum = match header_str(&headers, "upload-checksum") {
+        None => None,
+        Some(v) => {
+            let (alg, b64) = v.split_once(' ').unwrap_or((v, ""));
+            if !alg.eq_ignore_ascii_case("sha256") {
+                return Err(bad(
+                    "header.Upload-Checksum",
+                    format!("algorithm {alg:?} unsupported; use sha256"),
+                ));
+            }
+            Some(
+                B64.decode(b64.trim())
+                    .map_err(|_| bad("header.Upload-Checksum", "digest is not base64"))?,
+            )
+        }
+    };
+    let u = load(&state, id).await?;
+    if let Some(bundle_id) = u.bundle_id {
+        locked_unless_open(&state, id, bundle_id).await?;
+    }
+    if offset != u.offset {
+        return Err(UploadError::Offset(format!(
+            "Upload-Offset {offset} does not match the upload's offset {}",
+            u.offset
+        )));
+    }
+    let attempt = Uuid::new_v4();
+    if uploads::claim_patch(&state.pool, id, offset, attempt, PATCH_LEASE).await?
+        == PatchClaim::Refused
+    {
+        return Err(UploadError::Offset(format!(
+            "upload {id}: another PATCH is in flight, or the offset moved: ask HEAD for \
+             the offset and resume from it"
+        )));
+    }
+    let chunk = Chunk {
+        upload: u,
+        attempt,
+        checksum,
+    };
+    // Its own task: a client gone mid-body drops this handler, not the PATCH.
+    let task = tokio::spawn(async move {
+        let id = chunk.upload.id;
+        let r = receive(&state, &chunk, body).await;
+        // A recorded part ended the claim; otherwise it ends now.
+        if let Err(e) = uploads::release_patch(&state.pool, id, attempt).await {
+            tracing::warn!(upload = %id, error = %e, "releasing a PATCH claim (it lapses)");
+        }
+        r
+    });
+    task.await
+        .map_err(|e| UploadError::Api(ApiError::Unavailable(format!("the PATCH failed: {e}"))))?
+}
+
+/// One PATCH holding its upload's claim.
+struct Chunk {
+    upload: UploadRecord,
+    /// The claim's token, also in the part's blob key.
+    attempt: Uuid,
+    /// The chunk's SHA-256 the client sent (`Upload-Checksum`).
+    checksum: Option<Vec<u8>>,
+}
+
+/// Streams the body to the attempt's blob and records it as the upload's next part.
+async fn receive(state: &AppState, c: &Chunk, body: Body) -> Result<Response, UploadError> {
+    let (u, id) = (&c.upload, c.upload.id);
+    let offset = u.offset;
+    let room = u.length - u.offset;
+    let key = uploads::part_key(id, offset, c.attempt);
+    // The hashes run on their own threads beside the receive loop and the blob writes:
+    // the whole file's always, the chunk's only when the client sent one to check.
+    let whole = take_hasher(id, offset).map(BackgroundHash::start);
+    let part_hash = c
+        .checksum
+        .is_some()
+        .then(|| BackgroundHash::start(Sha256::new()));
+    let mut writer = state.blobs.writer(&key).await?;
+    let mut received: i64 = 0;
+    let mut stream = body.into_data_stream();
+    let mut interrupted = false;
+    let mut renewed = Instant::now();
+    loop {
+        let chunk = match tokio::time::timeout(BODY_IDLE, stream.next()).await {
+            Ok(Some(Ok(chunk))) => chunk,
+            Ok(None) => break,
+            // The connection broke, or went quiet for BODY_IDLE.
+            Ok(Some(Err(_))) | Err(_) => {
+                interrupted = true;
+                break;
+            }
+        };
+        received += chunk.len() as i64;
+        if received > room {
+            let _ = writer.abort().await;
+            // The whole-file state has taken bytes that are not kept: recomputed later.
+            drop_hasher(id);
+            return Err(UploadError::TooLarge(format!(
+                "body exceeds the {room} bytes left of Upload-Length"
+            )));
+        }
+        if let Some(h) = &part_hash {
+            h.update(chunk.clone()).await;
+        }
+        if let Some(h) = &whole {
+            h.update(chunk.clone()).await;
+        }
+        writer.write(&chunk).await?;
+        if renewed.elapsed() >= PATCH_LEASE / 3 {
+            renewed = Instant::now();
+            if !uploads::renew_patch(&state.pool, id, c.attempt, PATCH_LEASE).await? {
+                let _ = writer.abort().await;
+                drop_hasher(id);
+                return Err(UploadError::Offset(format!(
+                    "upload {id}: this PATCH lost its claim (it was held up for longer \
+                     than {PATCH_LEASE:?}): ask HEAD for the offset and resume from it"
+                )));
+            }
+        }
+    }
+    let digest: Option<[u8; 32]> = match part_hash {
+        None => None,
+        Some(h) => match h.finish().await {
+            Some(h) => Some(h.finalize().into()),
+            None => {
+                let _ = writer.abort().await;
+                return Err(UploadError::Api(ApiError::Unavailable(
+                    "hashing the chunk failed".into(),
+                )));
+            }
+        },
+    };
+    let whole = match whole {
+        Some(h) => h.finish().await,
+        None => None,
+    };
+    let keep = received > 0 && !(interrupted && c.checksum.is_some());
+    if let (Some(expected), Some(digest)) = (&c.checksum, &digest)
+        && !interrupted
+        && expected.as_slice() != digest
+    {
+        let _ = writer.abort().await;
+        drop_hasher(id);
+        return Err(UploadError::Checksum(format!(
+            "chunk SHA-256 {} does not match Upload-Checksum",
+            hex::encode(digest)
+        )));
+    }
+    if !keep {
+        let _ = writer.abort().await;
+        drop_hasher(id);
+        if interrupted {
+            return Err(bad("body", "interrupted before any byte was stored"));
+        }
+        return Ok(patched(u.offset, u.expires_at));
+    }
+    writer.finish().await?;
+    let part = UploadPart {
+        offset,
+        length: received,
+        blob_key: key.clone(),
+        sha256: digest.map(hex::encode),
+    };
+    let completes = offset + received == u.length;
+    let (file_sha256, running) = if completes {
+        match whole_digest(state, c, whole, &part).await {
+            Ok(d) => (Some(d), None),
+            Err(e) => {
+                state.blobs.delete(&key).await?;
+                return Err(e);
+            }
+        }
+    } else {
+        (None, whole)
+    };
+    let appended =
+        uploads::append_part(&state.pool, id, c.attempt, &part, file_sha256.as_deref()).await;
+    let new_offset = match appended {
+        Ok(AppendOutcome::Appended { offset }) => offset,
+        Ok(AppendOutcome::Conflict) => {
+            state.blobs.delete(&key).await?;
+            drop_hasher(id);
+            // The bundle may have been sealed or decided during the PATCH.
+            if let Some(bundle_id) = u.bundle_id {
+                locked_unless_open(state, id, bundle_id).await?;
+            }
+            return Err(UploadError::Offset(format!(
+                "upload {id} changed during this PATCH (it expired, was terminated, or \
+                 this PATCH lost its claim): ask HEAD for the offset"
+            )));
+        }
+        Err(e) => {
+            // Not recorded: the blob is this attempt's alone, so it goes.
+            if let Err(d) = state.blobs.delete(&key).await {
+                tracing::warn!(key, error = %d, "deleting an unrecorded part");
+            }
+            drop_hasher(id);
+            return Err(e.into());
+        }
+    };
+    if let Some(h) = running {
+        put_hasher(id, new_offset, h);
+    }
+    Ok(patched(new_offset, u.expires_at))
+}
+
+/// 423 unless the upload's bundle is open: a sealed or decided bundle's uploads take
+/// no more bytes.
+async fn locked_unless_open(state: &AppState, id: Uuid, bundle_id: i64) -> Result<(), UploadError> {
+    let open = bundles::get(&state.pool, bundle_id)
+        .await?
+        .is_some_and(|b| b.takes_bytes());
+    if open {
+        Ok(())
+    } else {
+        Err(UploadError::Locked(format!(
+            "upload {id} belongs to bundle {bundle_id}, which is sealed or decided"
+        )))
+    }
+}
+
+fn patched(offset: i64, expires: DateTime<Utc>) -> Response {
+    let mut r = StatusCode::NO_CONTENT.into_response();
+    r.headers_mut().insert("upload-offset", num(offset));
+    r.headers_mut().insert("upload-expires", http_date(expires));
+    with_tus(r)
+}
+
+/// The SHA-256 of the whole file, whose last part `last` is stored but not yet
+/// recorded: from the running hasher, or (after a server restart lost it) re-read
+/// from the stored parts. Checked against the client's declared digest; on a mismatch
+/// the data is dropped and the offset set back to 0, or, for an upload of an open
+/// bundle (never reset: its ingest may be reading it), the bundle is rejected.
+async fn whole_digest(
+    state: &AppState,
+    c: &Chunk,
+    cached: Option<Sha256>,
+    last: &UploadPart,
+) -> Result<String, UploadError> {
+    let u = &c.upload;
+    let digest: [u8; 32] = match cached {
+        Some(h) => h.finalize().into(),
+        None => {
+            let mut h = Sha256::new();
+            let mut parts = uploads::upload_parts(&state.pool, u.id).await?;
+            parts.push(last.clone());
+            for p in parts {
+                let mut at = 0u64;
+                let len = u64::try_from(p.length).unwrap_or(0);
+                while at < len {
+                    let end = (at + (8 << 20)).min(len);
+                    h.update(state.blobs.get_range_uncached(&p.blob_key, at..end).await?);
+                    at = end;
+                }
+            }
+            h.finalize().into()
+        }
+    };
+    let got = hex::encode(digest);
+    let Some(expected) = u.sha256.as_ref().filter(|e| **e != got) else {
+        return Ok(got);
+    };
+    if let Some(bundle_id) = u.bundle_id {
+        let issue = bundles::digest_mismatch(&u.filename, Some(got.clone()), expected.clone());
+        reject_open_bundle(state, bundle_id, &[issue]).await?;
+        return Err(UploadError::Checksum(format!(
+            "file SHA-256 {got} does not match metadata sha256 {expected}; bundle {bundle_id} was rejected"
+        )));
+    }
+    for k in uploads::reset_upload(&state.pool, u.id, c.attempt).await? {
+        state.blobs.delete(&k).await?;
+    }
+    put_hasher(u.id, 0, Sha256::new());
+    Err(UploadError::Checksum(format!(
+        "file SHA-256 {got} does not match metadata sha256 {expected}; the upload was reset to offset 0"
+    )))
+}
+
+/// Rejects an open bundle that can no longer be sealed as sent, and stops the ingest
+/// that follows it. No-op when the bundle was sealed or decided meanwhile.
+pub(crate) async fn reject_open_bundle(
+    state: &AppState,
+    bundle_id: i64,
+    issues: &[bundle::Issue],
+) -> Result<(), ApiError> {
+    if let Some(job) = bundles::reject_open(&state.pool, bundle_id, issues).await? {
+        crate::bundles::stop_ingest(state, job).await;
+    }
+    Ok(())
+}
+
+/// Terminates an upload (tus termination).
+#[utoipa::path(delete, path = "/api/v1/uploads/{id}", params(("id" = String, Path)), responses(
+    (status = 204, description = "deleted"), (status = 404), (status = 423)))]
+pub async fn delete(
+    State(state): State<AppState>,
+    Path(raw): Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, UploadError> {
+    check_version(&headers)?;
+    let id = parse_upload_id(&raw)?;
+    let u = uploads::get_upload(&state.pool, id)
+        .await?
+        .ok_or_else(|| UploadError::Api(ApiError::not_found(format!("upload {id}"))))?;
+    if u.bundle_id.is_some() {
+        return Err(UploadError::Locked(format!(
+            "upload {id} belongs to a bundle"
+        )));
+    }
+    if !uploads::delete_upload(&state.pool, id).await? {
+        return Err(UploadError::Api(ApiError::not_found(format!(
+            "upload {id}"
+        ))));
+    }
+    // A PATCH still in flight fails to record its part and deletes its own blob.
+    state
+        .blobs
+        .delete_prefix(&uploads::upload_folder(id))
+        .await?;
+    drop_hasher(id);
+    Ok(with_tus(StatusCode::NO_CONTENT.into_response()))
+}
+
+/// Deletes a few expired uploads (tus expiration), and rejects the open bundles one of
+/// whose uploads expired; run on creation so no extra process is needed.
+async fn sweep_expired(state: &AppState) {
+    match bundles::expired_open(&state.pool, 16).await {
+        Ok(expired) => {
+            for (bundle_id, filename, expired_at) in expired {
+                let issue = bundle::Issue::new(
+                    filename,
+                    bundle::Location::File,
+                    bundle::Reason::NotSealed {
+                        expired_at: expired_at.to_rfc3339(),
+                    },
+                );
+                if let Err(e) = reject_open_bundle(state, bundle_id, &[issue]).await {
+                    tracing::warn!(bundle_id, error = %e, "rejecting an expired open bundle");
+                }
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "sweeping expired open bundles"),
+    }
+    match uploads::take_expired_uploads(&state.pool, 16).await {
+        Ok(ids) => {
+            for id in ids {
+                drop_hasher(id);
+                // A folder left by a failure here is swept as an orphan later.
+                if let Err(e) = state.blobs.delete_prefix(&uploads::upload_folder(id)).await {
+                    tracing::warn!(upload = %id, error = %e, "deleting an expired upload's parts");
+                }
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "sweeping expired uploads"),
+    }
+}

@@ -1,0 +1,351 @@
+//! Where an ingest reads a bundle from: the uploads' stored parts, read back range by
+//! range from the blob store, and followed as they arrive while the bundle is open.
+//!
+//! Every error of the store or the database behind a read is a [`SourceFault`]: it says
+//! nothing about the bundle, so validation stops and the job retries later instead of
+//! rejecting the file as unreadable. A reader that gives up following (no new byte for
+//! the stall time, or parts that do not extend those read) or sees its job's cancel
+//! flag says so in [`Follow`], and the ingest defers or stops.
+
+use std::collections::BTreeMap;
+use std::io::{self, Read, Seek, SeekFrom};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use blob::BlobStore;
+use bundle::{BundleSource, SourceFault};
+use db::uploads::{self, UploadPart, UploadRecord};
+use db::{PgPool, bundles};
+use tokio::runtime::Handle;
+use uuid::Uuid;
+
+use crate::JobFailure;
+
+/// The pauses between looks at an upload still arriving: doubling from the first to
+/// the second (a 16 MiB part arrives every ~30 ms on loopback).
+const FOLLOW_POLL: (Duration, Duration) = (Duration::from_millis(2), Duration::from_millis(50));
+
+/// Bytes fetched from the blob store per ranged read.
+const READ_CHUNK: u64 = 8 << 20;
+
+/// How a reader follows an upload still arriving (an open bundle's).
+#[derive(Clone)]
+pub(super) struct Follow {
+    pub pool: PgPool,
+    /// No new part for this long: the reader gives up.
+    pub stall: Duration,
+    /// Set when a reader gave up (stall, or parts that do not extend those read): the
+    /// ingest then leaves the bundle to its seal, whatever the validation found.
+    pub gave_up: Arc<AtomicBool>,
+    pub cancel: crate::CancelFlag,
+}
+
+/// One uploaded file, readable and seekable across its stored parts. Sequential
+/// reads are served one ranged read ahead: the next range is already being fetched
+/// while the current one is decoded, so the conversion threads do not wait on I/O.
+/// Following an upload still arriving, a read at the end of the stored parts waits
+/// for the next one; a bundled upload only grows, so what was read stays true.
+pub(super) struct PartsReader {
+    rt: Handle,
+    blobs: BlobStore,
+    parts: Vec<UploadPart>,
+    /// Bytes in `parts`.
+    stored: u64,
+    /// The file's length (all of it stored unless following).
+    len: u64,
+    /// The upload followed, and how.
+    follow: Option<(Uuid, Follow)>,
+    pos: u64,
+    /// The range read last, at `buf[buf_range]`, file offset `buf_start`. Two buffers
+    /// alternate (this one, and the one the fetch ahead fills), so the reads touch no
+    /// fresh pages.
+    buf: Vec<u8>,
+    buf_range: std::ops::Range<usize>,
+    buf_start: u64,
+    /// The other buffer, while no fetch ahead holds it.
+    spare: Vec<u8>,
+    /// The fetch of the range starting at `.0`, in flight.
+    ahead: Option<(u64, Fetch)>,
+}
+
+/// A ranged read in flight: the buffer it fills and where in it the bytes are.
+type Fetch = tokio::task::JoinHandle<Result<(Vec<u8>, std::ops::Range<usize>), blob::BlobError>>;
+
+impl PartsReader {
+    pub(super) fn new(rt: Handle, blobs: BlobStore, parts: Vec<UploadPart>) -> Self {
+        let len = stored_bytes(&parts);
+        Self::following(rt, blobs, parts, len, None)
+    }
+
+    fn following(
+        rt: Handle,
+        blobs: BlobStore,
+        parts: Vec<UploadPart>,
+        len: u64,
+        follow: Option<(Uuid, Follow)>,
+    ) -> Self {
+        Self {
+            rt,
+            blobs,
+            stored: stored_bytes(&parts),
+            parts,
+            len,
+            follow,
+            pos: 0,
+            buf: Vec::new(),
+            buf_range: 0..0,
+            buf_start: 0,
+            spare: Vec::new(),
+            ahead: None,
+        }
+    }
+
+    /// The ranged read that starts at file offset `at`: (blob key, byte range in it).
+    fn range_at(&self, at: u64) -> io::Result<(String, std::ops::Range<u64>)> {
+        let part = self
+            .parts
+            .iter()
+            .find(|p| {
+                let a = p.offset as u64;
+                at >= a && at < a + p.length as u64
+            })
+            .ok_or_else(|| SourceFault::io(format!("no stored part holds offset {at}")))?;
+        let within = at - part.offset as u64;
+        let end = (within + READ_CHUNK).min(part.length as u64);
+        Ok((part.blob_key.clone(), within..end))
+    }
+
+    /// Starts the ranged read at file offset `at`, into `into`.
+    fn fetch(&self, at: u64, into: Vec<u8>) -> io::Result<Fetch> {
+        let (key, range) = self.range_at(at)?;
+        let blobs = self.blobs.clone();
+        Ok(self
+            .rt
+            .spawn(async move { blobs.get_range_uncached_into(&key, range, into).await }))
+    }
+
+    fn fill(&mut self) -> io::Result<()> {
+        // The current buffer is done with: it takes this read, or the next one.
+        let done = std::mem::take(&mut self.buf);
+        let pending = match self.ahead.take() {
+            Some((at, h)) if at == self.pos => {
+                self.spare = done;
+                h
+            }
+            Some((_, h)) => {
+                h.abort();
+                self.fetch(self.pos, done)?
+            }
+            None => self.fetch(self.pos, done)?,
+        };
+        let (buf, range) = self
+            .rt
+            .block_on(pending)
+            .map_err(SourceFault::io)?
+            .map_err(SourceFault::io)?;
+        let next = self.pos + range.len() as u64;
+        (self.buf, self.buf_range, self.buf_start) = (buf, range, self.pos);
+        if next < self.stored && !self.buf_range.is_empty() {
+            let spare = std::mem::take(&mut self.spare);
+            self.ahead = Some((next, self.fetch(next, spare)?));
+        }
+        Ok(())
+    }
+
+    /// Waits until a part beyond the stored ones arrives; an error when the reader
+    /// does not follow, is cancelled, or gives up.
+    fn wait_for_part(&mut self) -> io::Result<()> {
+        let Some((id, f)) = &self.follow else {
+            return Err(SourceFault::io(format!(
+                "the stored parts end at {} of {} bytes",
+                self.stored, self.len
+            )));
+        };
+        let since = Instant::now();
+        let mut pause = FOLLOW_POLL.0;
+        loop {
+            if f.cancel.is_set() {
+                return Err(io::Error::other("cancelled"));
+            }
+            let parts = self
+                .rt
+                .block_on(uploads::upload_parts(&f.pool, *id))
+                .map_err(SourceFault::io)?;
+            if !parts.starts_with(&self.parts) {
+                f.gave_up.store(true, Ordering::Relaxed);
+                return Err(io::Error::other(format!(
+                    "upload {id}: its stored parts changed while being read"
+                )));
+            }
+            if parts.len() > self.parts.len() {
+                self.stored = stored_bytes(&parts);
+                self.parts = parts;
+                return Ok(());
+            }
+            if since.elapsed() >= f.stall {
+                f.gave_up.store(true, Ordering::Relaxed);
+                return Err(io::Error::new(
+                    io::ErrorKind::TimedOut,
+                    format!("upload {id}: no new bytes for {:?}", f.stall),
+                ));
+            }
+            std::thread::sleep(pause);
+            pause = (pause * 2).min(FOLLOW_POLL.1);
+        }
+    }
+}
+
+fn stored_bytes(parts: &[UploadPart]) -> u64 {
+    parts.iter().map(|p| p.length.max(0) as u64).sum()
+}
+
+impl Read for PartsReader {
+    fn read(&mut self, out: &mut [u8]) -> io::Result<usize> {
+        if self.pos >= self.len || out.is_empty() {
+            return Ok(0);
+        }
+        while self.pos >= self.stored {
+            self.wait_for_part()?;
+        }
+        let buf_end = self.buf_start + self.buf_range.len() as u64;
+        if self.pos < self.buf_start || self.pos >= buf_end {
+            self.fill()?;
+        }
+        let data = &self.buf[self.buf_range.clone()];
+        let at = (self.pos - self.buf_start) as usize;
+        let n = out.len().min(data.len() - at);
+        out[..n].copy_from_slice(&data[at..at + n]);
+        self.pos += n as u64;
+        Ok(n)
+    }
+}
+
+impl Seek for PartsReader {
+    fn seek(&mut self, to: SeekFrom) -> io::Result<u64> {
+        let target = match to {
+            SeekFrom::Start(p) => i128::from(p),
+            SeekFrom::End(d) => i128::from(self.len) + i128::from(d),
+            SeekFrom::Current(d) => i128::from(self.pos) + i128::from(d),
+        };
+        if target < 0 {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidInput,
+                "seek before start",
+            ));
+        }
+        self.pos = u64::try_from(target).unwrap_or(u64::MAX);
+        Ok(self.pos)
+    }
+}
+
+/// A bundle file: its upload, and the whole-file SHA-256 the server verified when the
+/// upload completed (`None` while it is still arriving).
+pub(super) struct UploadedFile {
+    pub upload_id: Uuid,
+    /// Upload-Length.
+    pub length: u64,
+    pub parts: Vec<UploadPart>,
+    pub sha256: Option<[u8; 32]>,
+}
+
+/// The bundle's files, each read from its upload's parts; following them as they
+/// arrive when the bundle is open.
+pub(super) struct UploadSource {
+    pub rt: Handle,
+    pub blobs: BlobStore,
+    pub files: BTreeMap<String, UploadedFile>,
+    pub follow: Option<Follow>,
+}
+
+/// The server's verified digest of a complete upload.
+pub(super) fn sha256_of(u: &UploadRecord) -> Option<[u8; 32]> {
+    let hex = u.sha256.as_deref().filter(|_| u.completed_at.is_some())?;
+    hex::decode(hex).ok()?.try_into().ok()
+}
+
+impl BundleSource for UploadSource {
+    fn list(&self) -> Vec<String> {
+        self.files.keys().cloned().collect()
+    }
+    fn open(&mut self, name: &str) -> io::Result<Box<dyn Read + '_>> {
+        let f = self
+            .files
+            .get(name)
+            .ok_or_else(|| io::Error::new(io::ErrorKind::NotFound, format!("{name}: no upload")))?;
+        let (rt, blobs) = (self.rt.clone(), self.blobs.clone());
+        Ok(Box::new(match &self.follow {
+            None => PartsReader::new(rt, blobs, f.parts.clone()),
+            Some(follow) => {
+                let parts = rt
+                    .block_on(uploads::upload_parts(&follow.pool, f.upload_id))
+                    .map_err(SourceFault::io)?;
+                let follow = Some((f.upload_id, follow.clone()));
+                PartsReader::following(rt, blobs, parts, f.length, follow)
+            }
+        }))
+    }
+    /// Every upload of a sealed bundle is complete and carries the server's digest, and
+    /// an open bundle's verdict waits for its seal.
+    fn vouches_sha256(&self, name: &str) -> bool {
+        self.follow.is_some() || self.files.get(name).is_some_and(|f| f.sha256.is_some())
+    }
+    fn verified_sha256(&self, name: &str) -> io::Result<Option<[u8; 32]>> {
+        let Some(f) = self.files.get(name) else {
+            return Ok(None);
+        };
+        match &self.follow {
+            None => Ok(f.sha256),
+            Some(follow) => {
+                let u = self
+                    .rt
+                    .block_on(uploads::get_upload(&follow.pool, f.upload_id))
+                    .map_err(SourceFault::io)?;
+                Ok(u.as_ref().and_then(sha256_of))
+            }
+        }
+    }
+}
+
+/// How the wait for an open bundle's seal ended.
+pub(super) enum SealWait {
+    Sealed,
+    Decided,
+    Stalled,
+}
+
+/// Waits until the client seals the bundle (or it is decided otherwise), while its
+/// uploads keep growing; [`SealWait::Stalled`] after `follow.stall` without a new byte.
+pub(super) fn wait_for_seal(
+    rt: &Handle,
+    follow: &Follow,
+    bundle_id: i64,
+) -> Result<SealWait, JobFailure> {
+    let (mut received, mut since) = (-1, Instant::now());
+    let mut pause = FOLLOW_POLL.0;
+    loop {
+        if follow.cancel.is_set() {
+            return Err(JobFailure::Stopped);
+        }
+        let b = rt
+            .block_on(bundles::get(&follow.pool, bundle_id))
+            .map_err(super::retry)?
+            .ok_or_else(|| JobFailure::Permanent(format!("ingest: bundle {bundle_id} gone")))?;
+        if b.state.is_final() {
+            return Ok(SealWait::Decided);
+        }
+        if !b.is_open() {
+            return Ok(SealWait::Sealed);
+        }
+        let now = rt
+            .block_on(bundles::received_bytes(&follow.pool, bundle_id))
+            .map_err(super::retry)?;
+        if now > received {
+            (received, since, pause) = (now, Instant::now(), FOLLOW_POLL.0);
+        } else if since.elapsed() >= follow.stall {
+            return Ok(SealWait::Stalled);
+        }
+        std::thread::sleep(pause);
+        pause = (pause * 2).min(FOLLOW_POLL.1);
+    }
+}
