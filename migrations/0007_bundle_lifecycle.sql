@@ -33,7 +33,7 @@ BEGIN
     IF failed_id IS NOT NULL THEN
         INSERT INTO job (kind, args, unique_key)
         VALUES ('ingest_cleanup',
-                jsonb_build_object('bundle_id', failed_id, 'delete_keys', '[]'::jsonb),
+                jsonb_build_object('bundle_id', failed_id),
                 'ingest_cleanup:' || failed_id)
         ON CONFLICT (unique_key) WHERE unique_key IS NOT NULL
                                    AND state IN ('available', 'running', 'blocked')

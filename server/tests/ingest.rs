@@ -2,6 +2,8 @@
 //! real worker: tus uploads, bundle verdicts, tiles and traces.
 
 mod support {
+    use std::io::{Read, Write};
+    use std::net::TcpStream;
     use std::time::Duration;
 
     use axum::Router;
@@ -67,20 +69,34 @@ mod support {
         }
 
         pub async fn start_worker_with(&mut self, registry: worker::Registry, lease: Duration) {
-            let worker = worker::Worker::start(
-                self.db.pool.clone(),
-                Some(blob_store(&self.dir)),
-                registry,
-                worker::WorkerConfig {
-                    poll_interval: Duration::from_millis(50),
-                    rescue_interval: Duration::from_millis(200),
-                    concurrency: 2,
-                    lease,
-                    ..Default::default()
-                },
-            )
-            .await
-            .expect("worker");
+            let config = worker::WorkerConfig {
+                lease,
+                ..Self::worker_config()
+            };
+            self.start_worker_on(registry, Some(blob_store(&self.dir)), config)
+                .await;
+        }
+
+        /// The tests' worker settings: quick polls and rescues, two jobs at once.
+        pub fn worker_config() -> worker::WorkerConfig {
+            worker::WorkerConfig {
+                poll_interval: Duration::from_millis(50),
+                rescue_interval: Duration::from_millis(200),
+                concurrency: 2,
+                ..Default::default()
+            }
+        }
+
+        /// A worker with these settings and this blob store (or none).
+        pub async fn start_worker_on(
+            &mut self,
+            registry: worker::Registry,
+            blobs: Option<blob::BlobStore>,
+            config: worker::WorkerConfig,
+        ) {
+            let worker = worker::Worker::start(self.db.pool.clone(), blobs, registry, config)
+                .await
+                .expect("worker");
             self.worker = Some(worker);
         }
 
@@ -235,7 +251,7 @@ mod support {
                     )
                     .await;
                 let state = v["state"].as_str().unwrap_or("");
-                if matches!(state, "accepted" | "rejected" | "duplicate") {
+                if matches!(state, "accepted" | "rejected" | "duplicate" | "failed") {
                     // Wait for ingest_cleanup to remove the uploads.
                     for _ in 0..400 {
                         if db::uploads::count_uploads(&self.db.pool)
@@ -378,6 +394,211 @@ mod support {
         channels
     }
 
+    /// One HTTP/1.1 request with a streamed body from `body(offset, buf)`; returns the
+    /// status and response headers.
+    pub fn request(
+        port: u16,
+        head: &str,
+        len: u64,
+        mut body: impl FnMut(u64, &mut [u8]),
+    ) -> (u16, String) {
+        let mut s = TcpStream::connect(("127.0.0.1", port)).expect("connect");
+        write!(
+            s,
+            "{head}Content-Length: {len}\r\nConnection: close\r\n\r\n"
+        )
+        .expect("head");
+        let mut buf = vec![0u8; 1 << 20];
+        let mut at = 0u64;
+        while at < len {
+            let n = (len - at).min(buf.len() as u64) as usize;
+            body(at, &mut buf[..n]);
+            s.write_all(&buf[..n]).expect("body");
+            at += n as u64;
+        }
+        let mut resp = String::new();
+        s.read_to_string(&mut resp).expect("response");
+        let status = resp
+            .split_whitespace()
+            .nth(1)
+            .and_then(|c| c.parse().ok())
+            .unwrap_or(0);
+        (status, resp)
+    }
+
+    /// A response header's value.
+    pub fn header<'a>(resp: &'a str, name: &str) -> Option<&'a str> {
+        resp.lines()
+            .find(|l| l.to_ascii_lowercase().starts_with(&format!("{name}:")))
+            .map(|l| l[name.len() + 1..].trim())
+    }
+
+    /// tus creation of an upload of `len` bytes named `name`; its path.
+    pub fn create_upload(port: u16, name: &str, len: u64) -> String {
+        let meta = format!("filename {}", B64.encode(name));
+        let (st, resp) = request(
+            port,
+            &format!(
+                "POST /api/v1/uploads HTTP/1.1\r\nHost: x\r\nTus-Resumable: 1.0.0\r\n\
+                 Upload-Length: {len}\r\nUpload-Metadata: {meta}\r\n"
+            ),
+            0,
+            |_, _| {},
+        );
+        assert_eq!(st, 201, "{resp}");
+        header(&resp, "location").expect("location").to_owned()
+    }
+
+    /// A PATCH of `body` at `offset` sent as curl sends a large body: with `Expect:
+    /// 100-continue`, the body only once the server asks for it, so a PATCH refused
+    /// before its body is read is answered without a reset connection. The status and
+    /// the response.
+    pub fn patch_expecting(port: u16, path: &str, offset: u64, body: &[u8]) -> (u16, String) {
+        let mut s = TcpStream::connect(("127.0.0.1", port)).expect("connect");
+        write!(
+            s,
+            "PATCH {path} HTTP/1.1\r\nHost: x\r\nTus-Resumable: 1.0.0\r\nUpload-Offset: {offset}\r\n\
+             Content-Type: application/offset+octet-stream\r\nContent-Length: {}\r\n\
+             Expect: 100-continue\r\nConnection: close\r\n\r\n",
+            body.len()
+        )
+        .expect("head");
+        let mut first = Vec::new();
+        let mut byte = [0u8; 1];
+        while !first.ends_with(b"\r\n\r\n") {
+            if s.read(&mut byte).expect("response") == 0 {
+                break;
+            }
+            first.push(byte[0]);
+        }
+        let mut resp = String::from_utf8_lossy(&first).into_owned();
+        if resp.starts_with("HTTP/1.1 100") {
+            s.write_all(body).expect("body");
+            resp.clear();
+        }
+        let mut rest = String::new();
+        s.read_to_string(&mut rest).expect("response");
+        resp.push_str(&rest);
+        let status = resp
+            .split_whitespace()
+            .nth(1)
+            .and_then(|c| c.parse().ok())
+            .unwrap_or(0);
+        (status, resp)
+    }
+
+    /// The upload's offset (tus `HEAD`).
+    pub fn head_offset(port: u16, path: &str) -> u64 {
+        let (st, resp) = request(
+            port,
+            &format!("HEAD {path} HTTP/1.1\r\nHost: x\r\nTus-Resumable: 1.0.0\r\n"),
+            0,
+            |_, _| {},
+        );
+        assert_eq!(st, 200, "{resp}");
+        header(&resp, "upload-offset")
+            .and_then(|v| v.parse().ok())
+            .expect("Upload-Offset")
+    }
+
+    /// `GET` of a JSON document from a server process.
+    pub fn get_json(port: u16, path: &str) -> (u16, Value) {
+        let (st, resp) = request(
+            port,
+            &format!("GET {path} HTTP/1.1\r\nHost: x\r\n"),
+            0,
+            |_, _| {},
+        );
+        let body = resp.split_once("\r\n\r\n").map_or("", |(_, b)| b);
+        (st, serde_json::from_str(body).unwrap_or(Value::Null))
+    }
+
+    /// `POST` of a JSON body to a server process.
+    pub fn post_json_to(port: u16, path: &str, body: &Value) -> (u16, Value) {
+        let text = body.to_string();
+        let (st, resp) = request(
+            port,
+            &format!("POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"),
+            text.len() as u64,
+            |at, buf| {
+                let at = at as usize;
+                buf.copy_from_slice(&text.as_bytes()[at..at + buf.len()]);
+            },
+        );
+        let answer = resp.split_once("\r\n\r\n").map_or("", |(_, b)| b);
+        (st, serde_json::from_str(answer).unwrap_or(Value::Null))
+    }
+
+    /// `squatwatch work` on the database at `db_url` and the local blob folder
+    /// `blobs`, with `extra` arguments; its log in `log`.
+    pub fn work(
+        bin: &std::path::Path,
+        db_url: &str,
+        blobs: &std::path::Path,
+        log: &std::path::Path,
+        extra: &[&str],
+    ) -> Kill {
+        Kill(
+            std::process::Command::new(bin)
+                .arg("work")
+                .arg("--database-url")
+                .arg(db_url)
+                .arg("--blob-dir")
+                .arg(blobs)
+                .arg("--data-dir")
+                .arg(blobs.with_extension("worker-data"))
+                .args(extra)
+                .stdout(std::process::Stdio::null())
+                .stderr(
+                    std::fs::OpenOptions::new()
+                        .create(true)
+                        .append(true)
+                        .open(log)
+                        .expect("worker log"),
+                )
+                .spawn()
+                .expect("squatwatch work"),
+        )
+    }
+
+    /// Every file below `dir`, relative to it, sorted.
+    pub fn files(dir: &std::path::Path) -> Vec<String> {
+        fn walk(base: &std::path::Path, d: &std::path::Path, out: &mut Vec<String>) {
+            for e in std::fs::read_dir(d).into_iter().flatten().flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    walk(base, &p, out);
+                } else if let Ok(r) = p.strip_prefix(base) {
+                    out.push(r.display().to_string());
+                }
+            }
+        }
+        let mut v = Vec::new();
+        walk(dir, dir, &mut v);
+        v.sort();
+        v
+    }
+
+    /// The blob keys the store layout defines for a recording of `n_frames` frames of
+    /// `channels` channels under `prefix` (`docs/recording-store.md`).
+    pub fn recording_keys(prefix: &str, channels: usize, n_frames: u64) -> Vec<String> {
+        let n_stft = (n_frames - 1024) / 256 + 1;
+        let mut keys = Vec::new();
+        for ch in 0..channels {
+            keys.push(bundle::layout::sample_key(prefix, ch));
+            keys.extend(
+                (1..=bundle::store::n_levels(n_frames))
+                    .map(|l| bundle::layout::envelope_key(prefix, ch, l)),
+            );
+            keys.extend(
+                (0..bundle::layout::n_levels(n_stft, bundle::layout::BASE_FRAMES))
+                    .map(|k| bundle::layout::spectro_key(prefix, ch, k)),
+            );
+        }
+        keys.sort();
+        keys
+    }
+
     /// A child process killed (SIGKILL) and reaped when dropped.
     pub struct Kill(pub std::process::Child);
     impl Drop for Kill {
@@ -401,8 +622,12 @@ mod support {
 mod bundles;
 #[path = "ingest/crash.rs"]
 mod crash;
+#[path = "ingest/endings.rs"]
+mod endings;
 #[path = "ingest/open.rs"]
 mod open;
+#[path = "ingest/patches.rs"]
+mod patches;
 #[path = "ingest/rss.rs"]
 mod rss;
 #[path = "ingest/tiles.rs"]

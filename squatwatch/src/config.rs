@@ -103,6 +103,10 @@ pub struct UploadArgs {
     /// Where resumable upload state is kept (default `$XDG_STATE_HOME/squatwatch/uploads`).
     #[arg(long)]
     pub state_dir: Option<PathBuf>,
+    /// Give up this many minutes after the start if there is no verdict by then (exit
+    /// code 5); the upload's state is kept, so a rerun resumes.
+    #[arg(long, env = "SQUATWATCH_UPLOAD_DEADLINE_MIN", default_value_t = 1440.0)]
+    pub deadline_min: f64,
 }
 
 /// Where the system keeps its state.

@@ -21,6 +21,11 @@ fn main() -> std::process::ExitCode {
     config::init_logging(&cli.log, cli.log_format);
     match commands::run(cli.command) {
         Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) if e.is::<upload::Verdict>() => {
+            eprintln!("squatwatch: {e}");
+            e.downcast_ref::<upload::Verdict>()
+                .map_or(std::process::ExitCode::FAILURE, upload::Verdict::exit_code)
+        }
         Err(e) => {
             // A message, not a stack trace: every cause on its own line.
             eprintln!("squatwatch: error: {e}");

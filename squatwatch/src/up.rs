@@ -89,6 +89,9 @@ async fn load_demo(addr: std::net::SocketAddr, data_dir: std::path::PathBuf) {
             chunk_mb: 16,
             chunk_checksum: false,
             state_dir: Some(data_dir.join("demo").join("upload-state")),
+            // A demo bundle is converted within seconds; one that is not by then
+            // will not be.
+            deadline_min: 10.0,
         };
         if let Err(e) = crate::upload::run(args).await {
             tracing::warn!(bundle = %b.display(), error = format!("{e:#}"), "demo bundle not loaded");

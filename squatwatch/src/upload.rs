@@ -13,7 +13,14 @@
 //! every PATCH carries `Upload-Checksum: sha256` as well. Failures are retried with
 //! exponential backoff (1 s doubling to 60 s, 10 tries), re-reading the server's
 //! offset before each retry. At the end the bundle is polled until its verdict: the
-//! trip id, or the server's list of errors.
+//! trip id, or the server's list of errors, or why the server could not process it.
+//! The whole run has a deadline (`--deadline-min`).
+//!
+//! Exit codes: 0 accepted (or a duplicate of a trip), 1 an error of the run itself (a
+//! file, the connection after its retries), 2 bad arguments, 3 rejected (the bundle
+//! breaks the format: fix it), 4 failed (the server could not process it and kept
+//! nothing: run again to upload it afresh), 5 the deadline passed (the state is kept:
+//! run again to resume).
 
 use std::collections::BTreeMap;
 use std::io::{Read, Seek, SeekFrom};
@@ -32,6 +39,38 @@ use crate::config::UploadArgs;
 
 const TUS: &str = "1.0.0";
 const MAX_TRIES: u32 = 10;
+
+/// How the run ended when it did not end in a trip: the exit code tells a depot's
+/// script what to do next.
+#[derive(Debug)]
+pub enum Verdict {
+    /// The bundle breaks the format; every finding.
+    Rejected(String),
+    /// The server could not process it and kept nothing; why.
+    Failed(String),
+    /// No verdict before the deadline.
+    Deadline(String),
+}
+
+impl Verdict {
+    pub fn exit_code(&self) -> std::process::ExitCode {
+        std::process::ExitCode::from(match self {
+            Verdict::Rejected(_) => 3,
+            Verdict::Failed(_) => 4,
+            Verdict::Deadline(_) => 5,
+        })
+    }
+}
+
+impl std::fmt::Display for Verdict {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Verdict::Rejected(m) | Verdict::Failed(m) | Verdict::Deadline(m) => f.write_str(m),
+        }
+    }
+}
+
+impl std::error::Error for Verdict {}
 
 #[derive(Debug, Default, Serialize, Deserialize)]
 struct State {
@@ -463,8 +502,33 @@ async fn seal(
     }
 }
 
-/// Runs the upload; returns the trip id.
+/// Runs the upload until the verdict, or until the deadline.
 pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
+    let minutes = args.deadline_min;
+    let deadline = Duration::try_from_secs_f64(minutes * 60.0)
+        .ok()
+        .filter(|d| !d.is_zero())
+        .context("--deadline-min must be a positive number of minutes")?;
+    match tokio::time::timeout(deadline, upload(&args)).await {
+        Ok(done) => done,
+        Err(_) => {
+            let bundle = state_path(&args, &args.bundle)
+                .ok()
+                .and_then(|p| std::fs::read(p).ok())
+                .and_then(|b| serde_json::from_slice::<State>(&b).ok())
+                .and_then(|s| s.bundle_id)
+                .map_or_else(|| "the upload".to_owned(), |b| format!("bundle {b}"));
+            Err(Verdict::Deadline(format!(
+                "no verdict within the deadline of {minutes} min: {bundle} is not decided yet; \
+                 its state is kept, run the command again to resume"
+            ))
+            .into())
+        }
+    }
+}
+
+/// Uploads the bundle and waits for its verdict.
+async fn upload(args: &UploadArgs) -> anyhow::Result<()> {
     let files = files_of(&args.bundle)?;
     let sizes: Vec<u64> = files
         .iter()
@@ -476,7 +540,7 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
         base: args.server.trim_end_matches('/').to_owned(),
         token: args.token.clone(),
     };
-    let state_file = state_path(&args, &args.bundle)?;
+    let state_file = state_path(args, &args.bundle)?;
     let mut state: State = std::fs::read(&state_file)
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok())
@@ -489,7 +553,7 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
             Some(v)
                 if matches!(
                     v["state"].as_str(),
-                    Some("accepted" | "duplicate" | "rejected")
+                    Some("accepted" | "duplicate" | "rejected" | "failed")
                 ) =>
             {
                 return poll_verdict(&c, b, &state_file, None).await;
@@ -583,9 +647,10 @@ pub async fn run(args: UploadArgs) -> anyhow::Result<()> {
 }
 
 /// The bundle as the server shows it, or `None` when it does not know it. A request
-/// that fails in transit is sent again (10 tries, with backoff from the second): a
-/// connection the server closed (after it refused a PATCH body, say) may still be in
-/// the client's pool.
+/// that fails in transit, or that the server answers 5xx (its database restarting,
+/// say), is sent again (10 tries, with backoff from the second): a connection the
+/// server closed (after it refused a PATCH body, say) may still be in the client's
+/// pool.
 async fn get_bundle(c: &Client, bundle_id: i64) -> anyhow::Result<Option<serde_json::Value>> {
     let mut tries = 0;
     loop {
@@ -594,6 +659,11 @@ async fn get_bundle(c: &Client, bundle_id: i64) -> anyhow::Result<Option<serde_j
             r = r.bearer_auth(t);
         }
         let r = match r.send().await {
+            Ok(r) if r.status().is_server_error() && tries < MAX_TRIES => {
+                tokio::time::sleep(backoff(tries)).await;
+                tries += 1;
+                continue;
+            }
             Ok(r) => r,
             Err(_) if tries < MAX_TRIES => {
                 if tries > 0 {
@@ -658,7 +728,13 @@ async fn poll_verdict(
                         e["reason"].as_str().unwrap_or("")
                     ));
                 }
-                bail!(msg);
+                return Err(Verdict::Rejected(msg).into());
+            }
+            "failed" => {
+                // Nothing was kept: the next run uploads afresh.
+                let _ = std::fs::remove_file(state_file);
+                let why = v["problem"]["detail"].as_str().unwrap_or("no reason given");
+                return Err(Verdict::Failed(format!("bundle {bundle_id} failed: {why}")).into());
             }
             _ => tokio::time::sleep(poll_interval(asked.elapsed())).await,
         }

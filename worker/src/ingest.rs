@@ -77,7 +77,7 @@ impl Default for Ingest {
 /// followed.
 pub const FOLLOW_STALL: Duration = Duration::from_secs(40);
 
-/// Deletes a finished bundle's uploads and, for a duplicate, its recording.
+/// Deletes a decided bundle's uploads and a conversion not kept.
 #[derive(Debug)]
 pub struct IngestCleanup;
 
@@ -397,24 +397,16 @@ impl JobHandler for Ingest {
                 Outcome::Deferred => Verdict::Deferred,
                 Outcome::Rejected { issues } => Verdict::Rejected { issues },
                 Outcome::Accepted { bundle, levels } => {
-                    let keys = Converter::keys(&prefix, &levels);
                     match trips::trip_by_digest(&ctx.pool, &bundle.digest)
                         .await
                         .map_err(retry)?
                     {
-                        Some(trip_id) => {
-                            for k in &keys {
-                                blobs.delete(k).await.map_err(retry)?;
-                            }
-                            Verdict::Duplicate {
-                                digest: bundle.digest.clone(),
-                                trip_id,
-                            }
-                        }
-                        None => Verdict::Trip {
-                            trip: Box::new(new_trip(b.id, &prefix, &bundle, &levels)),
-                            keys,
+                        // The cleanup deletes this conversion.
+                        Some(trip_id) => Verdict::Duplicate {
+                            digest: bundle.digest.clone(),
+                            trip_id,
                         },
+                        None => Verdict::Trip(Box::new(new_trip(b.id, &prefix, &bundle, &levels))),
                     }
                 }
             };
@@ -498,8 +490,14 @@ impl JobHandler for IngestCleanup {
                     .await
                     .map_err(retry)?;
             }
-            for k in &args.delete_keys {
-                blobs.delete(k).await.map_err(retry)?;
+            // A conversion not kept (rejected, duplicate, failed, superseded): no trip
+            // refers to the bundle's prefix.
+            let prefix = layout::prefix(args.bundle_id);
+            if !trips::prefix_in_use(&ctx.pool, &prefix)
+                .await
+                .map_err(retry)?
+            {
+                blobs.delete_prefix(&prefix).await.map_err(retry)?;
             }
             bundles::delete_uploads(&ctx.pool, args.bundle_id)
                 .await

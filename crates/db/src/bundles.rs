@@ -183,15 +183,13 @@ impl IngestJob {
     }
 }
 
-/// The arguments of an `ingest_cleanup` job. (The trigger of the `fail` transition
-/// writes the same JSON.)
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+/// The arguments of an `ingest_cleanup` job, which deletes a decided bundle's uploads
+/// and, unless a trip refers to it, its recording prefix (a conversion not kept). (The
+/// trigger of the `fail` transition writes the same JSON.)
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CleanupJob {
     pub bundle_id: i64,
-    /// Blobs to delete beside the uploads: a conversion that was not kept.
-    #[serde(default)]
-    pub delete_keys: Vec<String>,
 }
 
 /// Parses a job's arguments.
@@ -251,13 +249,8 @@ enum Final<'a> {
 }
 
 /// Records a verdict (the bundle's row locked or just created) and queues the
-/// deletion of its uploads, plus `delete_keys`.
-async fn finish(
-    tx: &mut PgConnection,
-    bundle_id: i64,
-    verdict: Final<'_>,
-    delete_keys: Vec<String>,
-) -> Result<(), DbError> {
+/// deletion of its uploads and of a conversion not kept.
+async fn finish(tx: &mut PgConnection, bundle_id: i64, verdict: Final<'_>) -> Result<(), DbError> {
     let (state, digest, trip_id, errors) = match verdict {
         Final::Accepted { digest, trip_id } => (
             BundleState::Accepted,
@@ -287,16 +280,9 @@ async fn finish(
     .bind(&*crate::storable_json(&errors))
     .execute(&mut *tx)
     .await?;
-    let cleanup = CleanupJob {
-        bundle_id,
-        delete_keys,
-    };
-    queue::enqueue(
-        tx,
-        &NewJob::new(CLEANUP_KIND, json!(cleanup))
-            .unique_key(format!("{CLEANUP_KIND}:{bundle_id}")),
-    )
-    .await?;
+    let cleanup = NewJob::new(CLEANUP_KIND, json!(CleanupJob { bundle_id }))
+        .unique_key(format!("{CLEANUP_KIND}:{bundle_id}"));
+    queue::enqueue(tx, &cleanup).await?;
     Ok(())
 }
 
@@ -362,7 +348,7 @@ pub async fn create(
             digest: &digest,
             trip_id: Some(trip_id),
         };
-        finish(tx, bundle_id, dup, Vec::new()).await?;
+        finish(tx, bundle_id, dup).await?;
         return Ok(Created::Duplicate { bundle_id, trip_id });
     }
     let job_id = enqueue_ingest(tx, bundle_id, format!("{INGEST_KIND}:{bundle_id}")).await?;
@@ -480,7 +466,6 @@ pub async fn seal(
             Final::Rejected {
                 issues: &mismatches,
             },
-            Vec::new(),
         )
         .await?;
         return Ok(Sealed::Rejected {
@@ -498,7 +483,7 @@ pub async fn seal(
             digest: &digest,
             trip_id: Some(trip_id),
         };
-        finish(tx, bundle_id, dup, Vec::new()).await?;
+        finish(tx, bundle_id, dup).await?;
         return Ok(Sealed::Duplicate {
             trip_id,
             stop_job: b.job_id,
@@ -540,7 +525,7 @@ pub async fn reject_open(
     if !b.takes_bytes() {
         return Ok(None);
     }
-    finish(&mut tx, bundle_id, Final::Rejected { issues }, Vec::new()).await?;
+    finish(&mut tx, bundle_id, Final::Rejected { issues }).await?;
     tx.commit().await?;
     Ok(Some(b.job_id))
 }
@@ -591,12 +576,9 @@ pub async fn received_bytes(conn: impl PgExecutor<'_>, id: i64) -> Result<i64, D
 /// What an ingest found, to be recorded with its job's completion.
 #[derive(Debug)]
 pub enum Verdict {
-    /// Valid: this trip, whose recording was written to `keys`.
-    Trip {
-        trip: Box<NewTrip>,
-        keys: Vec<String>,
-    },
-    /// Valid, and the files of this trip (its recording was deleted already).
+    /// Valid: this trip, whose recording is under its `blob_prefix`.
+    Trip(Box<NewTrip>),
+    /// Valid, and the files of this trip (the cleanup deletes the recording written).
     Duplicate { digest: String, trip_id: i64 },
     /// Invalid, with every finding.
     Rejected { issues: Vec<bundle::Issue> },
@@ -608,7 +590,7 @@ pub enum Verdict {
 
 /// Records the verdict of the ingest `job_id` of the bundle, in the job's completion
 /// transaction; returns the job's result summary. A bundle decided meanwhile (at its
-/// seal) keeps that verdict: a trip this ingest wrote is deleted then.
+/// seal) keeps that verdict: a recording this ingest wrote is deleted then.
 pub async fn record_verdict(
     tx: &mut PgConnection,
     bundle_id: i64,
@@ -619,13 +601,12 @@ pub async fn record_verdict(
         return Ok(json!({ "state": "gone" }));
     };
     if bundle.state.is_final() || bundle.job_id != Some(job_id) {
-        if let Verdict::Trip { keys, .. } = verdict {
-            // A job of its own: the bundle's cleanup may be queued already.
-            let cleanup = CleanupJob {
-                bundle_id,
-                delete_keys: keys,
-            };
-            queue::enqueue(tx, &NewJob::new(CLEANUP_KIND, json!(cleanup))).await?;
+        let wrote = matches!(verdict, Verdict::Trip(_) | Verdict::Duplicate { .. });
+        if bundle.state.is_final() && wrote {
+            // A cleanup of its own: the bundle's may have run before this recording
+            // was written.
+            let cleanup = NewJob::new(CLEANUP_KIND, json!(CleanupJob { bundle_id }));
+            queue::enqueue(tx, &cleanup).await?;
         }
         return Ok(json!({ "state": "superseded" }));
     }
@@ -646,13 +627,13 @@ pub async fn record_verdict(
             let next = enqueue_ingest(tx, bundle_id, key).await?;
             json!({ "state": "requeued", "job_id": next })
         }
-        Verdict::Trip { trip, keys } => match trips::insert_trip(tx, &trip).await? {
+        Verdict::Trip(trip) => match trips::insert_trip(tx, &trip).await? {
             Some(trip_id) => {
                 let accepted = Final::Accepted {
                     digest: &trip.digest,
                     trip_id,
                 };
-                finish(tx, bundle_id, accepted, Vec::new()).await?;
+                finish(tx, bundle_id, accepted).await?;
                 json!({ "state": "accepted", "trip_id": trip_id })
             }
             None => {
@@ -662,7 +643,7 @@ pub async fn record_verdict(
                     digest: &trip.digest,
                     trip_id,
                 };
-                finish(tx, bundle_id, dup, keys).await?;
+                finish(tx, bundle_id, dup).await?;
                 json!({ "state": "duplicate", "trip_id": trip_id })
             }
         },
@@ -671,17 +652,11 @@ pub async fn record_verdict(
                 digest: &digest,
                 trip_id: Some(trip_id),
             };
-            finish(tx, bundle_id, dup, Vec::new()).await?;
+            finish(tx, bundle_id, dup).await?;
             json!({ "state": "duplicate", "trip_id": trip_id })
         }
         Verdict::Rejected { issues } => {
-            finish(
-                tx,
-                bundle_id,
-                Final::Rejected { issues: &issues },
-                Vec::new(),
-            )
-            .await?;
+            finish(tx, bundle_id, Final::Rejected { issues: &issues }).await?;
             json!({ "state": "rejected", "errors": issues.len() })
         }
     })

@@ -3,31 +3,15 @@
 //! re-run of the ingest, which then leaves exactly the recording store of the trip.
 
 use std::path::{Path, PathBuf};
+
+use rand::{Rng, SeedableRng};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use bundle::fixture::FixtureSpec;
 use bundle::layout;
 
-use crate::support::{App, Kill, blob_store, squatwatch};
-
-/// Every file below `dir`, relative to it.
-fn files(dir: &Path) -> Vec<String> {
-    fn walk(base: &Path, d: &Path, out: &mut Vec<String>) {
-        for e in std::fs::read_dir(d).into_iter().flatten().flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                walk(base, &p, out);
-            } else if let Ok(r) = p.strip_prefix(base) {
-                out.push(r.display().to_string());
-            }
-        }
-    }
-    let mut v = Vec::new();
-    walk(dir, dir, &mut v);
-    v.sort();
-    v
-}
+use crate::support::{App, Kill, blob_store, files, recording_keys, squatwatch, work};
 
 /// Starts a `squatwatch work` process on the app, waits until it has an unfinished
 /// write under `prefix` (a staging file `<key>#<n>`), then kills it.
@@ -97,22 +81,10 @@ async fn a_killed_ingest_leaves_nothing_behind() {
     let v = app.verdict(b).await;
     assert_eq!(v["state"], "accepted", "{v}");
     // Truth: the keys the store layout defines for this recording, nothing else.
-    let n = spec.n_frames() as u64;
-    let n_stft = (n - 1024) / 256 + 1;
-    let mut want = Vec::new();
-    for ch in 0..spec.channels {
-        want.push(layout::sample_key(&key, ch));
-        want.extend((1..=bundle::store::n_levels(n)).map(|l| layout::envelope_key(&key, ch, l)));
-        want.extend(
-            (0..layout::n_levels(n_stft, layout::BASE_FRAMES))
-                .map(|k| layout::spectro_key(&key, ch, k)),
-        );
-    }
-    let mut want: Vec<String> = want
+    let want: Vec<String> = recording_keys(&key, spec.channels, spec.n_frames() as u64)
         .into_iter()
         .map(|k| k.trim_start_matches(&format!("{key}/")).to_owned())
         .collect();
-    want.sort();
     assert_eq!(files(&prefix), want);
     // A committed prefix is never an orphan.
     let none = worker::ingest::sweep_orphans(&app.db.pool, &blobs, Duration::ZERO)
@@ -120,4 +92,136 @@ async fn a_killed_ingest_leaves_nothing_behind() {
         .expect("sweep");
     assert!(none.is_empty());
     app.stop().await;
+}
+
+/// A worker process SIGKILLed at twenty seeded points while it works through eight
+/// bundles (seven valid, one invalid): on restart each bundle ends exactly once,
+/// accepted with one trip or rejected with its reason, and the blob store holds the
+/// trips' recordings and nothing else (counted: no upload part, no staging file, no
+/// recording of a bundle without a trip).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once() {
+    let bin = squatwatch();
+    let app = App::without_worker().await;
+    // 20 s of 6 channels (9.6 MB each): enough work for twenty kills.
+    let specs: Vec<FixtureSpec> = (0..7)
+        .map(|k| FixtureSpec {
+            sample_rate_hz: 20_000,
+            duration_s: 20.0,
+            channels: 6,
+            km0: 20.0 + f64::from(k),
+            ..Default::default()
+        })
+        .collect();
+    let mut valid = Vec::new();
+    for spec in &specs {
+        valid.push((app.submit(&spec.build()).await, spec));
+    }
+    let mut bad = specs[0].build();
+    let pos = String::from_utf8(bad.files["position.csv"].clone()).expect("utf8");
+    bad.insert("position.csv", pos.replacen(",80.0,", ",-80.0,", 1));
+    let invalid = app.submit(&bad).await;
+
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2026_12_18);
+    let args = [
+        "--lease-s",
+        "1",
+        "--rescue-s",
+        "0.2",
+        "--retry-base-ms",
+        "100",
+        "--concurrency",
+        "1",
+    ];
+    let log = app.dir.path().with_extension("work.log");
+    for point in 0..20 {
+        let spawned = chrono::Utc::now();
+        let mut w = work(&bin, &app.db.url, app.dir.path(), &log, &args);
+        // Until this worker has claimed an ingest, then a seeded moment into it (its
+        // conversion takes about 0.8 s here; later points fall in its commit, its
+        // cleanup or the next claim).
+        let t0 = Instant::now();
+        loop {
+            let running: i64 = sqlx::query_scalar(
+                "SELECT count(*) FROM job
+                  WHERE kind = 'ingest' AND state = 'running' AND attempted_at > $1",
+            )
+            .bind(spawned)
+            .fetch_one(&app.db.pool)
+            .await
+            .expect("count");
+            if running > 0 {
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "point {point}: no ingest claimed"
+            );
+            assert!(
+                w.0.try_wait().expect("wait").is_none(),
+                "point {point}: the worker exited"
+            );
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(rng.random_range(0..1200))).await;
+        w.0.kill().expect("SIGKILL");
+        w.0.wait().expect("reap");
+    }
+    let _last = work(&bin, &app.db.url, app.dir.path(), &log, &args);
+    let t0 = Instant::now();
+    loop {
+        let pending: i64 = sqlx::query_scalar(
+            "SELECT (SELECT count(*) FROM bundle WHERE state IN ('queued', 'validating'))
+                  + (SELECT count(*) FROM job WHERE state IN ('available', 'running'))
+                  + (SELECT count(*) FROM upload)",
+        )
+        .fetch_one(&app.db.pool)
+        .await
+        .expect("count");
+        if pending == 0 {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(180),
+            "{pending} bundles, jobs or uploads left"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+
+    let mut want = Vec::new();
+    for (id, spec) in &valid {
+        let v = app.bundle(*id).await;
+        assert_eq!(v["state"], "accepted", "bundle {id}: {v}");
+        let trips: Vec<i64> = sqlx::query_scalar("SELECT id FROM trip WHERE digest = $1")
+            .bind(v["digest"].as_str().expect("digest"))
+            .fetch_all(&app.db.pool)
+            .await
+            .expect("trips");
+        assert_eq!(trips, [v["trip_id"].as_i64().expect("trip")], "bundle {id}");
+        want.extend(recording_keys(
+            &bundle::layout::prefix(*id),
+            spec.channels,
+            spec.n_frames() as u64,
+        ));
+    }
+    assert_eq!(db::trips::count_trips(&app.db.pool).await.expect("db"), 7);
+    let v = app.bundle(invalid).await;
+    assert_eq!(v["state"], "rejected", "{v}");
+    assert!(v["issues"].to_string().contains("speed_kmh"), "{v}");
+    want.sort();
+    assert_eq!(
+        files(app.dir.path()),
+        want,
+        "the blob store holds the trips' recordings only"
+    );
+    // The kills really landed in ingests (each left a lease to rescue).
+    let rescued: i64 = sqlx::query_scalar(
+        "SELECT count(*) FROM job, jsonb_array_elements(errors) e
+          WHERE kind = 'ingest' AND e->>'error' LIKE 'lease expired%'",
+    )
+    .fetch_one(&app.db.pool)
+    .await
+    .expect("count");
+    eprintln!("ingests interrupted by the 20 kills: {rescued}");
+    assert!(rescued >= 12, "only {rescued} kills landed in an ingest");
 }

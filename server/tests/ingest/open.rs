@@ -15,7 +15,7 @@ use crate::support::App;
 
 /// Long enough that each channel's samples reach the store in several writes before
 /// the recording ends: 20 kHz, 4 channels, two segments (`duration_s` 20: 6.4 MB).
-fn recording(duration_s: f64) -> (FixtureSpec, MemorySource) {
+pub(crate) fn recording(duration_s: f64) -> (FixtureSpec, MemorySource) {
     let spec = FixtureSpec {
         sample_rate_hz: 20_000,
         duration_s,
@@ -27,14 +27,14 @@ fn recording(duration_s: f64) -> (FixtureSpec, MemorySource) {
 }
 
 /// A bundle file as uploaded: name, upload id, content.
-struct File {
-    name: String,
-    id: String,
-    data: Vec<u8>,
+pub(crate) struct File {
+    pub name: String,
+    pub id: String,
+    pub data: Vec<u8>,
 }
 
 impl File {
-    fn is_wav(&self) -> bool {
+    pub fn is_wav(&self) -> bool {
         self.name.ends_with(".wav")
     }
 }
@@ -56,7 +56,7 @@ async fn create_uploads(app: &App, src: &MemorySource) -> Vec<File> {
 }
 
 /// Sends bytes `[from, to)` of the file.
-async fn send(app: &App, f: &File, from: usize, to: usize) {
+pub(crate) async fn send(app: &App, f: &File, from: usize, to: usize) {
     let r = app
         .patch(
             &format!("/api/v1/uploads/{}", f.id),
@@ -91,7 +91,7 @@ async fn open_bundle(app: &App, files: &[File], sha256: Value) -> (StatusCode, V
 
 /// Creates the uploads, sends the small files whole and opens the bundle, as the
 /// depot CLI does: the files, the bundle id and its ingest job.
-async fn opened(app: &App, src: &MemorySource) -> (Vec<File>, i64, i64) {
+pub(crate) async fn opened(app: &App, src: &MemorySource) -> (Vec<File>, i64, i64) {
     let files = create_uploads(app, src).await;
     for f in files.iter().filter(|f| !f.is_wav()) {
         send_whole(app, f).await;
@@ -125,7 +125,7 @@ fn recording_bytes(app: &App, bundle: i64) -> u64 {
         .unwrap_or(0)
 }
 
-async fn job_state(app: &App, job: i64) -> String {
+pub(crate) async fn job_state(app: &App, job: i64) -> String {
     let (_, v) = app
         .json(
             Request::get(format!("/api/v1/jobs/{job}"))
@@ -137,7 +137,7 @@ async fn job_state(app: &App, job: i64) -> String {
 }
 
 /// Waits until `f` holds, at most `timeout`.
-async fn eventually<F, Fut>(what: &str, timeout: Duration, mut f: F)
+pub(crate) async fn eventually<F, Fut>(what: &str, timeout: Duration, mut f: F)
 where
     F: FnMut() -> Fut,
     Fut: std::future::Future<Output = bool>,
@@ -510,7 +510,7 @@ async fn opened_and_sending(
 /// The depot CLI against the real `serve` binary, its open bundle rejected (an upload
 /// expired) while it sends the WAVs, and while it was away (killed): it stops at the
 /// locked upload, or at once on the rerun, instead of retrying; reports the rejection
-/// (exit status 1) within a second; and forgets the bundle, so the next run starts
+/// (exit status 3) within a second; and forgets the bundle, so the next run starts
 /// afresh.
 #[tokio::test]
 async fn the_cli_reports_an_open_bundle_decided_under_it() {
@@ -561,7 +561,7 @@ async fn the_cli_reports_an_open_bundle_decided_under_it() {
                 since.elapsed()
             );
             let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-            assert_eq!(out.status.code(), Some(1), "{stderr}");
+            assert_eq!(out.status.code(), Some(3), "{stderr}");
             assert!(
                 stderr.contains(&format!("bundle {bundle_id} rejected"))
                     && stderr.contains("not_sealed"),

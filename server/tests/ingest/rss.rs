@@ -5,14 +5,12 @@
 //! `bench/ingest/run 4167` (4167 s × 6 channels × 20 kHz × 4 B = 2.0 GB; a debug-build
 //! worker needs ~15 min for it, too long here).
 
-use std::io::{Read, Write};
-use std::net::TcpStream;
 use std::time::Instant;
 
 use base64::Engine;
 use base64::engine::general_purpose::STANDARD as B64;
 
-use crate::support::{serve, squatwatch};
+use crate::support::{header, request, serve, squatwatch};
 
 const FS: u32 = 20_000;
 const NCH: usize = 6;
@@ -28,39 +26,6 @@ fn vm_hwm_mb(pid: u32) -> f64 {
         .and_then(|v| v.parse().ok())
         .expect("VmHWM");
     kb / 1024.0
-}
-
-/// One HTTP/1.1 request with a streamed body from `body(offset, buf)`; returns the
-/// status and response headers.
-fn request(port: u16, head: &str, len: u64, mut body: impl FnMut(u64, &mut [u8])) -> (u16, String) {
-    let mut s = TcpStream::connect(("127.0.0.1", port)).expect("connect");
-    write!(
-        s,
-        "{head}Content-Length: {len}\r\nConnection: close\r\n\r\n"
-    )
-    .expect("head");
-    let mut buf = vec![0u8; 1 << 20];
-    let mut at = 0u64;
-    while at < len {
-        let n = (len - at).min(buf.len() as u64) as usize;
-        body(at, &mut buf[..n]);
-        s.write_all(&buf[..n]).expect("body");
-        at += n as u64;
-    }
-    let mut resp = String::new();
-    s.read_to_string(&mut resp).expect("response");
-    let status = resp
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    (status, resp)
-}
-
-fn header<'a>(resp: &'a str, name: &str) -> Option<&'a str> {
-    resp.lines()
-        .find(|l| l.to_ascii_lowercase().starts_with(&format!("{name}:")))
-        .map(|l| l[name.len() + 1..].trim())
 }
 
 fn upload(port: u16, name: &str, len: u64, body: impl FnMut(u64, &mut [u8])) -> String {

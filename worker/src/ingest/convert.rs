@@ -326,15 +326,4 @@ impl Converter {
             .map(|e| e.to_string())
             .find(|e| e != "conversion abandoned")
     }
-
-    /// Every key this conversion may have written (for deletion of a duplicate).
-    pub(super) fn keys(prefix: &str, levels: &[(u32, u32)]) -> Vec<String> {
-        let mut keys = Vec::new();
-        for (i, (env, spec)) in levels.iter().enumerate() {
-            keys.push(layout::sample_key(prefix, i));
-            keys.extend((1..=*env).map(|l| layout::envelope_key(prefix, i, l)));
-            keys.extend((0..*spec).map(|k| layout::spectro_key(prefix, i, k)));
-        }
-        keys
-    }
 }
