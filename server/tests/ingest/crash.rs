@@ -122,7 +122,7 @@ async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once
     bad.insert("position.csv", pos.replacen(",80.0,", ",-80.0,", 1));
     let invalid = app.submit(&bad).await;
 
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2026_12_18);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20_261_218);
     let args = [
         "--lease-s",
         "1",
