@@ -20,3 +20,16 @@ ensure_postgres() {
         return 1
     fi
 }
+
+# rustfmt and clippy for the test command's checks (rustup's default profile has both).
+ensure_lint_tools() {
+    if cargo fmt --version >/dev/null 2>&1 && cargo clippy --version >/dev/null 2>&1; then
+        return 0
+    fi
+    if command -v rustup >/dev/null 2>&1; then
+        say "installing rustfmt and clippy (rustup)"
+        rustup component add rustfmt clippy && return 0
+    fi
+    echo "cargo fmt and cargo clippy are missing: install the rustfmt and clippy components." >&2
+    return 1
+}

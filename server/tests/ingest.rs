@@ -35,7 +35,13 @@ mod support {
         pub async fn without_worker() -> Self {
             let db = db::testing::TestDb::new().await.expect("test database");
             let dir = tempfile::tempdir().expect("tempdir");
-            let router = server::router(server::AppState::new(db.pool.clone(), blob_store(&dir)));
+            let blobs = blob_store(&dir);
+            Self::on(db, dir, blobs)
+        }
+
+        /// The server alone on this database and blob store (`dir` holds a local one).
+        pub fn on(db: db::testing::TestDb, dir: tempfile::TempDir, blobs: blob::BlobStore) -> Self {
+            let router = server::router(server::AppState::new(db.pool.clone(), blobs));
             App {
                 db,
                 dir,
@@ -626,6 +632,8 @@ mod crash;
 mod endings;
 #[path = "ingest/open.rs"]
 mod open;
+#[path = "ingest/outages.rs"]
+mod outages;
 #[path = "ingest/patches.rs"]
 mod patches;
 #[path = "ingest/rss.rs"]

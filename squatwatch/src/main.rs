@@ -17,6 +17,8 @@ use clap::Parser;
 use crate::config::Cli;
 
 fn main() -> std::process::ExitCode {
+    // Before any HTTP client is built (the upload CLI, the S3 store).
+    blob::install_tls_provider();
     let cli = Cli::parse();
     config::init_logging(&cli.log, cli.log_format);
     match commands::run(cli.command) {

@@ -88,6 +88,18 @@ fn not_found(key: &str, e: object_store::Error) -> BlobError {
     }
 }
 
+/// Installs ring as the process's TLS crypto provider (rustls), once; the S3 client and
+/// any other reqwest client of the process need one. Opening an S3 store calls it.
+///
+/// rustls deprecates ring's provider for lacking post-quantum key exchange, which only
+/// aws-lc-rs has; its C build was 90 s of the 8 min a release build took here. The
+/// S3 store and the depot link use TLS 1.3 with X25519 key exchange from ring.
+#[allow(deprecated)]
+pub fn install_tls_provider() {
+    // An error means a provider is installed already, which is all that is needed.
+    let _ = rustls::crypto::ring::default_provider().install_default();
+}
+
 impl BlobStore {
     pub fn open(config: &BlobConfig) -> Result<Self, BlobError> {
         match config {
@@ -114,6 +126,7 @@ impl BlobStore {
                 secret_access_key,
                 allow_http,
             } => {
+                install_tls_provider();
                 let mut b = AmazonS3Builder::new()
                     .with_bucket_name(bucket)
                     .with_region(region)
@@ -257,6 +270,19 @@ impl BlobStore {
             Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
             Err(e) => Err(e.into()),
         }
+    }
+
+    /// Every key below `prefix`, sorted (finished blobs only: a local store's staging
+    /// files of unfinished writes are not listed).
+    pub async fn keys(&self, prefix: &str) -> Result<Vec<String>, BlobError> {
+        let base = path(prefix)?;
+        let mut keys = Vec::new();
+        let mut list = self.inner.list(Some(&base));
+        while let Some(meta) = list.next().await {
+            keys.push(meta?.location.to_string());
+        }
+        keys.sort();
+        Ok(keys)
     }
 
     /// The folders directly below `prefix` (`recordings/12` below `recordings`), each with
@@ -524,6 +550,26 @@ mod tests {
     /// A writer that never finishes (its process killed: no destructor runs) leaves a
     /// staging file the listing does not show; `folders` sees it, `delete_prefix`
     /// removes it.
+    /// TLS clients build once the provider is installed (without one, rustls'
+    /// no-provider mode fails to build them), and installing twice is harmless.
+    #[test]
+    fn tls_clients_build_with_the_installed_provider() {
+        install_tls_provider();
+        install_tls_provider();
+        reqwest::Client::builder()
+            .build()
+            .expect("a TLS client with the ring provider");
+        BlobStore::open(&BlobConfig::S3 {
+            bucket: "b".into(),
+            endpoint: Some("https://127.0.0.1:9".into()),
+            region: "us-east-1".into(),
+            access_key_id: Some("k".into()),
+            secret_access_key: Some("s".into()),
+            allow_http: false,
+        })
+        .expect("an https store");
+    }
+
     #[tokio::test]
     async fn unfinished_writes_are_found_and_deleted_by_prefix() {
         let dir = tempfile::tempdir().expect("tempdir");

@@ -342,13 +342,7 @@ pub async fn create(
         });
     }
     let shas: BTreeMap<Uuid, Option<String>> = bound.into_iter().collect();
-    if let Some(trip_id) = known_trip(tx, parts, &shas).await? {
-        let digest = early_digest(parts, &shas).unwrap_or_default();
-        let dup = Final::Duplicate {
-            digest: &digest,
-            trip_id: Some(trip_id),
-        };
-        finish(tx, bundle_id, dup).await?;
+    if let Some(trip_id) = finish_if_known(tx, bundle_id, parts, &shas).await? {
         return Ok(Created::Duplicate { bundle_id, trip_id });
     }
     let job_id = enqueue_ingest(tx, bundle_id, format!("{INGEST_KIND}:{bundle_id}")).await?;
@@ -371,17 +365,26 @@ fn early_digest(parts: &[BundlePart], shas: &BTreeMap<Uuid, Option<String>>) -> 
     Some(bundle::content_digest(files))
 }
 
-/// The trip whose content digest is the bundle's early digest. Only a valid bundle's
-/// digest can belong to a trip, so a match means the same files.
-async fn known_trip(
+/// Decides the bundle a duplicate when its early digest is a trip's: only a valid
+/// bundle's digest can belong to a trip, so a match means the same files. The trip.
+async fn finish_if_known(
     tx: &mut PgConnection,
+    bundle_id: i64,
     parts: &[BundlePart],
     shas: &BTreeMap<Uuid, Option<String>>,
 ) -> Result<Option<i64>, DbError> {
-    match early_digest(parts, shas) {
-        Some(d) => trips::trip_by_digest(&mut *tx, &d).await,
-        None => Ok(None),
-    }
+    let Some(digest) = early_digest(parts, shas) else {
+        return Ok(None);
+    };
+    let Some(trip_id) = trips::trip_by_digest(&mut *tx, &digest).await? else {
+        return Ok(None);
+    };
+    let dup = Final::Duplicate {
+        digest: &digest,
+        trip_id: Some(trip_id),
+    };
+    finish(tx, bundle_id, dup).await?;
+    Ok(Some(trip_id))
 }
 
 /// What [`seal`] did.
@@ -477,13 +480,7 @@ pub async fn seal(
         .bind(bundle_id)
         .execute(&mut *tx)
         .await?;
-    if let Some(trip_id) = known_trip(tx, &parts, &shas).await? {
-        let digest = early_digest(&parts, &shas).unwrap_or_default();
-        let dup = Final::Duplicate {
-            digest: &digest,
-            trip_id: Some(trip_id),
-        };
-        finish(tx, bundle_id, dup).await?;
+    if let Some(trip_id) = finish_if_known(tx, bundle_id, &parts, &shas).await? {
         return Ok(Sealed::Duplicate {
             trip_id,
             stop_job: b.job_id,
