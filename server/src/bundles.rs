@@ -366,7 +366,7 @@ pub async fn seal_bundle(
     Path(raw): Path<String>,
     body: axum::extract::Json<Value>,
 ) -> Result<Response, ApiError> {
-    let id = parse_bundle_id(&raw)?;
+    let id = crate::error::positive_id(&raw, "bundle")?;
     let req: SealBundle = parse_body(body.0)?;
     let mut claims = BTreeMap::new();
     let mut bad = Vec::new();
@@ -445,19 +445,6 @@ fn parse_body<T: serde::de::DeserializeOwned>(body: Value) -> Result<T, ApiError
     })
 }
 
-fn parse_bundle_id(raw: &str) -> Result<i64, ApiError> {
-    raw.parse::<i64>()
-        .ok()
-        .filter(|i| *i > 0)
-        .ok_or_else(|| ApiError::BadRequest {
-            detail: format!("bundle id {raw:?} is not a positive integer"),
-            errors: vec![ProblemItem {
-                location: "path.id".into(),
-                reason: "not a positive integer".into(),
-            }],
-        })
-}
-
 /// A bundle's state, progress, trip id or rejection (problem+json).
 #[utoipa::path(get, path = "/api/v1/bundles/{id}", params(("id" = i64, Path)), responses(
     (status = 200, body = BundleView),
@@ -467,7 +454,7 @@ pub async fn get_bundle(
     State(state): State<AppState>,
     Path(raw): Path<String>,
 ) -> Result<Json<BundleView>, ApiError> {
-    let id = parse_bundle_id(&raw)?;
+    let id = crate::error::positive_id(&raw, "bundle")?;
     let b = bundles::get(&state.pool, id)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("bundle {id}")))?;

@@ -103,6 +103,20 @@ impl IntoResponse for ApiError {
     }
 }
 
+/// A path segment that must be a positive integer id of `what` (`bundle`, `job`).
+pub fn positive_id(raw: &str, what: &str) -> Result<i64, ApiError> {
+    raw.parse::<i64>()
+        .ok()
+        .filter(|id| *id > 0)
+        .ok_or_else(|| ApiError::BadRequest {
+            detail: format!("{what} id {raw:?} is not a positive integer"),
+            errors: vec![ProblemItem {
+                location: "path.id".into(),
+                reason: "not a positive integer".into(),
+            }],
+        })
+}
+
 /// 503 with `Retry-After`: a store behind the server is out of reach for now (no
 /// internals in the answer; the log has them).
 fn unavailable(what: &str) -> Response {

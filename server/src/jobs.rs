@@ -7,7 +7,7 @@ use db::queue::{self, CancelOutcome, JobState};
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use crate::{ApiError, AppState, ProblemItem};
+use crate::{ApiError, AppState};
 
 /// A job as clients see it (no lease tokens).
 #[derive(Debug, Serialize, ToSchema)]
@@ -45,19 +45,6 @@ fn state_name(s: JobState) -> &'static str {
     }
 }
 
-fn parse_id(raw: &str) -> Result<i64, ApiError> {
-    raw.parse::<i64>()
-        .ok()
-        .filter(|id| *id > 0)
-        .ok_or_else(|| ApiError::BadRequest {
-            detail: format!("job id {raw:?} is not a positive integer"),
-            errors: vec![ProblemItem {
-                location: "path.id".into(),
-                reason: "not a positive integer".into(),
-            }],
-        })
-}
-
 /// A job's state, progress and error history.
 #[utoipa::path(get, path = "/api/v1/jobs/{id}",
     params(("id" = i64, Path, description = "job id")),
@@ -70,7 +57,7 @@ pub async fn get_job(
     State(state): State<AppState>,
     Path(raw): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
-    let id = parse_id(&raw)?;
+    let id = crate::error::positive_id(&raw, "job")?;
     let job = queue::get(&state.pool, id)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("job {id}")))?;
@@ -114,7 +101,7 @@ pub async fn cancel_job(
     State(state): State<AppState>,
     Path(raw): Path<String>,
 ) -> Result<(axum::http::StatusCode, Json<CancelView>), ApiError> {
-    let id = parse_id(&raw)?;
+    let id = crate::error::positive_id(&raw, "job")?;
     let outcome = match queue::cancel(&state.pool, id).await? {
         CancelOutcome::NotFound => return Err(ApiError::not_found(format!("job {id}"))),
         CancelOutcome::AlreadyFinal => {

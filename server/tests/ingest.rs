@@ -276,6 +276,18 @@ mod support {
             panic!("bundle {id} got no verdict");
         }
 
+        /// The one trip with the accepted bundle's content digest (the bundle as `GET`
+        /// shows it): a bundle is accepted once.
+        pub async fn only_trip(&self, v: &Value) -> i64 {
+            let trips: Vec<i64> = sqlx::query_scalar("SELECT id FROM trip WHERE digest = $1")
+                .bind(v["digest"].as_str().expect("digest"))
+                .fetch_all(&self.db.pool)
+                .await
+                .expect("trips");
+            assert_eq!(trips, [v["trip_id"].as_i64().expect("trip id")], "{v}");
+            trips[0]
+        }
+
         /// Files left in the blob store (any key).
         pub fn blob_files(&self) -> Vec<String> {
             fn walk(dir: &std::path::Path, out: &mut Vec<String>) {
@@ -424,12 +436,15 @@ mod support {
         }
         let mut resp = String::new();
         s.read_to_string(&mut resp).expect("response");
-        let status = resp
-            .split_whitespace()
+        (status_of(&resp), resp)
+    }
+
+    /// The status code of a raw HTTP/1.1 response (0 if there is none).
+    fn status_of(resp: &str) -> u16 {
+        resp.split_whitespace()
             .nth(1)
             .and_then(|c| c.parse().ok())
-            .unwrap_or(0);
-        (status, resp)
+            .unwrap_or(0)
     }
 
     /// A response header's value.
@@ -485,12 +500,7 @@ mod support {
         let mut rest = String::new();
         s.read_to_string(&mut rest).expect("response");
         resp.push_str(&rest);
-        let status = resp
-            .split_whitespace()
-            .nth(1)
-            .and_then(|c| c.parse().ok())
-            .unwrap_or(0);
-        (status, resp)
+        (status_of(&resp), resp)
     }
 
     /// The upload's offset (tus `HEAD`).
@@ -535,8 +545,34 @@ mod support {
         (st, serde_json::from_str(answer).unwrap_or(Value::Null))
     }
 
-    /// `squatwatch work` on the database at `db_url` and the local blob folder
-    /// `blobs`, with `extra` arguments; its log in `log`.
+    /// The command of `squatwatch work` on the database at `db_url` and the local blob
+    /// folder `blobs`, its log appended to `log`.
+    pub fn work_command(
+        bin: &std::path::Path,
+        db_url: &str,
+        blobs: &std::path::Path,
+        log: &std::path::Path,
+    ) -> std::process::Command {
+        let mut c = std::process::Command::new(bin);
+        c.arg("work")
+            .arg("--database-url")
+            .arg(db_url)
+            .arg("--blob-dir")
+            .arg(blobs)
+            .arg("--data-dir")
+            .arg(blobs.with_extension("worker-data"))
+            .stdout(std::process::Stdio::null())
+            .stderr(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(log)
+                    .expect("worker log"),
+            );
+        c
+    }
+
+    /// [`work_command`] with `extra` arguments, started.
     pub fn work(
         bin: &std::path::Path,
         db_url: &str,
@@ -545,23 +581,8 @@ mod support {
         extra: &[&str],
     ) -> Kill {
         Kill(
-            std::process::Command::new(bin)
-                .arg("work")
-                .arg("--database-url")
-                .arg(db_url)
-                .arg("--blob-dir")
-                .arg(blobs)
-                .arg("--data-dir")
-                .arg(blobs.with_extension("worker-data"))
+            work_command(bin, db_url, blobs, log)
                 .args(extra)
-                .stdout(std::process::Stdio::null())
-                .stderr(
-                    std::fs::OpenOptions::new()
-                        .create(true)
-                        .append(true)
-                        .open(log)
-                        .expect("worker log"),
-                )
                 .spawn()
                 .expect("squatwatch work"),
         )

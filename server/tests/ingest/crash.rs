@@ -2,11 +2,10 @@
 //! its unfinished writes are removed by the sweep of orphaned prefixes, or by the
 //! re-run of the ingest, which then leaves exactly the recording store of the trip.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
+use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
 
 use bundle::fixture::FixtureSpec;
 use bundle::layout;
@@ -15,19 +14,11 @@ use crate::support::{App, Kill, blob_store, files, recording_keys, squatwatch, w
 
 /// Starts a `squatwatch work` process on the app, waits until it has an unfinished
 /// write under `prefix` (a staging file `<key>#<n>`), then kills it.
-fn kill_mid_ingest(bin: &PathBuf, app: &App, prefix: &Path) {
+fn kill_mid_ingest(bin: &Path, app: &App, prefix: &Path) {
+    let log = app.dir.path().with_extension("killed.log");
     let mut child = Kill(
-        Command::new(bin)
-            .arg("work")
-            .arg("--database-url")
-            .arg(&app.db.url)
-            .arg("--blob-dir")
-            .arg(app.dir.path())
-            .arg("--data-dir")
-            .arg(app.dir.path().join("worker-data"))
+        crate::support::work_command(bin, &app.db.url, app.dir.path(), &log)
             .args(["--lease-s", "2", "--rescue-s", "0.2"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
             .spawn()
             .expect("squatwatch work"),
     );
@@ -94,8 +85,8 @@ async fn a_killed_ingest_leaves_nothing_behind() {
     app.stop().await;
 }
 
-/// A worker process SIGKILLed at twenty seeded points while it works through eight
-/// bundles (seven valid, one invalid): on restart each bundle ends exactly once,
+/// A worker process SIGKILLed at twenty seeded points while it works through fifteen
+/// bundles (fourteen valid, one invalid): on restart each bundle ends exactly once,
 /// accepted with one trip or rejected with its reason, and the blob store holds the
 /// trips' recordings and nothing else (counted: no upload part, no staging file, no
 /// recording of a bundle without a trip).
@@ -104,7 +95,7 @@ async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once
     let bin = squatwatch();
     let app = App::without_worker().await;
     // 20 s of 6 channels (9.6 MB each): enough work for twenty kills.
-    let specs: Vec<FixtureSpec> = (0..7)
+    let specs: Vec<FixtureSpec> = (0..14)
         .map(|k| FixtureSpec {
             sample_rate_hz: 20_000,
             duration_s: 20.0,
@@ -134,39 +125,44 @@ async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once
         "1",
     ];
     let log = app.dir.path().with_extension("work.log");
-    for point in 0..20 {
-        let spawned = chrono::Utc::now();
-        let mut w = work(&bin, &app.db.url, app.dir.path(), &log, &args);
-        // Until this worker has claimed an ingest, then a seeded moment into it (its
-        // conversion takes about 0.8 s here; later points fall in its commit, its
-        // cleanup or the next claim).
-        let t0 = Instant::now();
-        loop {
-            let running: i64 = sqlx::query_scalar(
-                "SELECT count(*) FROM job
-                  WHERE kind = 'ingest' AND state = 'running' AND attempted_at > $1",
-            )
-            .bind(spawned)
-            .fetch_one(&app.db.pool)
-            .await
-            .expect("count");
-            if running > 0 {
-                break;
-            }
-            assert!(
-                t0.elapsed() < Duration::from_secs(60),
-                "point {point}: no ingest claimed"
-            );
-            assert!(
-                w.0.try_wait().expect("wait").is_none(),
-                "point {point}: the worker exited"
-            );
+    // Twenty kills, each a seeded moment after this worker claimed an ingest (a
+    // conversion takes about 0.7 s here; the later moments fall in its commit, its cleanup
+    // or the next claim). A job killed three times is let run, so that no bundle runs
+    // out of attempts: the kills spread over the bundles.
+    let mut kills = 0;
+    let mut spawned = chrono::Utc::now();
+    let mut w = work(&bin, &app.db.url, app.dir.path(), &log, &args);
+    let mut since = Instant::now();
+    while kills < 20 {
+        let running: Option<i32> = sqlx::query_scalar(
+            "SELECT attempt FROM job WHERE kind = 'ingest' AND state = 'running'
+                AND attempted_at > $1 ORDER BY attempted_at DESC LIMIT 1",
+        )
+        .bind(spawned)
+        .fetch_optional(&app.db.pool)
+        .await
+        .expect("running");
+        assert!(
+            w.0.try_wait().expect("wait").is_none(),
+            "kill {kills}: the worker exited"
+        );
+        assert!(
+            since.elapsed() < Duration::from_secs(60),
+            "kill {kills}: no ingest to kill for a minute (the work ran out?)"
+        );
+        if running.is_none_or(|attempt| attempt > 3) {
             tokio::time::sleep(Duration::from_millis(5)).await;
+            continue;
         }
-        tokio::time::sleep(Duration::from_millis(rng.random_range(0..1200))).await;
+        tokio::time::sleep(Duration::from_millis(rng.random_range(0..900))).await;
         w.0.kill().expect("SIGKILL");
         w.0.wait().expect("reap");
+        kills += 1;
+        since = Instant::now();
+        spawned = chrono::Utc::now();
+        w = work(&bin, &app.db.url, app.dir.path(), &log, &args);
     }
+    drop(w);
     let _last = work(&bin, &app.db.url, app.dir.path(), &log, &args);
     let t0 = Instant::now();
     loop {
@@ -192,19 +188,14 @@ async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once
     for (id, spec) in &valid {
         let v = app.bundle(*id).await;
         assert_eq!(v["state"], "accepted", "bundle {id}: {v}");
-        let trips: Vec<i64> = sqlx::query_scalar("SELECT id FROM trip WHERE digest = $1")
-            .bind(v["digest"].as_str().expect("digest"))
-            .fetch_all(&app.db.pool)
-            .await
-            .expect("trips");
-        assert_eq!(trips, [v["trip_id"].as_i64().expect("trip")], "bundle {id}");
+        app.only_trip(&v).await;
         want.extend(recording_keys(
             &bundle::layout::prefix(*id),
             spec.channels,
             spec.n_frames() as u64,
         ));
     }
-    assert_eq!(db::trips::count_trips(&app.db.pool).await.expect("db"), 7);
+    assert_eq!(db::trips::count_trips(&app.db.pool).await.expect("db"), 14);
     let v = app.bundle(invalid).await;
     assert_eq!(v["state"], "rejected", "{v}");
     assert!(v["issues"].to_string().contains("speed_kmh"), "{v}");

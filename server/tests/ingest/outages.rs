@@ -18,7 +18,7 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 use crate::open::{eventually, opened, send};
 use crate::support::{
-    App, Kill, blob_store, files, recording_keys, squatwatch, stored_samples_are,
+    App, Kill, blob_store, files, recording_keys, squatwatch, stored_samples_are, work_command,
 };
 
 /// Longer than the pool's 10 s wait for a connection, so the database's absence
@@ -36,26 +36,17 @@ fn long() -> FixtureSpec {
     }
 }
 
-/// `squatwatch work` with short leases, rescues and retry delays.
+/// `squatwatch work` with short leases, rescues and retry delays, and `env`.
 fn worker(bin: &Path, db_url: &str, blobs: &Path, log: &Path, env: &[(&str, String)]) -> Kill {
-    let mut c = std::process::Command::new(bin);
-    c.arg("work")
-        .arg("--database-url")
-        .arg(db_url)
-        .arg("--blob-dir")
-        .arg(blobs)
-        .arg("--data-dir")
-        .arg(blobs.with_extension("worker-data"))
-        .args([
-            "--lease-s",
-            "2",
-            "--rescue-s",
-            "0.2",
-            "--retry-base-ms",
-            "200",
-        ])
-        .stdout(std::process::Stdio::null())
-        .stderr(std::fs::File::create(log).expect("worker log"));
+    let mut c = work_command(bin, db_url, blobs, log);
+    c.args([
+        "--lease-s",
+        "2",
+        "--rescue-s",
+        "0.2",
+        "--retry-base-ms",
+        "200",
+    ]);
     for (k, v) in env {
         c.env(k, v);
     }
@@ -66,12 +57,7 @@ fn worker(bin: &Path, db_url: &str, blobs: &Path, log: &Path, env: &[(&str, Stri
 async fn accepted_once(app: &App, bundle: i64, spec: &FixtureSpec, blobs: &blob::BlobStore) {
     let v = app.verdict(bundle).await;
     assert_eq!(v["state"], "accepted", "{v}");
-    let trips: Vec<i64> = sqlx::query_scalar("SELECT id FROM trip WHERE digest = $1")
-        .bind(v["digest"].as_str().expect("digest"))
-        .fetch_all(&app.db.pool)
-        .await
-        .expect("trips");
-    assert_eq!(trips, [v["trip_id"].as_i64().expect("trip id")]);
+    app.only_trip(&v).await;
     stored_samples_are(blobs, &bundle::layout::prefix(bundle), spec).await;
 }
 
