@@ -10,9 +10,9 @@
 //! A PATCH claims its upload for as long as it runs (`db::uploads::claim_patch`): a
 //! second PATCH meanwhile is answered 409, and the client asks `HEAD` again. Its body
 //! streams to a blob of its own (`db::uploads::part_key`), which it records as a part,
-//! or deletes; nothing it does touches another PATCH's bytes. It runs as a task of its
-//! own, so a client that goes away mid-body still leaves the claim released and the
-//! bytes that arrived kept (without a chunk checksum: tus core) or deleted.
+//! or deletes; nothing it does touches another PATCH's bytes. A client that goes away
+//! mid-body leaves the bytes that arrived kept (without a chunk checksum: tus core) or
+//! deleted, and the claim released.
 //! `Upload-Checksum: sha256 <base64>` verifies the chunk (hashed as it streams).
 //!
 //! Whole-file SHA-256: the running hasher of each upload is kept in memory beside its
@@ -519,18 +519,51 @@ pub async fn patch(
         attempt,
         checksum,
     };
-    // Its own task: a client gone mid-body drops this handler, not the PATCH.
-    let task = tokio::spawn(async move {
-        let id = chunk.upload.id;
-        let r = receive(&state, &chunk, body).await;
-        // A recorded part ended the claim; otherwise it ends now.
-        if let Err(e) = uploads::release_patch(&state.pool, id, attempt).await {
-            tracing::warn!(upload = %id, error = %e, "releasing a PATCH claim (it lapses)");
+    // Read inline, in the connection's task (a task of its own cost a wake-up per body
+    // frame both ways). Should the connection drop this future mid-body, the guard
+    // still ends the claim.
+    let claim = ClaimGuard {
+        pool: state.pool.clone(),
+        id,
+        attempt,
+        armed: true,
+    };
+    let r = receive(&state, &chunk, body).await;
+    claim.release().await;
+    r
+}
+
+/// Ends a PATCH's claim when the PATCH ends, however it ends (a recorded part ended it
+/// already; then this changes nothing).
+struct ClaimGuard {
+    pool: db::PgPool,
+    id: Uuid,
+    attempt: Uuid,
+    armed: bool,
+}
+
+impl ClaimGuard {
+    async fn release(mut self) {
+        self.armed = false;
+        release_claim(&self.pool, self.id, self.attempt).await;
+    }
+}
+
+impl Drop for ClaimGuard {
+    fn drop(&mut self) {
+        if self.armed
+            && let Ok(rt) = tokio::runtime::Handle::try_current()
+        {
+            let (pool, id, attempt) = (self.pool.clone(), self.id, self.attempt);
+            rt.spawn(async move { release_claim(&pool, id, attempt).await });
         }
-        r
-    });
-    task.await
-        .map_err(|e| UploadError::Api(ApiError::Unavailable(format!("the PATCH failed: {e}"))))?
+    }
+}
+
+async fn release_claim(pool: &db::PgPool, id: Uuid, attempt: Uuid) {
+    if let Err(e) = uploads::release_patch(pool, id, attempt).await {
+        tracing::warn!(upload = %id, error = %e, "releasing a PATCH claim (it lapses)");
+    }
 }
 
 /// One PATCH holding its upload's claim.

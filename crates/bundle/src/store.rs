@@ -181,23 +181,26 @@ pub struct EnvelopeBuilder {
 
 /// Minimum and maximum of one level-1 block, by a tree of pairwise comparisons so
 /// that it compiles to a few vector min/max (`f32::min` is NaN-aware and would make a
-/// serial chain of 16). A NaN sample gives an arbitrary result here; a recording with
-/// one is rejected by validation anyway.
+/// serial chain of 16). Plain loops of constant length over arrays, which the compiler
+/// unrolls and vectorises wherever the function lands (a closure through a function
+/// pointer was inlined or not depending on how the crate's code was split for codegen,
+/// and cost a call per element when not). A NaN sample gives an arbitrary result
+/// here; a recording with one is rejected by validation anyway.
 fn block_min_max(block: &[f32; ENVELOPE_FACTOR as usize]) -> MinMax {
-    fn halve<const N: usize>(v: &[f32], pick: fn(f32, f32) -> f32) -> [f32; N] {
-        std::array::from_fn(|i| pick(v[i], v[i + N]))
+    let (mut lo, mut hi) = (*block, *block);
+    let mut half = lo.len() / 2;
+    while half > 0 {
+        for i in 0..half {
+            let (a, b) = (lo[i], lo[i + half]);
+            lo[i] = if b < a { b } else { a };
+            let (a, b) = (hi[i], hi[i + half]);
+            hi[i] = if b > a { b } else { a };
+        }
+        half /= 2;
     }
-    let lo_of = |a: f32, b: f32| if b < a { b } else { a };
-    let hi_of = |a: f32, b: f32| if b > a { b } else { a };
-    let lo: [f32; 8] = halve(block, lo_of);
-    let lo: [f32; 4] = halve(&lo, lo_of);
-    let lo: [f32; 2] = halve(&lo, lo_of);
-    let hi: [f32; 8] = halve(block, hi_of);
-    let hi: [f32; 4] = halve(&hi, hi_of);
-    let hi: [f32; 2] = halve(&hi, hi_of);
     MinMax {
-        min: lo_of(lo[0], lo[1]),
-        max: hi_of(hi[0], hi[1]),
+        min: lo[0],
+        max: hi[0],
     }
 }
 

@@ -135,6 +135,12 @@ pub enum PatchClaim {
 
 /// Claims the upload for one PATCH starting at `offset`, for `lease`: refused while
 /// another PATCH holds an unexpired claim.
+///
+/// Claims, renewals and releases commit with `synchronous_commit = off` (for their own
+/// statement's transaction only), as the queue's claims do: they are visible at once
+/// but do not wait for a WAL flush, which would add an fsync to every PATCH. A claim
+/// lost in a database crash is one whose PATCH cannot record its part either (its
+/// append checks the claim); a lost release lapses with the lease.
 pub async fn claim_patch(
     pool: &PgPool,
     id: Uuid,
@@ -145,7 +151,8 @@ pub async fn claim_patch(
     let done = sqlx::query(
         r#"UPDATE upload SET patch_token = $3, patch_expires_at = now() + $4
             WHERE id = $1 AND "offset" = $2 AND expires_at > now()
-              AND (patch_token IS NULL OR patch_expires_at <= now())"#,
+              AND (patch_token IS NULL OR patch_expires_at <= now())
+              AND set_config('synchronous_commit', 'off', true) IS NOT NULL"#,
     )
     .bind(id)
     .bind(offset)
@@ -169,7 +176,9 @@ pub async fn renew_patch(
     lease: Duration,
 ) -> Result<bool, DbError> {
     let done = sqlx::query(
-        "UPDATE upload SET patch_expires_at = now() + $3 WHERE id = $1 AND patch_token = $2",
+        "UPDATE upload SET patch_expires_at = now() + $3
+          WHERE id = $1 AND patch_token = $2
+            AND set_config('synchronous_commit', 'off', true) IS NOT NULL",
     )
     .bind(id)
     .bind(token)
@@ -184,7 +193,8 @@ pub async fn renew_patch(
 pub async fn release_patch(pool: &PgPool, id: Uuid, token: Uuid) -> Result<(), DbError> {
     sqlx::query(
         "UPDATE upload SET patch_token = NULL, patch_expires_at = NULL
-          WHERE id = $1 AND patch_token = $2",
+          WHERE id = $1 AND patch_token = $2
+            AND set_config('synchronous_commit', 'off', true) IS NOT NULL",
     )
     .bind(id)
     .bind(token)
