@@ -330,7 +330,15 @@ mod support {
     /// `cargo build -p squatwatch` would rebuild sqlx, reqwest and the rest with
     /// another feature set: twice the disk, which a CI machine may not have).
     pub fn squatwatch() -> std::path::PathBuf {
-        let status = std::process::Command::new(env!("CARGO"))
+        // Without the package variables cargo set for this test: build scripts that read
+        // them (ring's) would otherwise run again and rebuild their dependents.
+        let mut cargo = std::process::Command::new(env!("CARGO"));
+        for (k, _) in std::env::vars() {
+            if k.starts_with("CARGO_PKG_") || k == "CARGO_MANIFEST_DIR" || k == "CARGO_CRATE_NAME" {
+                cargo.env_remove(k);
+            }
+        }
+        let status = cargo
             .args(["test", "--workspace", "--no-run", "--quiet"])
             .status()
             .expect("cargo test --no-run");

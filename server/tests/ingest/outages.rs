@@ -190,36 +190,34 @@ async fn postgres_restarted_mid_ingest_and_mid_follow_loses_and_duplicates_nothi
 
 /// A TCP proxy before the S3 test server that, once it has relayed `trigger` bytes of
 /// answers, drops every connection (transfers cut mid-way) and then answers every
-/// request `503 Slow Down` for `outage`.
+/// request `503 Slow Down` until it is told to recover.
 struct FaultyS3 {
     port: u16,
     tripped: Arc<AtomicBool>,
+    recovered: Arc<AtomicBool>,
 }
 
 impl FaultyS3 {
-    async fn start(upstream: std::net::SocketAddr, trigger: u64, outage: Duration) -> Self {
+    async fn start(upstream: std::net::SocketAddr, trigger: u64) -> Self {
         let listener = tokio::net::TcpListener::bind(("127.0.0.1", 0))
             .await
             .expect("bind");
         let port = listener.local_addr().expect("addr").port();
         let tripped = Arc::new(AtomicBool::new(false));
+        let recovered = Arc::new(AtomicBool::new(false));
         let relayed = Arc::new(AtomicU64::new(0));
         let (cut, _) = tokio::sync::broadcast::channel::<()>(1);
-        let until = Arc::new(std::sync::Mutex::new(None::<Instant>));
-        let t = tripped.clone();
+        let (t, r) = (tripped.clone(), recovered.clone());
         tokio::spawn(async move {
             loop {
                 let Ok((client, _)) = listener.accept().await else {
                     return;
                 };
-                let (tripped, relayed, cut, until) =
-                    (t.clone(), relayed.clone(), cut.clone(), until.clone());
+                let (tripped, recovered, relayed, cut) =
+                    (t.clone(), r.clone(), relayed.clone(), cut.clone());
                 tokio::spawn(async move {
-                    let refusing = until
-                        .lock()
-                        .ok()
-                        .and_then(|u| *u)
-                        .is_some_and(|u| Instant::now() < u);
+                    let refusing =
+                        tripped.load(Ordering::Relaxed) && !recovered.load(Ordering::Relaxed);
                     if refusing {
                         slow_down(client).await;
                         return;
@@ -243,9 +241,6 @@ impl FaultyS3 {
                             }
                             let total = relayed.fetch_add(n as u64, Ordering::Relaxed) + n as u64;
                             if total >= trigger && !tripped.swap(true, Ordering::Relaxed) {
-                                if let Ok(mut u) = until.lock() {
-                                    *u = Some(Instant::now() + outage);
-                                }
                                 let _ = cut.send(());
                                 return;
                             }
@@ -259,7 +254,11 @@ impl FaultyS3 {
                 });
             }
         });
-        FaultyS3 { port, tripped }
+        FaultyS3 {
+            port,
+            tripped,
+            recovered,
+        }
     }
 }
 
@@ -280,10 +279,17 @@ async fn slow_down(mut client: tokio::net::TcpStream) {
         body.len()
     );
     let _ = client.write_all(answer.as_bytes()).await;
+    // The request's body, if any, is read and dropped, so that closing does not reset
+    // the connection under the client before it has read the answer.
+    let _ = client.shutdown().await;
+    let mut sink = vec![0u8; 64 << 10];
+    let drain = async { while matches!(client.read(&mut sink).await, Ok(n) if n > 0) {} };
+    let _ = tokio::time::timeout(Duration::from_secs(5), drain).await;
 }
 
 /// The S3 store cuts a worker process's transfers mid-way (4 MB into the bundle's
-/// reads), then answers 503 for 3 s: the ingest retries and the bundle is accepted
+/// reads), then answers 503 until the ingest has failed an attempt (the S3 client's own
+/// retries of each request exhausted): the ingest retries and the bundle is accepted
 /// once and whole, with the uploads and nothing else but its recording left in the
 /// bucket. (Before source errors were typed, the cut read made the WAV "unreadable"
 /// and the bundle was rejected.)
@@ -320,7 +326,7 @@ async fn s3_faults_while_a_bundle_is_read_cost_retries_not_the_bundle() {
     let db = db::testing::TestDb::new().await.expect("test database");
     let url = db.url.clone();
     let app = App::on(db, tempfile::tempdir().expect("tempdir"), blobs.clone());
-    let proxy = FaultyS3::start(addr, 4 << 20, Duration::from_secs(3)).await;
+    let proxy = FaultyS3::start(addr, 4 << 20).await;
 
     let bin = squatwatch();
     let env = [
@@ -334,11 +340,27 @@ async fn s3_faults_while_a_bundle_is_read_cost_retries_not_the_bundle() {
     let _worker = worker(&bin, &url, app.dir.path(), &log, &env);
     let spec = long();
     let b = app.submit(&spec.build()).await;
+    // The store recovers once the fault has cost the ingest an attempt.
+    eventually(
+        "the fault fails an attempt",
+        Duration::from_secs(200),
+        || async {
+            let job = app.bundle(b).await["job_id"].as_i64();
+            let failed = match job {
+                Some(j) => db::queue::get(&app.db.pool, j)
+                    .await
+                    .expect("db")
+                    .is_some_and(|j| !j.error_history().is_empty()),
+                None => false,
+            };
+            assert_ne!(app.bundle(b).await["state"], "rejected");
+            failed
+        },
+    )
+    .await;
+    assert!(proxy.tripped.load(Ordering::Relaxed));
+    proxy.recovered.store(true, Ordering::Relaxed);
     accepted_once(&app, b, &spec, &blobs).await;
-    assert!(
-        proxy.tripped.load(Ordering::Relaxed),
-        "the fault never happened"
-    );
     let (n, errors) = attempts(&app, b).await;
     assert!(n >= 2, "the fault cost no attempt: {errors}");
     let prefix = bundle::layout::prefix(b);
