@@ -1,0 +1,314 @@
+//! The feature patch: 93 × 29 dB values of the ABA around a candidate
+//! (`docs/detection.md`, "Feature patch", states the same definition for users).
+//!
+//! # Definition (version [`FEATURE_VERSION`])
+//!
+//! The seed reads the ABA at 80 km/h on a 1 mm grid: a 1024-sample window is
+//! 1.024 m, i.e. 46.08 ms, giving 21.70 Hz bins. Wheelset resonances and their
+//! decay are fixed in time and Hz whatever the speed, so squatwatch keeps the
+//! seed's patch **in time**, identical to it at 80 km/h and physically the same
+//! at any other speed:
+//!
+//! 1. The channel is resampled around the candidate time `t_c` to the rate
+//!    `f_p = 80 km/h / 1 mm = 22 222.2 Hz` (sample spacing `Δt = 45 µs`): output
+//!    sample `m` is at `t_c + (m − M/2)·Δt`, `M = 28·51 + 1024 = 2452`.
+//!    Band-limited interpolation: `y(t) = Σ_n x[n]·h(t − n/f_s) / Σ_n h(t − n/f_s)`
+//!    with `h(τ) = sinc(2f_c·τ)·w(τ)`, `f_c = 3 kHz`, `w` a Hann taper over
+//!    `|τ| ≤ 1.5 ms`: flat to about 2.3 kHz, so every patch bin is passed
+//!    unchanged and nothing above ~3.7 kHz aliases into it (`f_s ≥ 8 kHz`).
+//! 2. 29 frames of 1024 samples (46.08 ms), hop 51 samples (2.295 ms, 95.0 %
+//!    overlap), frame `j` centred at `t_c + (j − 14)·51·Δt`.
+//! 3. Each frame: constant detrend, periodic Hann window, one-sided PSD
+//!    (`signal` conventions, density scaling), bins `k = 0 … 92` at
+//!    `k·f_p/1024 = k·21.70 Hz` (0 – 1 996 Hz).
+//! 4. Value: `10·log10(PSD / 1 (m/s²)²/Hz)`, floored at [`FLOOR_DB`].
+//! 5. Order: frame-major, `patch[j·93 + k]`.
+//!
+//! The same code computes the patches of recordings, of `synth` bundles and of
+//! WERAN outputs, so simulated and measured patches are comparable by
+//! construction.
+
+use serde::{Deserialize, Serialize};
+use signal::{DbScale, Detrend, Scaling, Stft, StftParams, StftScratch, Window};
+
+use crate::DetectError;
+
+/// Version of the definition above; a model records the one it was trained on.
+pub const FEATURE_VERSION: u32 = 1;
+/// Patch rate `f_p`, Hz: the seed's 1 mm grid at 80 km/h.
+pub const PATCH_RATE_HZ: f64 = (80.0 / 3.6) / 1e-3;
+/// Samples per frame.
+pub const FRAME_LEN: usize = 1024;
+/// Frame advance, samples of the patch rate.
+pub const HOP: usize = 51;
+/// Frames per patch.
+pub const N_FRAMES: usize = 29;
+/// Frequency bins per frame.
+pub const N_BINS: usize = 93;
+/// Values per patch, `N_FRAMES · N_BINS`.
+pub const N_FEATURES: usize = N_FRAMES * N_BINS;
+/// Floor of the dB values, dB re 1 (m/s²)²/Hz: far below any sensor's noise.
+pub const FLOOR_DB: f64 = -120.0;
+/// Resampled span of one patch, samples of the patch rate.
+const SPAN: usize = (N_FRAMES - 1) * HOP + FRAME_LEN;
+/// Interpolation kernel: cut-off and half width.
+const CUTOFF_HZ: f64 = 3000.0;
+const KERNEL_HALF_WIDTH_S: f64 = 1.5e-3;
+/// Lowest input rate the kernel serves: above `2·(f_c + 1/(2·half width))`.
+pub const MIN_SAMPLE_RATE_HZ: f64 = 8000.0;
+/// Kernel table resolution: values per input sample spacing.
+const TABLE_STEPS: usize = 256;
+
+/// Which patch definition a model uses; serialised into the model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FeatureDef {
+    /// [`FEATURE_VERSION`] of the definition.
+    pub version: u32,
+    /// Frames per patch.
+    pub n_frames: usize,
+    /// Bins per frame.
+    pub n_bins: usize,
+}
+
+impl FeatureDef {
+    /// The definition this crate computes.
+    pub const CURRENT: Self = Self {
+        version: FEATURE_VERSION,
+        n_frames: N_FRAMES,
+        n_bins: N_BINS,
+    };
+
+    /// Values per patch.
+    pub fn len(&self) -> usize {
+        self.n_frames * self.n_bins
+    }
+
+    /// Whether a patch is empty (never, for the current definition).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Half the patch's time span around its centre, s, including the kernel:
+/// a candidate needs this much signal on each side.
+pub fn half_span_s() -> f64 {
+    #[allow(clippy::cast_precision_loss)]
+    let half = SPAN as f64 / 2.0 / PATCH_RATE_HZ;
+    half + KERNEL_HALF_WIDTH_S
+}
+
+/// Patch computer for one input sample rate: the kernel table and the STFT plan
+/// built once, scratch owned by the caller's thread.
+pub struct PatchExtractor {
+    sample_rate_hz: f64,
+    /// `h` sampled every `1/(TABLE_STEPS·f_s)` from `τ = 0` to the half width.
+    kernel: Vec<f64>,
+    /// Kernel half width in input samples (taps on each side).
+    taps: usize,
+    stft: Stft<f32>,
+    db: DbScale,
+}
+
+impl std::fmt::Debug for PatchExtractor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PatchExtractor")
+            .field("sample_rate_hz", &self.sample_rate_hz)
+            .field("taps", &self.taps)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Per-thread working memory of [`PatchExtractor::patch`].
+#[derive(Debug)]
+pub struct PatchScratch {
+    resampled: Vec<f32>,
+    power: Vec<f32>,
+    stft: StftScratch<f32>,
+}
+
+fn sinc(x: f64) -> f64 {
+    if x.abs() < 1e-12 {
+        1.0
+    } else {
+        let px = std::f64::consts::PI * x;
+        px.sin() / px
+    }
+}
+
+impl PatchExtractor {
+    /// Plan for recordings sampled at `sample_rate_hz` (finite, `>= 8 kHz`).
+    pub fn new(sample_rate_hz: f64) -> Result<Self, DetectError> {
+        if !(sample_rate_hz.is_finite() && sample_rate_hz >= MIN_SAMPLE_RATE_HZ) {
+            return Err(DetectError::InvalidParam {
+                field: "sample_rate_hz",
+                reason: format!(
+                    "the feature patch needs a finite rate >= {MIN_SAMPLE_RATE_HZ} Hz, got {sample_rate_hz}"
+                ),
+            });
+        }
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let taps = (KERNEL_HALF_WIDTH_S * sample_rate_hz).ceil() as usize;
+        #[allow(clippy::cast_precision_loss)]
+        let kernel = (0..=taps * TABLE_STEPS)
+            .map(|i| {
+                let tau = i as f64 / (TABLE_STEPS as f64 * sample_rate_hz);
+                let taper = if tau < KERNEL_HALF_WIDTH_S {
+                    0.5 + 0.5 * (std::f64::consts::PI * tau / KERNEL_HALF_WIDTH_S).cos()
+                } else {
+                    0.0
+                };
+                sinc(2.0 * CUTOFF_HZ * tau) * taper
+            })
+            .collect();
+        let stft = Stft::new(StftParams {
+            window: Window::HannPeriodic,
+            window_len: FRAME_LEN,
+            hop: HOP,
+            fft_len: FRAME_LEN,
+            sample_rate_hz: PATCH_RATE_HZ,
+            scaling: Scaling::Density,
+            detrend: Detrend::Constant,
+        })
+        .map_err(|e| DetectError::Signal(e.to_string()))?;
+        let db = DbScale::new(1.0, FLOOR_DB).map_err(|e| DetectError::Signal(e.to_string()))?;
+        Ok(Self {
+            sample_rate_hz,
+            kernel,
+            taps,
+            stft,
+            db,
+        })
+    }
+
+    /// Input sample rate, Hz.
+    pub fn sample_rate_hz(&self) -> f64 {
+        self.sample_rate_hz
+    }
+
+    /// Working memory for [`PatchExtractor::patch`].
+    pub fn make_scratch(&self) -> PatchScratch {
+        PatchScratch {
+            resampled: vec![0.0; SPAN],
+            power: vec![0.0; self.stft.n_bins()],
+            stft: self.stft.make_scratch(),
+        }
+    }
+
+    /// Kernel value at `τ = offset / f_s` (offset in input samples), linearly
+    /// interpolated in the table.
+    fn kernel_at(&self, offset_samples: f64) -> f64 {
+        #[allow(clippy::cast_precision_loss)]
+        let pos = offset_samples.abs() * TABLE_STEPS as f64;
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let i = pos as usize;
+        if i + 1 >= self.kernel.len() {
+            return 0.0;
+        }
+        #[allow(clippy::cast_precision_loss)]
+        let frac = pos - i as f64;
+        self.kernel[i] + frac * (self.kernel[i + 1] - self.kernel[i])
+    }
+
+    /// The patch around `centre_s` (seconds after `x[0]`) into `out`
+    /// ([`N_FEATURES`] values). `x` must hold [`half_span_s`] of signal on each side
+    /// of the centre; samples in m/s², finite.
+    pub fn patch(
+        &self,
+        x: &[f32],
+        centre_s: f64,
+        out: &mut [f32],
+        scratch: &mut PatchScratch,
+    ) -> Result<(), DetectError> {
+        if out.len() != N_FEATURES {
+            return Err(DetectError::Dimension {
+                what: "patch",
+                got: out.len(),
+                expected: N_FEATURES,
+            });
+        }
+        let fs = self.sample_rate_hz;
+        #[allow(clippy::cast_precision_loss)]
+        let half = SPAN as f64 / 2.0;
+        let first_s = centre_s - half / PATCH_RATE_HZ;
+        #[allow(clippy::cast_precision_loss)]
+        let last_s = centre_s + (SPAN as f64 - 1.0 - half) / PATCH_RATE_HZ;
+        #[allow(clippy::cast_precision_loss)]
+        let (lo_s, hi_s) = (
+            first_s - self.taps as f64 / fs,
+            last_s + self.taps as f64 / fs,
+        );
+        #[allow(clippy::cast_precision_loss)]
+        let len_s = x.len() as f64 / fs;
+        if !(centre_s.is_finite() && lo_s >= 0.0 && hi_s < len_s) {
+            return Err(DetectError::OutOfRange {
+                centre_s,
+                needed_s: half_span_s(),
+            });
+        }
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let (n_lo, n_hi) = (
+            (first_s * fs).floor() as usize + 1 - self.taps,
+            (last_s * fs).floor() as usize + self.taps,
+        );
+        if let Some(i) = x[n_lo..=n_hi].iter().position(|v| !v.is_finite()) {
+            return Err(DetectError::NonFiniteSample { index: n_lo + i });
+        }
+        // 1. Band-limited resampling, normalised to unit DC gain at every output:
+        // input samples n0 + 1 − taps ..= n0 + taps around t_in = n0 + frac.
+        for (m, y) in scratch.resampled.iter_mut().enumerate() {
+            #[allow(clippy::cast_precision_loss)]
+            let t_in = (first_s + m as f64 / PATCH_RATE_HZ) * fs;
+            let base = t_in.floor();
+            #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+            let n0 = base as usize;
+            let frac = t_in - base;
+            let (mut acc, mut norm) = (0.0f64, 0.0f64);
+            let window = &x[n0 + 1 - self.taps..=n0 + self.taps];
+            for (j, &v) in window.iter().enumerate() {
+                #[allow(clippy::cast_precision_loss)]
+                let h = self.kernel_at(j as f64 + 1.0 - self.taps as f64 - frac);
+                acc += h * f64::from(v);
+                norm += h;
+            }
+            #[allow(clippy::cast_possible_truncation)]
+            {
+                *y = (acc / norm) as f32;
+            }
+        }
+        // 2.–5. Frames, PSD, dB.
+        for j in 0..N_FRAMES {
+            let frame = &scratch.resampled[j * HOP..j * HOP + FRAME_LEN];
+            self.stft
+                .frame_power(frame, &mut scratch.power, &mut scratch.stft)
+                .map_err(|e| DetectError::Signal(e.to_string()))?;
+            for (o, &p) in out[j * N_BINS..(j + 1) * N_BINS]
+                .iter_mut()
+                .zip(&scratch.power)
+            {
+                #[allow(clippy::cast_possible_truncation)]
+                {
+                    *o = self.db.to_db(f64::from(p)) as f32;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Frequency of bin `k`, Hz.
+pub fn bin_hz(k: usize) -> f64 {
+    #[allow(clippy::cast_precision_loss)]
+    let k = k as f64;
+    #[allow(clippy::cast_precision_loss)]
+    let len = FRAME_LEN as f64;
+    k * PATCH_RATE_HZ / len
+}
+
+/// Offset of frame `j`'s centre from the patch centre, s.
+pub fn frame_offset_s(j: usize) -> f64 {
+    #[allow(clippy::cast_precision_loss)]
+    let steps = j as f64 - ((N_FRAMES - 1) / 2) as f64;
+    #[allow(clippy::cast_precision_loss)]
+    let hop = HOP as f64;
+    steps * hop / PATCH_RATE_HZ
+}

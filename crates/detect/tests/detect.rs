@@ -1,0 +1,11 @@
+//! The detector's pure parts against truths: closed-form optima, an independent
+//! Newton solver, hand-checked tones, and properties of the search.
+
+#[path = "detect/features.rs"]
+mod features;
+#[path = "detect/lbfgs.rs"]
+mod lbfgs;
+#[path = "detect/logistic.rs"]
+mod logistic;
+#[path = "detect/train.rs"]
+mod train;

@@ -1,0 +1,145 @@
+//! The feature patch against hand-checked signals: tones of known level, a burst at
+//! a known time, and the same signal sampled at different rates.
+
+use detect::DetectError;
+use detect::features::{
+    FRAME_LEN, N_BINS, N_FEATURES, N_FRAMES, PATCH_RATE_HZ, PatchExtractor, bin_hz, frame_offset_s,
+    half_span_s,
+};
+
+/// `x(t)` sampled at `fs` for `len_s` seconds.
+fn sampled(fs: f64, len_s: f64, x: impl Fn(f64) -> f64) -> Vec<f32> {
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+    let n = (len_s * fs) as usize;
+    #[allow(clippy::cast_precision_loss, clippy::cast_possible_truncation)]
+    (0..n).map(|i| x(i as f64 / fs) as f32).collect()
+}
+
+fn patch_of(x: &[f32], fs: f64, centre_s: f64) -> Vec<f32> {
+    let ex = PatchExtractor::new(fs).expect("valid rate");
+    let mut out = vec![0.0; N_FEATURES];
+    let mut scratch = ex.make_scratch();
+    ex.patch(x, centre_s, &mut out, &mut scratch)
+        .expect("in range");
+    out
+}
+
+#[test]
+fn a_tone_on_a_bin_reads_its_closed_form_level_at_any_input_rate() {
+    // A sine of amplitude A exactly on bin k of a periodic Hann frame of N samples:
+    // |X_k| = A·N/4, so the one-sided PSD is P_k = 2|X_k|²/(f_p·Σw²) = A²N/(3f_p)
+    // (Σw² = 3N/8), and the neighbours k ± 1 read a quarter of it (−6.02 dB);
+    // bins two or more away get nothing from the window.
+    let amplitude = 12.0; // m/s²
+    #[allow(clippy::cast_precision_loss)]
+    let level = 10.0 * (amplitude * amplitude * FRAME_LEN as f64 / (3.0 * PATCH_RATE_HZ)).log10();
+    for fs in [20_000.0, 48_000.0, 9_600.0] {
+        for k in [20usize, 46, 85] {
+            let f = bin_hz(k);
+            let x = sampled(fs, 0.4, |t| {
+                amplitude * (2.0 * std::f64::consts::PI * f * t).sin()
+            });
+            let p = patch_of(&x, fs, 0.2);
+            for j in 0..N_FRAMES {
+                let v = &p[j * N_BINS..(j + 1) * N_BINS];
+                let on = f64::from(v[k]);
+                assert!(
+                    (on - level).abs() < 0.05,
+                    "fs {fs}, bin {k}, frame {j}: {on} dB vs {level}"
+                );
+                for nb in [k - 1, k + 1] {
+                    let side = f64::from(v[nb]) - on;
+                    assert!((side + 6.0206).abs() < 0.05, "fs {fs}, bin {nb}: {side} dB");
+                }
+                let far = f64::from(v[k + 4]) - on;
+                assert!(far < -50.0, "fs {fs}, bin {}: {far} dB", k + 4);
+            }
+        }
+    }
+}
+
+#[test]
+fn one_signal_sampled_at_two_rates_gives_one_patch() {
+    // Tones off the bin grid plus a 640 Hz ring with a smooth onset (u³·e^(−u), so
+    // nothing above either Nyquist frequency aliases): the patch must not depend on the
+    // recorder's rate.
+    let x = |t: f64| {
+        let u = (t - 0.21) / 0.004;
+        let ring = if u > 0.0 {
+            5.0 * u.powi(3) * (-u).exp() * (2.0 * std::f64::consts::PI * 640.0 * t).sin()
+        } else {
+            0.0
+        };
+        3.0 * (2.0 * std::f64::consts::PI * 173.3 * t).sin()
+            + 1.5 * (2.0 * std::f64::consts::PI * 1234.5 * t + 0.3).sin()
+            + ring
+    };
+    let a = patch_of(&sampled(20_000.0, 0.4, x), 20_000.0, 0.2);
+    let b = patch_of(&sampled(44_100.0, 0.4, x), 44_100.0, 0.2);
+    let mut worst = 0.0f32;
+    for (va, vb) in a.iter().zip(&b) {
+        // Where there is signal (well above the leakage floor of the window).
+        if va.max(*vb) > -40.0 {
+            worst = worst.max((va - vb).abs());
+        }
+    }
+    assert!(worst < 0.1, "patches differ by {worst} dB");
+}
+
+#[test]
+fn a_burst_lands_in_the_frame_that_covers_its_time() {
+    let fs = 20_000.0;
+    let centre = 0.2;
+    let delay = 0.02;
+    // A 5 ms Gaussian burst at 800 Hz, 20 ms after the patch centre.
+    let x = sampled(fs, 0.4, |t| {
+        let u = (t - centre - delay) / 0.0025;
+        50.0 * (-0.5 * u * u).exp() * (2.0 * std::f64::consts::PI * 800.0 * t).sin()
+    });
+    let p = patch_of(&x, fs, centre);
+    let k = 37; // 803 Hz
+    let loudest = (0..N_FRAMES)
+        .max_by(|&i, &j| p[i * N_BINS + k].total_cmp(&p[j * N_BINS + k]))
+        .expect("frames");
+    let expected = (0..N_FRAMES)
+        .min_by(|&i, &j| {
+            (frame_offset_s(i) - delay)
+                .abs()
+                .total_cmp(&(frame_offset_s(j) - delay).abs())
+        })
+        .expect("frames");
+    assert_eq!(loudest, expected, "burst at +{delay} s");
+    assert!((frame_offset_s(14)).abs() < 1e-15, "frame 14 is the centre");
+}
+
+#[test]
+fn a_patch_needs_its_span_and_finite_samples() {
+    let fs = 20_000.0;
+    let x = sampled(fs, 0.4, |t| t.sin());
+    let ex = PatchExtractor::new(fs).expect("valid");
+    let mut out = vec![0.0; N_FEATURES];
+    let mut s = ex.make_scratch();
+    let edge = half_span_s();
+    assert!(ex.patch(&x, edge + 1e-3, &mut out, &mut s).is_ok());
+    assert!(matches!(
+        ex.patch(&x, edge - 1e-3, &mut out, &mut s),
+        Err(DetectError::OutOfRange { .. })
+    ));
+    assert!(matches!(
+        ex.patch(&x, 0.4 - edge + 1e-3, &mut out, &mut s),
+        Err(DetectError::OutOfRange { .. })
+    ));
+    let mut bad = x.clone();
+    bad[4000] = f32::INFINITY;
+    assert_eq!(
+        ex.patch(&bad, 0.2, &mut out, &mut s),
+        Err(DetectError::NonFiniteSample { index: 4000 })
+    );
+    assert!(matches!(
+        PatchExtractor::new(4000.0),
+        Err(DetectError::InvalidParam {
+            field: "sample_rate_hz",
+            ..
+        })
+    ));
+}

@@ -1,0 +1,220 @@
+//! Cross-validation, folds and the threshold: properties that must hold.
+
+use detect::Class;
+use detect::DetectError;
+use detect::features::FeatureDef;
+use detect::train::{Dataset, TrainParams, folds_of, threshold_for_false_alarms, train};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::logistic::clusters;
+
+fn feature(d: usize) -> FeatureDef {
+    FeatureDef {
+        version: 0,
+        n_frames: 1,
+        n_bins: d,
+    }
+}
+
+#[test]
+fn the_threshold_is_the_lowest_that_keeps_the_false_alarm_budget() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for _ in 0..200 {
+        let n = rng.random_range(1..300);
+        // Ties on purpose: scores on a coarse grid.
+        let scores: Vec<f64> = (0..n)
+            .map(|_| f64::from(rng.random_range(0..50u8)) / 49.0)
+            .collect();
+        let fraction = rng.random_range(0.0..0.2);
+        let tau = threshold_for_false_alarms(&scores, fraction);
+        let passing = |t: f64| scores.iter().filter(|&&s| s > t).count();
+        #[allow(
+            clippy::cast_precision_loss,
+            clippy::cast_possible_truncation,
+            clippy::cast_sign_loss
+        )]
+        let allowed = (fraction * n as f64).floor() as usize;
+        assert!((0.5..=1.0).contains(&tau), "τ = {tau}");
+        assert!(
+            passing(tau) <= allowed,
+            "{} pass τ = {tau}, {allowed} allowed",
+            passing(tau)
+        );
+        if tau > 0.5 {
+            // One step lower and the budget breaks.
+            assert!(
+                passing(tau.next_down()) > allowed,
+                "τ = {tau} is not the lowest"
+            );
+        }
+    }
+}
+
+#[test]
+fn folds_keep_groups_whole_and_share_out_every_class() {
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let mut labels = Vec::new();
+    let mut groups = Vec::new();
+    for g in 0..90u64 {
+        let class = Class::ALL[usize::try_from(g % 4).expect("small")];
+        for _ in 0..rng.random_range(1..8) {
+            labels.push(class);
+            groups.push(g * 7919);
+        }
+    }
+    let folds = folds_of(&labels, &groups, 3);
+    for (i, g) in groups.iter().enumerate() {
+        for (j, h) in groups.iter().enumerate() {
+            if g == h {
+                assert_eq!(folds[i], folds[j], "group {g} split");
+            }
+        }
+    }
+    for class in Class::ALL {
+        let mut per_fold = [
+            std::collections::BTreeSet::new(),
+            Default::default(),
+            Default::default(),
+        ];
+        for ((l, g), f) in labels.iter().zip(&groups).zip(&folds) {
+            if *l == class {
+                per_fold[*f].insert(*g);
+            }
+        }
+        let sizes: Vec<usize> = per_fold
+            .iter()
+            .map(std::collections::BTreeSet::len)
+            .collect();
+        let (lo, hi) = (
+            sizes.iter().min().expect("3"),
+            sizes.iter().max().expect("3"),
+        );
+        assert!(hi - lo <= 1, "{class:?}: groups per fold {sizes:?}");
+    }
+}
+
+#[test]
+fn training_separates_four_classes_and_meets_its_false_alarm_budget() {
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let d = 12;
+    let sizes = [
+        (Class::None, 400),
+        (Class::Squat, 80),
+        (Class::InsulatedJoint, 40),
+        (Class::Weld, 40),
+    ];
+    let (x, y) = clusters(&mut rng, d, &sizes, 1.5);
+    // Groups of 4 consecutive rows of one class (a defect's passages).
+    let groups: Vec<u64> = (0..y.len() as u64).map(|i| i / 4).collect();
+    let params = TrainParams {
+        max_false_alarm_fraction: 0.02,
+        ..TrainParams::default()
+    }
+    .validate()
+    .expect("valid");
+    let data = Dataset {
+        feature: feature(d),
+        features: &x,
+        labels: &y,
+        groups: &groups,
+    };
+    let calls = std::cell::Cell::new(0usize);
+    let (model, report) = train(&data, &params, &|_| {
+        calls.set(calls.get() + 1);
+        true
+    })
+    .expect("trains");
+    assert!(calls.get() > 0, "progress reported");
+    assert_eq!(report.search.len(), 5);
+    assert_eq!(model.classes, Class::ALL.to_vec());
+    let best = report
+        .search
+        .iter()
+        .map(|s| s.mean_log_loss)
+        .fold(f64::INFINITY, f64::min);
+    // The chosen λ is the one (copied, not recomputed) whose held-out loss is lowest.
+    #[allow(clippy::float_cmp)]
+    let chosen_is_best = report
+        .search
+        .iter()
+        .any(|s| s.lambda == report.lambda && s.mean_log_loss == best);
+    assert!(
+        chosen_is_best,
+        "the chosen λ has the lowest held-out loss: {report:?}"
+    );
+    // The threshold keeps the out-of-fold false alarms within the budget…
+    let none = report.out_of_fold.counts[Class::None.index()];
+    let false_alarms: usize = none[1..].iter().sum();
+    let n_none: usize = none.iter().sum();
+    #[allow(clippy::cast_precision_loss)]
+    let rate = false_alarms as f64 / n_none as f64;
+    assert!(rate <= 0.02, "out-of-fold false-alarm rate {rate}");
+    // …and clusters this far apart are found out of fold.
+    for c in &Class::ALL[1..] {
+        let (hit, total) = report.out_of_fold.recall(*c);
+        assert!(hit * 10 >= total * 9, "{c:?}: {hit} of {total}");
+    }
+    assert!(report.fit.converged(), "{:?}", report.fit);
+    model.validate().expect("consistent");
+}
+
+#[test]
+fn datasets_that_cannot_make_a_model_are_refused_with_the_reason() {
+    let params = TrainParams::default().validate().expect("valid");
+    let x = vec![0.0f32; 20];
+    let one_class = vec![Class::Squat; 10];
+    let groups: Vec<u64> = (0..10).collect();
+    let cases: Vec<(Dataset<'_>, &str)> = vec![
+        (
+            Dataset {
+                feature: feature(2),
+                features: &[],
+                labels: &[],
+                groups: &[],
+            },
+            "no labelled patches",
+        ),
+        (
+            Dataset {
+                feature: feature(2),
+                features: &x,
+                labels: &one_class,
+                groups: &groups,
+            },
+            "needs `none` patches",
+        ),
+    ];
+    for (data, needle) in cases {
+        match train(&data, &params, &|_| true) {
+            Err(DetectError::Dataset(msg)) => assert!(msg.contains(needle), "{msg}"),
+            other => panic!("{needle}: {other:?}"),
+        }
+    }
+    let mut nan = x.clone();
+    nan[13] = f32::NAN;
+    let labels: Vec<Class> = (0..10)
+        .map(|i| if i < 5 { Class::None } else { Class::Weld })
+        .collect();
+    let data = Dataset {
+        feature: feature(2),
+        features: &nan,
+        labels: &labels,
+        groups: &groups,
+    };
+    match train(&data, &params, &|_| true) {
+        Err(DetectError::Dataset(msg)) => assert_eq!(msg, "row 6 feature 1 is not finite"),
+        other => panic!("{other:?}"),
+    }
+    let bad = TrainParams {
+        lambdas: vec![0.1, -1.0],
+        ..TrainParams::default()
+    };
+    assert!(matches!(
+        bad.validate(),
+        Err(DetectError::InvalidParam {
+            field: "lambdas",
+            ..
+        })
+    ));
+}
