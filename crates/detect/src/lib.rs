@@ -3,6 +3,8 @@
 //! Values in, values out: no I/O, SQL or async. Long computations take a
 //! `keep_going` hook (returning `false` cancels) instead of a runtime.
 //!
+//! - [`candidates`]: the screen, peaks of the high-passed ABA with non-maximum
+//!   suppression over ±0.5 m of rail, exact when a channel is screened in chunks.
 //! - [`features`]: the 93 × 29 dB spectrogram patch around a candidate, speed-robust
 //!   (defined in time, identical to the seed's 1 mm patch at 80 km/h).
 //! - [`lbfgs`]: the optimiser, limited-memory BFGS with a strong-Wolfe line search.
@@ -11,6 +13,7 @@
 //! - [`train`]: grouped cross-validation of the penalty, out-of-fold probabilities and
 //!   the decision threshold for a target false-alarm rate.
 
+pub mod candidates;
 pub mod features;
 pub mod lbfgs;
 pub mod logistic;

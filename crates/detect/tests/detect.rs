@@ -1,6 +1,8 @@
 //! The detector's pure parts against truths: closed-form optima, an independent
 //! Newton solver, hand-checked tones, and properties of the search.
 
+#[path = "detect/candidates.rs"]
+mod candidates;
 #[path = "detect/features.rs"]
 mod features;
 #[path = "detect/lbfgs.rs"]

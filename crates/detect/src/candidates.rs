@@ -1,0 +1,268 @@
+//! The candidate screen: where in a channel the classifier looks.
+//!
+//! 1. **High-pass.** `e[n] = |x[n] − (1/(2H+1))·Σ_{|m−n|≤H} x[m]|` with
+//!    `H = round(high_pass_half_window_s·f_s)`: the moving mean over 5 ms removes the
+//!    quasi-static part (gain below 1e-3 at 5 Hz, 0.36 at 100 Hz, ≈ 1 above 200 Hz).
+//! 2. **Peaks.** Sample `n` is a candidate when `e[n] >= threshold` and it is the
+//!    largest of its neighbourhood `[n − R, n + R]`, `R = round(suppression_radius_m ·
+//!    f_s / v(t_n))` at the vehicle's speed `v` there: earlier samples strictly
+//!    smaller, later ones not larger (so of equal peaks the first one wins). This is
+//!    non-maximum suppression over ±`suppression_radius_m` of rail, decided by the
+//!    neighbourhood alone, so a channel screened in chunks (with [`Screen::margin`]
+//!    samples of context on each side) gives exactly the candidates of the whole.
+//! 3. Where the speed is unknown or below `min_speed_m_per_s`, nothing is a candidate.
+//!
+//! Cost: the high-pass and the maxima of 32-sample blocks touch every sample once;
+//! only blocks that reach the threshold are looked at further (a candidate is the
+//! first maximum of its block, since `R >= 32`).
+
+use std::ops::Range;
+
+use serde::{Deserialize, Serialize};
+
+use crate::DetectError;
+
+/// Samples per block of the block maxima; also the smallest suppression radius.
+const BLOCK: usize = 32;
+
+/// Unchecked screen settings; [`ScreenParams::validate`] checks them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScreenParams {
+    /// Peaks of the high-passed ABA below this are not candidates, m/s².
+    pub threshold_m_per_s2: f64,
+    /// Non-maximum suppression over ± this much rail, m.
+    pub suppression_radius_m: f64,
+    /// Half width of the moving mean that the high-pass subtracts, s.
+    pub high_pass_half_window_s: f64,
+    /// Below this speed nothing is screened, m/s.
+    pub min_speed_m_per_s: f64,
+}
+
+impl Default for ScreenParams {
+    /// 20 m/s² (half the reporting floor, so borderline cases reach the classifier),
+    /// ±0.5 m, a 5 ms moving mean, 2 m/s (7.2 km/h).
+    fn default() -> Self {
+        Self {
+            threshold_m_per_s2: 20.0,
+            suppression_radius_m: 0.5,
+            high_pass_half_window_s: 2.5e-3,
+            min_speed_m_per_s: 2.0,
+        }
+    }
+}
+
+impl ScreenParams {
+    /// Every field checked against its range.
+    pub fn validate(self) -> Result<Self, DetectError> {
+        let positive = [
+            ("threshold_m_per_s2", self.threshold_m_per_s2),
+            ("suppression_radius_m", self.suppression_radius_m),
+            ("high_pass_half_window_s", self.high_pass_half_window_s),
+            ("min_speed_m_per_s", self.min_speed_m_per_s),
+        ];
+        for (field, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(DetectError::InvalidParam {
+                    field,
+                    reason: format!("must be finite and > 0, got {v}"),
+                });
+            }
+        }
+        Ok(self)
+    }
+}
+
+/// A place worth classifying.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Candidate {
+    /// Sample index in the channel.
+    pub sample: u64,
+    /// Time of the sample, s after the first one.
+    pub t_s: f64,
+    /// `e[n]`, the high-passed ABA's magnitude there, m/s².
+    pub peak_m_per_s2: f32,
+}
+
+/// The screen for one sample rate.
+#[derive(Debug, Clone)]
+pub struct Screen {
+    params: ScreenParams,
+    sample_rate_hz: f64,
+    half_window: usize,
+    max_radius: usize,
+}
+
+impl Screen {
+    /// A screen for a channel sampled at `sample_rate_hz`.
+    pub fn new(sample_rate_hz: f64, params: ScreenParams) -> Result<Self, DetectError> {
+        let params = params.validate()?;
+        if !(sample_rate_hz.is_finite() && sample_rate_hz > 0.0) {
+            return Err(DetectError::InvalidParam {
+                field: "sample_rate_hz",
+                reason: format!("must be finite and > 0, got {sample_rate_hz}"),
+            });
+        }
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let half_window = (params.high_pass_half_window_s * sample_rate_hz).round() as usize;
+        let s = Self {
+            params,
+            sample_rate_hz,
+            half_window,
+            max_radius: 0,
+        };
+        let max_radius = s.radius(params.min_speed_m_per_s);
+        Ok(Self { max_radius, ..s })
+    }
+
+    /// `R` at speed `v`, samples (at least one block).
+    fn radius(&self, speed_m_per_s: f64) -> usize {
+        let r = self.params.suppression_radius_m * self.sample_rate_hz / speed_m_per_s;
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let r = r.round().min(1e9) as usize;
+        r.max(BLOCK)
+    }
+
+    /// Context needed on each side of the samples screened, samples: the largest
+    /// neighbourhood plus the high-pass window.
+    pub fn margin(&self) -> usize {
+        self.max_radius + self.half_window
+    }
+
+    /// The candidates at absolute sample indices in `own`, given the channel's samples
+    /// `x` starting at absolute index `x_start`. `x` should reach [`Screen::margin`]
+    /// samples beyond `own` on both sides, except at the ends of the recording.
+    /// `speed_at(t_s)` is the vehicle's speed, m/s, `None` where unknown.
+    pub fn scan(
+        &self,
+        x: &[f32],
+        x_start: u64,
+        own: Range<u64>,
+        speed_at: &dyn Fn(f64) -> Option<f64>,
+    ) -> Vec<Candidate> {
+        let e = self.high_passed_magnitude(x);
+        let len = e.len();
+        let to_rel = |abs: u64| usize::try_from(abs.saturating_sub(x_start)).unwrap_or(usize::MAX);
+        let lo = to_rel(own.start.max(x_start)).min(len);
+        let hi = to_rel(own.end).min(len);
+        if lo >= hi {
+            return Vec::new();
+        }
+        // Block maxima over blocks aligned to absolute multiples of BLOCK, so the blocks
+        // do not depend on where `x` starts.
+        let first_block_abs = x_start / BLOCK as u64;
+        let offset = usize::try_from(x_start - first_block_abs * BLOCK as u64).unwrap_or(0);
+        let n_blocks = (offset + len).div_ceil(BLOCK);
+        let mut block_max = vec![f32::NEG_INFINITY; n_blocks];
+        let mut block_arg = vec![0usize; n_blocks];
+        for (i, &v) in e.iter().enumerate() {
+            let b = (i + offset) / BLOCK;
+            if v > block_max[b] {
+                block_max[b] = v;
+                block_arg[b] = i;
+            }
+        }
+        let block_range = |b: usize| {
+            let start = (b * BLOCK).saturating_sub(offset);
+            let end = ((b + 1) * BLOCK - offset).min(len);
+            (start, end)
+        };
+        #[allow(clippy::cast_possible_truncation)]
+        let threshold = self.params.threshold_m_per_s2 as f32;
+        let mut out = Vec::new();
+        for b in (lo + offset) / BLOCK..(hi + offset).div_ceil(BLOCK) {
+            let n = block_arg[b];
+            let peak = block_max[b];
+            if peak < threshold || n < lo || n >= hi {
+                continue;
+            }
+            let abs = x_start + n as u64;
+            #[allow(clippy::cast_precision_loss)]
+            let t_s = abs as f64 / self.sample_rate_hz;
+            let Some(v) = speed_at(t_s).filter(|v| *v >= self.params.min_speed_m_per_s) else {
+                continue;
+            };
+            let r = self.radius(v);
+            if self.dominates(&e, n, r, &block_max, offset, &block_range) {
+                out.push(Candidate {
+                    sample: abs,
+                    t_s,
+                    peak_m_per_s2: peak,
+                });
+            }
+        }
+        out
+    }
+
+    /// Whether `e[n]` beats `[n − r, n)` strictly and `(n, n + r]` or ties it (clipped to `e`).
+    fn dominates(
+        &self,
+        e: &[f32],
+        n: usize,
+        r: usize,
+        block_max: &[f32],
+        offset: usize,
+        block_range: &dyn Fn(usize) -> (usize, usize),
+    ) -> bool {
+        let peak = e[n];
+        let (from, to) = (n.saturating_sub(r), (n + r).min(e.len() - 1));
+        // Earlier samples, strictly smaller: whole blocks by their maxima.
+        let mut i = from;
+        while i < n {
+            let b = (i + offset) / BLOCK;
+            let (bs, be) = block_range(b);
+            if bs == i && be <= n {
+                if block_max[b] >= peak {
+                    return false;
+                }
+                i = be;
+            } else {
+                if e[i] >= peak {
+                    return false;
+                }
+                i += 1;
+            }
+        }
+        // Later samples, not larger.
+        let mut i = n + 1;
+        while i <= to {
+            let b = (i + offset) / BLOCK;
+            let (bs, be) = block_range(b);
+            if bs == i && be <= to + 1 {
+                if block_max[b] > peak {
+                    return false;
+                }
+                i = be;
+            } else {
+                if e[i] > peak {
+                    return false;
+                }
+                i += 1;
+            }
+        }
+        true
+    }
+
+    /// `e[n]` of step 1 over `x`, the moving mean clipped at `x`'s ends.
+    fn high_passed_magnitude(&self, x: &[f32]) -> Vec<f32> {
+        let h = self.half_window;
+        // Prefix sums in f64: exact enough for any recording chunk (see module docs).
+        let mut prefix = Vec::with_capacity(x.len() + 1);
+        prefix.push(0.0f64);
+        let mut acc = 0.0f64;
+        for &v in x {
+            acc += f64::from(v);
+            prefix.push(acc);
+        }
+        x.iter()
+            .enumerate()
+            .map(|(i, &v)| {
+                let (a, b) = (i.saturating_sub(h), (i + h + 1).min(x.len()));
+                #[allow(clippy::cast_precision_loss)]
+                let mean = (prefix[b] - prefix[a]) / (b - a) as f64;
+                #[allow(clippy::cast_possible_truncation)]
+                let d = (f64::from(v) - mean) as f32;
+                d.abs()
+            })
+            .collect()
+    }
+}
