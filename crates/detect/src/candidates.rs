@@ -10,7 +10,11 @@
 //!    non-maximum suppression over ±`suppression_radius_m` of rail, decided by the
 //!    neighbourhood alone, so a channel screened in chunks (with [`Screen::margin`]
 //!    samples of context on each side) gives exactly the candidates of the whole.
-//! 3. Where the speed is unknown or below `min_speed_m_per_s`, nothing is a candidate.
+//! 3. **Background.** `b[n]`, the rms of `e` over `[n − B, n + B]` with `B` the samples
+//!    of ±`background_radius_m` at the local speed; a candidate also needs
+//!    `e[n] >= min_peak_to_background·b[n]`: an impact stands out of the roughness
+//!    that surrounds it, whatever the speed and the track.
+//! 4. Where the speed is unknown or below `min_speed_m_per_s`, nothing is a candidate.
 //!
 //! Cost: the high-pass and the maxima of 32-sample blocks touch every sample once;
 //! only blocks that reach the threshold are looked at further (a candidate is the
@@ -36,6 +40,10 @@ pub struct ScreenParams {
     pub high_pass_half_window_s: f64,
     /// Below this speed nothing is screened, m/s.
     pub min_speed_m_per_s: f64,
+    /// Half length of rail over which the background rms is taken, m.
+    pub background_radius_m: f64,
+    /// A candidate's peak is at least this many times the background rms (0: off).
+    pub min_peak_to_background: f64,
 }
 
 impl Default for ScreenParams {
@@ -47,6 +55,8 @@ impl Default for ScreenParams {
             suppression_radius_m: 0.5,
             high_pass_half_window_s: 2.5e-3,
             min_speed_m_per_s: 2.0,
+            background_radius_m: 5.0,
+            min_peak_to_background: 0.0,
         }
     }
 }
@@ -59,6 +69,7 @@ impl ScreenParams {
             ("suppression_radius_m", self.suppression_radius_m),
             ("high_pass_half_window_s", self.high_pass_half_window_s),
             ("min_speed_m_per_s", self.min_speed_m_per_s),
+            ("background_radius_m", self.background_radius_m),
         ];
         for (field, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -67,6 +78,15 @@ impl ScreenParams {
                     reason: format!("must be finite and > 0, got {v}"),
                 });
             }
+        }
+        if !(self.min_peak_to_background.is_finite() && self.min_peak_to_background >= 0.0) {
+            return Err(DetectError::InvalidParam {
+                field: "min_peak_to_background",
+                reason: format!(
+                    "must be finite and >= 0, got {}",
+                    self.min_peak_to_background
+                ),
+            });
         }
         Ok(self)
     }
@@ -81,6 +101,8 @@ pub struct Candidate {
     pub t_s: f64,
     /// `e[n]`, the high-passed ABA's magnitude there, m/s².
     pub peak_m_per_s2: f32,
+    /// `b[n]`, the rms of `e` around it, m/s².
+    pub background_rms_m_per_s2: f32,
 }
 
 /// The screen for one sample rate.
@@ -90,6 +112,7 @@ pub struct Screen {
     sample_rate_hz: f64,
     half_window: usize,
     max_radius: usize,
+    max_background_radius: usize,
 }
 
 impl Screen {
@@ -109,14 +132,20 @@ impl Screen {
             sample_rate_hz,
             half_window,
             max_radius: 0,
+            max_background_radius: 0,
         };
-        let max_radius = s.radius(params.min_speed_m_per_s);
-        Ok(Self { max_radius, ..s })
+        let max_radius = s.radius(params.suppression_radius_m, params.min_speed_m_per_s);
+        let max_background_radius = s.radius(params.background_radius_m, params.min_speed_m_per_s);
+        Ok(Self {
+            max_radius,
+            max_background_radius,
+            ..s
+        })
     }
 
-    /// `R` at speed `v`, samples (at least one block).
-    fn radius(&self, speed_m_per_s: f64) -> usize {
-        let r = self.params.suppression_radius_m * self.sample_rate_hz / speed_m_per_s;
+    /// Samples of ±`metres` at speed `v` (at least one block).
+    fn radius(&self, metres: f64, speed_m_per_s: f64) -> usize {
+        let r = metres * self.sample_rate_hz / speed_m_per_s;
         #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
         let r = r.round().min(1e9) as usize;
         r.max(BLOCK)
@@ -125,7 +154,7 @@ impl Screen {
     /// Context needed on each side of the samples screened, samples: the largest
     /// neighbourhood plus the high-pass window.
     pub fn margin(&self) -> usize {
-        self.max_radius + self.half_window
+        self.max_radius.max(self.max_background_radius) + self.half_window
     }
 
     /// The candidates at absolute sample indices in `own`, given the channel's samples
@@ -140,6 +169,7 @@ impl Screen {
         speed_at: &dyn Fn(f64) -> Option<f64>,
     ) -> Vec<Candidate> {
         let e = self.high_passed_magnitude(x);
+        let energy = prefix_energy(&e);
         let len = e.len();
         let to_rel = |abs: u64| usize::try_from(abs.saturating_sub(x_start)).unwrap_or(usize::MAX);
         let lo = to_rel(own.start.max(x_start)).min(len);
@@ -181,14 +211,22 @@ impl Screen {
             let Some(v) = speed_at(t_s).filter(|v| *v >= self.params.min_speed_m_per_s) else {
                 continue;
             };
-            let r = self.radius(v);
-            if self.dominates(&e, n, r, &block_max, offset, &block_range) {
-                out.push(Candidate {
-                    sample: abs,
-                    t_s,
-                    peak_m_per_s2: peak,
-                });
+            let r = self.radius(self.params.suppression_radius_m, v);
+            if !self.dominates(&e, n, r, &block_max, offset, &block_range) {
+                continue;
             }
+            let background =
+                background_rms(&energy, n, self.radius(self.params.background_radius_m, v));
+            if f64::from(peak) < self.params.min_peak_to_background * background {
+                continue;
+            }
+            #[allow(clippy::cast_possible_truncation)]
+            out.push(Candidate {
+                sample: abs,
+                t_s,
+                peak_m_per_s2: peak,
+                background_rms_m_per_s2: background as f32,
+            });
         }
         out
     }
@@ -242,6 +280,49 @@ impl Screen {
         true
     }
 
+    /// The largest `e[n]` with `n` in `range` (absolute indices; the first of equal
+    /// ones), whatever the threshold: where a known defect's passage is labelled.
+    /// `speed_m_per_s` sets the background's window.
+    pub fn peak_in(
+        &self,
+        x: &[f32],
+        x_start: u64,
+        range: Range<u64>,
+        speed_m_per_s: f64,
+    ) -> Option<Candidate> {
+        let e = self.high_passed_magnitude(x);
+        let energy = prefix_energy(&e);
+        let to_rel = |abs: u64| usize::try_from(abs.saturating_sub(x_start)).unwrap_or(usize::MAX);
+        let (lo, hi) = (
+            to_rel(range.start).min(e.len()),
+            to_rel(range.end).min(e.len()),
+        );
+        let (n, &peak) =
+            e[lo..hi]
+                .iter()
+                .enumerate()
+                .fold(None, |best: Option<(usize, &f32)>, (i, v)| match best {
+                    Some((_, b)) if b >= v => best,
+                    _ => Some((i, v)),
+                })?;
+        let abs = x_start + (lo + n) as u64;
+        #[allow(clippy::cast_precision_loss)]
+        let t_s = abs as f64 / self.sample_rate_hz;
+        let v = self.params.min_speed_m_per_s.max(speed_m_per_s);
+        let background = background_rms(
+            &energy,
+            lo + n,
+            self.radius(self.params.background_radius_m, v),
+        );
+        #[allow(clippy::cast_possible_truncation)]
+        Some(Candidate {
+            sample: abs,
+            t_s,
+            peak_m_per_s2: peak,
+            background_rms_m_per_s2: background as f32,
+        })
+    }
+
     /// `e[n]` of step 1 over `x`, the moving mean clipped at `x`'s ends.
     fn high_passed_magnitude(&self, x: &[f32]) -> Vec<f32> {
         let h = self.half_window;
@@ -265,4 +346,25 @@ impl Screen {
             })
             .collect()
     }
+}
+
+/// `P[i] = Σ_{m<i} e[m]²` in f64.
+fn prefix_energy(e: &[f32]) -> Vec<f64> {
+    let mut p = Vec::with_capacity(e.len() + 1);
+    let mut acc = 0.0f64;
+    p.push(acc);
+    for &v in e {
+        acc += f64::from(v) * f64::from(v);
+        p.push(acc);
+    }
+    p
+}
+
+/// rms of `e` over `[n − r, n + r]` clipped to `e`, from its prefix energy.
+fn background_rms(energy: &[f64], n: usize, r: usize) -> f64 {
+    let len = energy.len() - 1;
+    let (a, b) = (n.saturating_sub(r), (n + r + 1).min(len));
+    #[allow(clippy::cast_precision_loss)]
+    let mean = (energy[b] - energy[a]) / (b - a).max(1) as f64;
+    mean.max(0.0).sqrt()
 }

@@ -6,21 +6,23 @@
 //! The seed reads the ABA at 80 km/h on a 1 mm grid: a 1024-sample window is
 //! 1.024 m, i.e. 46.08 ms, giving 21.70 Hz bins. Wheelset resonances and their
 //! decay are fixed in time and Hz whatever the speed, so squatwatch keeps the
-//! seed's patch **in time**, identical to it at 80 km/h and physically the same
-//! at any other speed:
+//! seed's patch **in time**, the same as the seed's at 80 km/h and physically the
+//! same at any other speed. Only 0–2 kHz is kept, so the signal is first brought to
+//! a quarter of the seed's rate:
 //!
 //! 1. The channel is resampled around the candidate time `t_c` to the rate
-//!    `f_p = 80 km/h / 1 mm = 22 222.2 Hz` (sample spacing `Δt = 45 µs`): output
-//!    sample `m` is at `t_c + (m − M/2)·Δt`, `M = 28·51 + 1024 = 2452`.
-//!    Band-limited interpolation: `y(t) = Σ_n x[n]·h(t − n/f_s) / Σ_n h(t − n/f_s)`
-//!    with `h(τ) = sinc(2f_c·τ)·w(τ)`, `f_c = 3 kHz`, `w` a Hann taper over
-//!    `|τ| ≤ 1.5 ms`: flat to about 2.3 kHz, so every patch bin is passed
-//!    unchanged and nothing above ~3.7 kHz aliases into it (`f_s ≥ 8 kHz`).
-//! 2. 29 frames of 1024 samples (46.08 ms), hop 51 samples (2.295 ms, 95.0 %
-//!    overlap), frame `j` centred at `t_c + (j − 14)·51·Δt`.
+//!    `f_p = 80 km/h / 4 mm = 5 555.6 Hz` (spacing `Δt = 180 µs`): output sample `m`
+//!    is at `t_c + (m − M/2)·Δt`, `M = 28·13 + 256 = 620`. Band-limited
+//!    interpolation: `y(t) = Σ_n x[n]·h(t − n/f_s) / Σ_n h(t − n/f_s)` with
+//!    `h(τ) = sinc(2f_c·τ)·w(τ)`, `f_c = f_p/2`, `w` a Kaiser window (β = 8) over
+//!    `|τ| ≤ 2 ms`: flat within 0.01 dB to 2 kHz, and what would fold into
+//!    0–2 kHz (3.56 kHz and up) is attenuated by more than 60 dB (`f_s ≥ 8 kHz`).
+//! 2. 29 frames of 256 samples (46.08 ms), hop 13 samples (2.34 ms, 94.9 % overlap:
+//!    52 mm at 80 km/h where the seed has 51), frame `j` centred at
+//!    `t_c + (j − 14)·13·Δt`.
 //! 3. Each frame: constant detrend, periodic Hann window, one-sided PSD
 //!    (`signal` conventions, density scaling), bins `k = 0 … 92` at
-//!    `k·f_p/1024 = k·21.70 Hz` (0 – 1 996 Hz).
+//!    `k·f_p/256 = k·21.70 Hz` (0 – 1 996 Hz), the seed's bins.
 //! 4. Value: `10·log10(PSD / 1 (m/s²)²/Hz)`, floored at [`FLOOR_DB`].
 //! 5. Order: frame-major, `patch[j·93 + k]`.
 //!
@@ -35,12 +37,12 @@ use crate::DetectError;
 
 /// Version of the definition above; a model records the one it was trained on.
 pub const FEATURE_VERSION: u32 = 1;
-/// Patch rate `f_p`, Hz: the seed's 1 mm grid at 80 km/h.
-pub const PATCH_RATE_HZ: f64 = (80.0 / 3.6) / 1e-3;
-/// Samples per frame.
-pub const FRAME_LEN: usize = 1024;
+/// Patch rate `f_p`, Hz: a quarter of the seed's 1 mm grid at 80 km/h.
+pub const PATCH_RATE_HZ: f64 = (80.0 / 3.6) / 4e-3;
+/// Samples per frame (46.08 ms).
+pub const FRAME_LEN: usize = 256;
 /// Frame advance, samples of the patch rate.
-pub const HOP: usize = 51;
+pub const HOP: usize = 13;
 /// Frames per patch.
 pub const N_FRAMES: usize = 29;
 /// Frequency bins per frame.
@@ -51,10 +53,11 @@ pub const N_FEATURES: usize = N_FRAMES * N_BINS;
 pub const FLOOR_DB: f64 = -120.0;
 /// Resampled span of one patch, samples of the patch rate.
 const SPAN: usize = (N_FRAMES - 1) * HOP + FRAME_LEN;
-/// Interpolation kernel: cut-off and half width.
-const CUTOFF_HZ: f64 = 3000.0;
-const KERNEL_HALF_WIDTH_S: f64 = 1.5e-3;
-/// Lowest input rate the kernel serves: above `2·(f_c + 1/(2·half width))`.
+/// Interpolation kernel: cut-off, half width and Kaiser β.
+const CUTOFF_HZ: f64 = PATCH_RATE_HZ / 2.0;
+const KERNEL_HALF_WIDTH_S: f64 = 2e-3;
+const KAISER_BETA: f64 = 8.0;
+/// Lowest input rate the kernel serves: its stop band (from ~3.5 kHz) below Nyquist.
 pub const MIN_SAMPLE_RATE_HZ: f64 = 8000.0;
 /// Kernel table resolution: values per input sample spacing.
 const TABLE_STEPS: usize = 256;
@@ -126,6 +129,23 @@ pub struct PatchScratch {
     stft: StftScratch<f32>,
 }
 
+/// Modified Bessel function of the first kind, order 0 (power series; converges for
+/// the arguments of a Kaiser window, `x <= β`).
+fn bessel_i0(x: f64) -> f64 {
+    let (mut sum, mut term) = (1.0, 1.0);
+    let q = x * x / 4.0;
+    for k in 1..64 {
+        #[allow(clippy::cast_precision_loss)]
+        let k = k as f64;
+        term *= q / (k * k);
+        sum += term;
+        if term < 1e-17 * sum {
+            break;
+        }
+    }
+    sum
+}
+
 fn sinc(x: f64) -> f64 {
     if x.abs() < 1e-12 {
         1.0
@@ -152,8 +172,9 @@ impl PatchExtractor {
         let kernel = (0..=taps * TABLE_STEPS)
             .map(|i| {
                 let tau = i as f64 / (TABLE_STEPS as f64 * sample_rate_hz);
-                let taper = if tau < KERNEL_HALF_WIDTH_S {
-                    0.5 + 0.5 * (std::f64::consts::PI * tau / KERNEL_HALF_WIDTH_S).cos()
+                let u = tau / KERNEL_HALF_WIDTH_S;
+                let taper = if u < 1.0 {
+                    bessel_i0(KAISER_BETA * (1.0 - u * u).sqrt()) / bessel_i0(KAISER_BETA)
                 } else {
                     0.0
                 };

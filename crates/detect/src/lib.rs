@@ -7,6 +7,12 @@
 //!   suppression over ±0.5 m of rail, exact when a channel is screened in chunks.
 //! - [`features`]: the 93 × 29 dB spectrogram patch around a candidate, speed-robust
 //!   (defined in time, identical to the seed's 1 mm patch at 80 km/h).
+//! - [`layout`]: a trip's channels on the line: speed, place under an axle, passages
+//!   over known defects.
+//! - [`channel`]: one channel's labelled patches, detections, and the fusion of the
+//!   two axles of a rail.
+//! - [`evaluate`]: the evaluation protocol: hit rates per severity and speed band,
+//!   confusion, false alarms per channel-km.
 //! - [`lbfgs`]: the optimiser, limited-memory BFGS with a strong-Wolfe line search.
 //! - [`logistic`]: multinomial logistic regression over [`Class`]: standardisation,
 //!   L2-penalised class-weighted loss, the fitted [`logistic::Model`] and its decision.
@@ -14,7 +20,10 @@
 //!   the decision threshold for a target false-alarm rate.
 
 pub mod candidates;
+pub mod channel;
+pub mod evaluate;
 pub mod features;
+pub mod layout;
 pub mod lbfgs;
 pub mod logistic;
 pub mod train;

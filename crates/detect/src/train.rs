@@ -11,10 +11,16 @@
 //!    log-loss, `−Σ_c (1/K) mean_{i∈c} log P(c | x_i)`; the `λ` with the lowest mean
 //!    over the folds is chosen.
 //! 3. **Threshold.** On the out-of-fold probabilities at that `λ`, the defect score
-//!    `1 − P(none)` of the `none` rows is ranked; the threshold is the lowest at
-//!    which at most `max_false_alarm_fraction` of them score above it, and never
-//!    below 1/2 (a patch is never called a defect while `none` is more probable).
-//! 4. **Model.** Standardisation and fit on every row at the chosen `λ`.
+//!    `1 − P(none)` of the `none` rows the detector would report (peak at or above the
+//!    floor) is ranked; the threshold is the lowest at which at most
+//!    `max_false_alarms_per_channel_km × none_channel_km` of them score above it
+//!    (scaled to the `none` rows used), and never below 1/2 (a patch is never called a
+//!    defect while `none` is more probable).
+//! 4. **Model.** Standardisation and fit on every row used at the chosen `λ`.
+//!
+//! Plain track gives far more candidates than defects do, so at most
+//! `max_none_patches` `none` rows are used, chosen by a fixed mixing of (group, row):
+//! the same dataset gives the same model.
 
 use serde::Serialize;
 
@@ -34,6 +40,11 @@ pub struct Dataset<'a> {
     pub labels: &'a [Class],
     /// One group per row: rows of one group stay in one fold.
     pub groups: &'a [u64],
+    /// The high-passed peak at each row's centre, m/s² (the detector's post-filter
+    /// reads it).
+    pub peaks_m_per_s2: &'a [f32],
+    /// Channel-km of defect-free track the `none` rows were screened from.
+    pub none_channel_km: f64,
 }
 
 /// Unchecked training settings; [`TrainParams::validate`] checks them.
@@ -43,24 +54,39 @@ pub struct TrainParams {
     pub lambdas: Vec<f64>,
     /// Folds of the cross-validation, `>= 2`.
     pub folds: usize,
-    /// Optimiser settings of every fit.
+    /// Optimiser settings of the cross-validation's fits.
+    pub search_optimiser: LbfgsParams,
+    /// Optimiser settings of the final fit.
     pub optimiser: LbfgsParams,
-    /// Target fraction of `none` patches called defects, in `[0, 1)`.
-    pub max_false_alarm_fraction: f64,
+    /// At most this many `none` rows are used (a reproducible choice), `>= 1`.
+    pub max_none_patches: usize,
+    /// The detector's post-filter: patches below this peak are never reported, m/s².
+    pub floor_m_per_s2: f64,
+    /// Target false alarms per channel-km of defect-free track, `>= 0`.
+    pub max_false_alarms_per_channel_km: f64,
 }
 
 impl Default for TrainParams {
-    /// Five penalties a decade apart, three folds, 1 % of `none` patches.
+    /// Five penalties a decade apart (10 … 0.001), three folds, the search to
+    /// `‖∇L‖∞ ≤ 1e-4` and the final fit to `1e-5`, 15 000 `none` rows, the 40 m/s²
+    /// floor, and half the spec's 0.5 false alarms per channel-km.
     fn default() -> Self {
         Self {
-            lambdas: vec![1e-1, 1e-2, 1e-3, 1e-4, 1e-5],
+            lambdas: vec![1e1, 1e0, 1e-1, 1e-2, 1e-3],
             folds: 3,
-            optimiser: LbfgsParams {
-                grad_tol: 1e-5,
+            search_optimiser: LbfgsParams {
+                grad_tol: 1e-4,
                 max_iter: 500,
                 ..LbfgsParams::default()
             },
-            max_false_alarm_fraction: 0.01,
+            optimiser: LbfgsParams {
+                grad_tol: 1e-5,
+                max_iter: 1000,
+                ..LbfgsParams::default()
+            },
+            max_none_patches: 15_000,
+            floor_m_per_s2: 40.0,
+            max_false_alarms_per_channel_km: 0.25,
         }
     }
 }
@@ -70,8 +96,11 @@ impl Default for TrainParams {
 pub struct ValidTrainParams {
     lambdas: Vec<f64>,
     folds: usize,
+    search_optimiser: ValidLbfgsParams,
     optimiser: ValidLbfgsParams,
-    max_false_alarm_fraction: f64,
+    max_none_patches: usize,
+    floor_m_per_s2: f64,
+    max_false_alarms_per_channel_km: f64,
 }
 
 impl TrainParams {
@@ -87,11 +116,19 @@ impl TrainParams {
         if self.folds < 2 {
             return bad("folds", format!("must be >= 2, got {}", self.folds));
         }
-        if !(0.0..1.0).contains(&self.max_false_alarm_fraction) {
-            return bad(
-                "max_false_alarm_fraction",
-                format!("must be in [0, 1), got {}", self.max_false_alarm_fraction),
-            );
+        if self.max_none_patches == 0 {
+            return bad("max_none_patches", "must be >= 1".to_owned());
+        }
+        for (field, v) in [
+            ("floor_m_per_s2", self.floor_m_per_s2),
+            (
+                "max_false_alarms_per_channel_km",
+                self.max_false_alarms_per_channel_km,
+            ),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, format!("must be finite and >= 0, got {v}"));
+            }
         }
         let mut lambdas = self.lambdas.clone();
         lambdas.sort_by(|a, b| b.total_cmp(a));
@@ -99,8 +136,11 @@ impl TrainParams {
         Ok(ValidTrainParams {
             lambdas,
             folds: self.folds,
+            search_optimiser: self.search_optimiser.validate()?,
             optimiser: self.optimiser.validate()?,
-            max_false_alarm_fraction: self.max_false_alarm_fraction,
+            max_none_patches: self.max_none_patches,
+            floor_m_per_s2: self.floor_m_per_s2,
+            max_false_alarms_per_channel_km: self.max_false_alarms_per_channel_km,
         })
     }
 }
@@ -152,8 +192,10 @@ impl Confusion {
 /// What a training run measured, stored with the model.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TrainReport {
-    /// Rows per class, in [`Class::ALL`] order.
+    /// Rows used per class, in [`Class::ALL`] order.
     pub rows_per_class: [usize; Class::COUNT],
+    /// `none` rows offered (before the cap).
+    pub none_rows_offered: usize,
     /// Distinct groups.
     pub groups: usize,
     /// Folds.
@@ -166,6 +208,8 @@ pub struct TrainReport {
     pub threshold: f64,
     /// Out-of-fold decisions at the chosen `λ` and threshold.
     pub out_of_fold: Confusion,
+    /// Out-of-fold reportable `none` rows called defects, per channel-km.
+    pub out_of_fold_false_alarms_per_channel_km: f64,
     /// The final fit.
     pub fit: LbfgsReport,
 }
@@ -215,12 +259,23 @@ fn check(data: &Dataset<'_>, folds: usize) -> Result<Vec<Class>, DetectError> {
             expected: n * d.max(1),
         });
     }
-    if data.groups.len() != n {
-        return Err(DetectError::Dimension {
-            what: "groups",
-            got: data.groups.len(),
-            expected: n,
-        });
+    for (what, got) in [
+        ("groups", data.groups.len()),
+        ("peaks_m_per_s2", data.peaks_m_per_s2.len()),
+    ] {
+        if got != n {
+            return Err(DetectError::Dimension {
+                what,
+                got,
+                expected: n,
+            });
+        }
+    }
+    if !(data.none_channel_km.is_finite() && data.none_channel_km >= 0.0) {
+        return Err(DetectError::Dataset(format!(
+            "none_channel_km must be finite and >= 0, got {}",
+            data.none_channel_km
+        )));
     }
     if let Some(i) = data.features.iter().position(|v| !v.is_finite()) {
         return Err(DetectError::Dataset(format!(
@@ -259,68 +314,88 @@ fn check(data: &Dataset<'_>, folds: usize) -> Result<Vec<Class>, DetectError> {
     Ok(present)
 }
 
-/// A fit on `rows`: the classes present in them, the standardiser and `θ`.
-struct Fit {
+/// Rows ready for fitting: the classes present in them, their standardisation and
+/// design, built once and fitted at every penalty.
+struct Prepared {
     classes: Vec<Class>,
     standardiser: Standardiser,
+    design: Design,
+}
+
+impl Prepared {
+    fn new(data: &Dataset<'_>, rows: &[usize]) -> Self {
+        let d = data.feature.len();
+        let mut present = [false; Class::COUNT];
+        for &r in rows {
+            present[data.labels[r].index()] = true;
+        }
+        let classes: Vec<Class> = Class::ALL
+            .into_iter()
+            .filter(|c| present[c.index()])
+            .collect();
+        let mut local = [usize::MAX; Class::COUNT];
+        for (i, c) in classes.iter().enumerate() {
+            local[c.index()] = i;
+        }
+        let labels: Vec<usize> = data.labels.iter().map(|c| local[c.index()]).collect();
+        let standardiser = Standardiser::fit(data.features, d, rows);
+        let design = Design::new(
+            data.features,
+            d,
+            rows,
+            &labels,
+            classes.len(),
+            &standardiser,
+        );
+        Self {
+            classes,
+            standardiser,
+            design,
+        }
+    }
+
+    /// `θ` at penalty `lambda`, from `warm` when it has this model's classes.
+    fn fit(
+        &self,
+        d: usize,
+        lambda: f64,
+        warm: Option<&Fit>,
+        optimiser: ValidLbfgsParams,
+        keep_going: &dyn Fn(usize) -> bool,
+    ) -> Result<Fit, DetectError> {
+        let k = self.classes.len();
+        let mut theta = match warm {
+            Some(w) if w.classes == self.classes => w.theta.clone(),
+            _ => vec![0.0; (d + 1) * k],
+        };
+        let mut loss = Loss {
+            design: &self.design,
+            lambda,
+        };
+        let report = lbfgs::minimise(&mut loss, &mut theta, optimiser, keep_going)?;
+        Ok(Fit {
+            classes: self.classes.clone(),
+            theta,
+            report,
+        })
+    }
+}
+
+/// A fit's classes and `θ`.
+#[derive(Debug, Clone)]
+struct Fit {
+    classes: Vec<Class>,
     theta: Vec<f64>,
     report: LbfgsReport,
 }
 
-fn fit_rows(
+/// Probabilities over [`Class::ALL`] of `rows` under `fit` (0 for classes it lacks).
+fn predict_rows(
     data: &Dataset<'_>,
     rows: &[usize],
-    lambda: f64,
-    warm: Option<&Fit>,
-    optimiser: ValidLbfgsParams,
-    keep_going: &dyn Fn(usize) -> bool,
-) -> Result<Fit, DetectError> {
-    let d = data.feature.len();
-    let mut present = [false; Class::COUNT];
-    for &r in rows {
-        present[data.labels[r].index()] = true;
-    }
-    let classes: Vec<Class> = Class::ALL
-        .into_iter()
-        .filter(|c| present[c.index()])
-        .collect();
-    let mut local = [usize::MAX; Class::COUNT];
-    for (i, c) in classes.iter().enumerate() {
-        local[c.index()] = i;
-    }
-    let labels: Vec<usize> = data.labels.iter().map(|c| local[c.index()]).collect();
-    let standardiser = match warm {
-        Some(w) => w.standardiser.clone(),
-        None => Standardiser::fit(data.features, d, rows),
-    };
-    let design = Design::new(
-        data.features,
-        d,
-        rows,
-        &labels,
-        classes.len(),
-        &standardiser,
-    );
-    let k = classes.len();
-    let mut theta = match warm {
-        Some(w) if w.classes == classes => w.theta.clone(),
-        _ => vec![0.0; (d + 1) * k],
-    };
-    let mut loss = Loss {
-        design: &design,
-        lambda,
-    };
-    let report = lbfgs::minimise(&mut loss, &mut theta, optimiser, keep_going)?;
-    Ok(Fit {
-        classes,
-        standardiser,
-        theta,
-        report,
-    })
-}
-
-/// Probabilities over [`Class::ALL`] of `rows` under `fit` (0 for classes it lacks).
-fn predict_rows(data: &Dataset<'_>, rows: &[usize], fit: &Fit) -> Vec<[f64; Class::COUNT]> {
+    standardiser: &Standardiser,
+    fit: &Fit,
+) -> Vec<[f64; Class::COUNT]> {
     let d = data.feature.len();
     let dummy = vec![0usize; data.labels.len()];
     let design = Design::new(
@@ -329,7 +404,7 @@ fn predict_rows(data: &Dataset<'_>, rows: &[usize], fit: &Fit) -> Vec<[f64; Clas
         rows,
         &dummy,
         fit.classes.len(),
-        &fit.standardiser,
+        standardiser,
     );
     logistic::predict_design(&design, &fit.theta)
         .into_iter()
@@ -359,17 +434,11 @@ fn balanced_log_loss(labels: &[Class], rows: &[usize], p: &[[f64; Class::COUNT]]
     present.iter().map(|&c| sum[c] / count[c] as f64 / k).sum()
 }
 
-/// The lowest threshold `τ ∈ [1/2, 1]` at which at most `fraction` of `scores` are
+/// The lowest threshold `τ ∈ [1/2, 1]` at which at most `allowed` of `scores` are
 /// `> τ` (the decision rule is strict, so `τ = 1` calls nothing).
-pub fn threshold_for_false_alarms(scores: &[f64], fraction: f64) -> f64 {
+pub fn threshold_for_false_alarms(scores: &[f64], allowed: usize) -> f64 {
     let mut s: Vec<f64> = scores.to_vec();
     s.sort_by(|a, b| b.total_cmp(a));
-    #[allow(
-        clippy::cast_precision_loss,
-        clippy::cast_possible_truncation,
-        clippy::cast_sign_loss
-    )]
-    let allowed = (fraction * s.len() as f64).floor() as usize;
     // The first score that must not pass; ties with it do not pass either.
     let tau = s.get(allowed).copied().unwrap_or(0.0);
     tau.clamp(0.5, 1.0)
@@ -392,19 +461,50 @@ pub fn fit_penalty(
     }
     check(data, 1)?;
     let all: Vec<usize> = (0..data.labels.len()).collect();
-    let fit = fit_rows(data, &all, lambda, None, optimiser.validate()?, keep_going)?;
+    let prepared = Prepared::new(data, &all);
+    let fit = prepared.fit(
+        data.feature.len(),
+        lambda,
+        None,
+        optimiser.validate()?,
+        keep_going,
+    )?;
     let (coefficients, intercepts) =
         logistic::split_theta(&fit.theta, data.feature.len(), fit.classes.len());
     let model = Model {
         feature: data.feature,
         classes: fit.classes,
-        standardiser: fit.standardiser,
+        standardiser: prepared.standardiser,
         coefficients,
         intercepts,
         lambda,
         threshold: 0.5,
     };
     Ok((model, fit.report))
+}
+
+/// The rows training uses: every defect row and at most `max_none` `none` rows, taken
+/// in an order mixed from (group, row) so the choice is reproducible and spread over
+/// the groups. Returns the rows and the fraction of `none` rows kept.
+fn selected_rows(data: &Dataset<'_>, max_none: usize) -> (Vec<usize>, f64) {
+    let n = data.labels.len();
+    let mut none: Vec<usize> = (0..n).filter(|&r| data.labels[r] == Class::None).collect();
+    let n_none = none.len();
+    if n_none > max_none {
+        none.sort_by_key(|&r| (mix(data.groups[r] ^ mix(r as u64)), r));
+        none.truncate(max_none);
+    }
+    let kept = none.len();
+    let mut rows: Vec<usize> = (0..n).filter(|&r| data.labels[r] != Class::None).collect();
+    rows.extend(none);
+    rows.sort_unstable();
+    #[allow(clippy::cast_precision_loss)]
+    let fraction = if n_none == 0 {
+        1.0
+    } else {
+        kept as f64 / n_none as f64
+    };
+    (rows, fraction)
 }
 
 /// Trains a model on `data` (see the module docs). `keep_going` is called after
@@ -415,20 +515,35 @@ pub fn train(
     keep_going: &dyn Fn(Progress) -> bool,
 ) -> Result<(Model, TrainReport), DetectError> {
     let present = check(data, params.folds)?;
-    let n = data.labels.len();
-    let fold = folds_of(data.labels, data.groups, params.folds);
-    let fits_total = params.folds * params.lambdas.len() + 1;
+    let d = data.feature.len();
+    let (rows, none_kept) = selected_rows(data, params.max_none_patches);
+    let fold_of_row = folds_of(data.labels, data.groups, params.folds);
+    let n_lambdas = params.lambdas.len();
+    let fits_total = params.folds * n_lambdas + 1;
     let mut fits_done = 0;
-    let mut fold_loss = vec![vec![0.0; params.folds]; params.lambdas.len()];
-    let mut fold_iterations = vec![vec![0usize; params.folds]; params.lambdas.len()];
-    // Out-of-fold probabilities per penalty.
-    let mut oof = vec![vec![[0.0; Class::COUNT]; n]; params.lambdas.len()];
-    let mut warm_for_final: Vec<Option<Fit>> = (0..params.lambdas.len()).map(|_| None).collect();
+    let mut fold_loss = vec![vec![0.0; params.folds]; n_lambdas];
+    let mut fold_iterations = vec![vec![0usize; params.folds]; n_lambdas];
+    // Out-of-fold probabilities per penalty, indexed like `rows`.
+    let mut oof = vec![vec![[0.0; Class::COUNT]; rows.len()]; n_lambdas];
+    // The previous fold's fit at each penalty: the warm start of the next fold.
+    let mut previous_fold: Vec<Option<Fit>> = vec![None; n_lambdas];
     for f in 0..params.folds {
-        let train_rows: Vec<usize> = (0..n).filter(|&r| fold[r] != f).collect();
-        let test_rows: Vec<usize> = (0..n).filter(|&r| fold[r] == f).collect();
-        let mut warm: Option<Fit> = None;
-        for (li, &lambda) in params.lambdas.iter().enumerate() {
+        let (train_rows, test_at): (Vec<usize>, Vec<usize>) = {
+            let mut train_rows = Vec::new();
+            let mut test_at = Vec::new();
+            for (i, &r) in rows.iter().enumerate() {
+                if fold_of_row[r] == f {
+                    test_at.push(i);
+                } else {
+                    train_rows.push(r);
+                }
+            }
+            (train_rows, test_at)
+        };
+        let test_rows: Vec<usize> = test_at.iter().map(|&i| rows[i]).collect();
+        let prepared = Prepared::new(data, &train_rows);
+        let mut previous_lambda: Option<Fit> = None;
+        for li in 0..n_lambdas {
             let hook = |iteration| {
                 keep_going(Progress {
                     fits_done,
@@ -436,30 +551,19 @@ pub fn train(
                     iteration,
                 })
             };
-            let fit = fit_rows(
-                data,
-                &train_rows,
-                lambda,
-                warm.as_ref(),
-                params.optimiser,
-                &hook,
-            )?;
-            let p = predict_rows(data, &test_rows, &fit);
+            // Fold 0 walks down the penalties; later folds start where the previous
+            // fold ended at the same penalty (closer than the next penalty's solution).
+            let warm = previous_fold[li].as_ref().or(previous_lambda.as_ref());
+            let fit = prepared.fit(d, params.lambdas[li], warm, params.search_optimiser, &hook)?;
+            let p = predict_rows(data, &test_rows, &prepared.standardiser, &fit);
             fold_loss[li][f] = balanced_log_loss(data.labels, &test_rows, &p);
             fold_iterations[li][f] = fit.report.iterations;
-            for (&r, pr) in test_rows.iter().zip(p) {
-                oof[li][r] = pr;
+            for (&i, pr) in test_at.iter().zip(p) {
+                oof[li][i] = pr;
             }
             fits_done += 1;
-            if f == 0 {
-                warm_for_final[li] = Some(Fit {
-                    classes: fit.classes.clone(),
-                    standardiser: fit.standardiser.clone(),
-                    theta: fit.theta.clone(),
-                    report: fit.report,
-                });
-            }
-            warm = Some(fit);
+            previous_fold[li] = Some(fit.clone());
+            previous_lambda = Some(fit);
         }
     }
     #[allow(clippy::cast_precision_loss)]
@@ -480,24 +584,30 @@ pub fn train(
         .min_by(|a, b| a.1.mean_log_loss.total_cmp(&b.1.mean_log_loss))
         .map_or(0, |(i, _)| i);
     let lambda = params.lambdas[best];
-    let none_scores: Vec<f64> = (0..n)
-        .filter(|&r| data.labels[r] == Class::None)
-        .map(|r| 1.0 - oof[best][r][Class::None.index()])
+    // The false-alarm budget: reportable `none` patches (peak at or above the floor)
+    // allowed above the threshold, scaled to the `none` rows kept.
+    let none_scores: Vec<f64> = rows
+        .iter()
+        .enumerate()
+        .filter(|&(_, &r)| {
+            data.labels[r] == Class::None
+                && f64::from(data.peaks_m_per_s2[r]) >= params.floor_m_per_s2
+        })
+        .map(|(i, _)| 1.0 - oof[best][i][Class::None.index()])
         .collect();
-    let threshold = threshold_for_false_alarms(&none_scores, params.max_false_alarm_fraction);
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+    let allowed = (params.max_false_alarms_per_channel_km * data.none_channel_km * none_kept)
+        .floor() as usize;
+    let threshold = threshold_for_false_alarms(&none_scores, allowed);
     let mut out_of_fold = Confusion::default();
-    for (p, &truth) in oof[best].iter().zip(data.labels) {
+    for (p, &r) in oof[best].iter().zip(&rows) {
         let d = logistic::decide(&Class::ALL, p.to_vec(), threshold);
-        out_of_fold.add(truth, d.class);
+        out_of_fold.add(data.labels[r], d.class);
     }
-    // The final fit: every row, its own standardisation, warm-started from fold 0's
-    // coefficients at the chosen penalty.
-    let all: Vec<usize> = (0..n).collect();
-    let standardiser = Standardiser::fit(data.features, data.feature.len(), &all);
-    let warm = warm_for_final[best].take().map(|w| Fit {
-        standardiser: standardiser.clone(),
-        ..w
-    });
+    let out_of_fold_false_alarms = none_scores.iter().filter(|&&s| s > threshold).count();
+    // The final fit: the selected rows, their own standardisation, warm-started from
+    // the last fold's coefficients at the chosen penalty.
+    let prepared = Prepared::new(data, &rows);
     let hook = |iteration| {
         keep_going(Progress {
             fits_done,
@@ -505,34 +615,46 @@ pub fn train(
             iteration,
         })
     };
-    let fit = fit_rows(data, &all, lambda, warm.as_ref(), params.optimiser, &hook)?;
+    let fit = prepared.fit(
+        d,
+        lambda,
+        previous_fold[best].as_ref(),
+        params.optimiser,
+        &hook,
+    )?;
     debug_assert_eq!(fit.classes, present);
-    let (coefficients, intercepts) =
-        logistic::split_theta(&fit.theta, data.feature.len(), fit.classes.len());
+    let (coefficients, intercepts) = logistic::split_theta(&fit.theta, d, fit.classes.len());
     let mut rows_per_class = [0usize; Class::COUNT];
-    for c in data.labels {
-        rows_per_class[c.index()] += 1;
+    for &r in &rows {
+        rows_per_class[data.labels[r].index()] += 1;
     }
-    let mut distinct: Vec<u64> = data.groups.to_vec();
+    let mut distinct: Vec<u64> = rows.iter().map(|&r| data.groups[r]).collect();
     distinct.sort_unstable();
     distinct.dedup();
     let model = Model {
         feature: data.feature,
         classes: fit.classes,
-        standardiser: fit.standardiser,
+        standardiser: prepared.standardiser,
         coefficients,
         intercepts,
         lambda,
         threshold,
     };
+    #[allow(clippy::cast_precision_loss)]
     let report = TrainReport {
         rows_per_class,
+        none_rows_offered: data.labels.iter().filter(|c| **c == Class::None).count(),
         groups: distinct.len(),
         folds: params.folds,
         search,
         lambda,
         threshold,
         out_of_fold,
+        out_of_fold_false_alarms_per_channel_km: if data.none_channel_km > 0.0 {
+            out_of_fold_false_alarms as f64 / (data.none_channel_km * none_kept)
+        } else {
+            0.0
+        },
         fit: fit.report,
     };
     Ok((model, report))

@@ -143,3 +143,22 @@ fn a_patch_needs_its_span_and_finite_samples() {
         })
     ));
 }
+
+#[test]
+fn what_would_fold_into_the_patch_band_is_suppressed() {
+    // A tone at 4.5 kHz would alias to 5 555.6 − 4 500 = 1 056 Hz (bin 49) at the
+    // patch rate; the interpolation kernel must keep it 60 dB below its own level.
+    let fs = 20_000.0;
+    let amplitude = 100.0;
+    #[allow(clippy::cast_precision_loss)]
+    let level = 10.0 * (amplitude * amplitude * FRAME_LEN as f64 / (3.0 * PATCH_RATE_HZ)).log10();
+    let x = sampled(fs, 0.4, |t| {
+        amplitude * (2.0 * std::f64::consts::PI * 4500.0 * t).sin()
+    });
+    let p = patch_of(&x, fs, 0.2);
+    let loudest = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    assert!(
+        f64::from(loudest) < level - 60.0,
+        "aliased tone at {loudest} dB, the tone itself {level} dB"
+    );
+}

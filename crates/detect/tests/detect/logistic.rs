@@ -127,6 +127,7 @@ fn lbfgs_fit_matches_an_independent_newton_solution() {
     let sizes = [(Class::None, 180), (Class::Squat, 60), (Class::Weld, 30)];
     let (x, y) = clusters(&mut rng, d, &sizes, 0.8);
     let groups: Vec<u64> = (0..y.len() as u64).collect();
+    let peaks = vec![100.0; y.len()];
     let feature = FeatureDef {
         version: 0,
         n_frames: 1,
@@ -137,6 +138,8 @@ fn lbfgs_fit_matches_an_independent_newton_solution() {
         features: &x,
         labels: &y,
         groups: &groups,
+        peaks_m_per_s2: &peaks,
+        none_channel_km: 1.0,
     };
     for lambda in [1e-1, 1e-2, 1e-3] {
         let opt = LbfgsParams {
@@ -202,6 +205,7 @@ fn a_model_reports_the_feature_version_it_reads() {
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let (x, y) = clusters(&mut rng, 3, &[(Class::None, 40), (Class::Squat, 40)], 2.0);
     let groups: Vec<u64> = (0..80).collect();
+    let peaks = vec![100.0; 80];
     let feature = FeatureDef {
         version: 0,
         n_frames: 1,
@@ -212,6 +216,8 @@ fn a_model_reports_the_feature_version_it_reads() {
         features: &x,
         labels: &y,
         groups: &groups,
+        peaks_m_per_s2: &peaks,
+        none_channel_km: 1.0,
     };
     let (model, _) = fit_penalty(&data, 1e-2, LbfgsParams::default(), &|_| true).expect("fits");
     let e = model

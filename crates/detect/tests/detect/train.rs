@@ -26,15 +26,9 @@ fn the_threshold_is_the_lowest_that_keeps_the_false_alarm_budget() {
         let scores: Vec<f64> = (0..n)
             .map(|_| f64::from(rng.random_range(0..50u8)) / 49.0)
             .collect();
-        let fraction = rng.random_range(0.0..0.2);
-        let tau = threshold_for_false_alarms(&scores, fraction);
+        let allowed = rng.random_range(0..n / 4 + 1);
+        let tau = threshold_for_false_alarms(&scores, allowed);
         let passing = |t: f64| scores.iter().filter(|&&s| s > t).count();
-        #[allow(
-            clippy::cast_precision_loss,
-            clippy::cast_possible_truncation,
-            clippy::cast_sign_loss
-        )]
-        let allowed = (fraction * n as f64).floor() as usize;
         assert!((0.5..=1.0).contains(&tau), "τ = {tau}");
         assert!(
             passing(tau) <= allowed,
@@ -107,17 +101,25 @@ fn training_separates_four_classes_and_meets_its_false_alarm_budget() {
     let (x, y) = clusters(&mut rng, d, &sizes, 1.5);
     // Groups of 4 consecutive rows of one class (a defect's passages).
     let groups: Vec<u64> = (0..y.len() as u64).map(|i| i / 4).collect();
+    // 400 `none` rows from 32 channel-km: a budget of 0.25 per channel-km allows 8 of
+    // them (2 %) above the threshold. Half the rows peak below the floor and never count.
     let params = TrainParams {
-        max_false_alarm_fraction: 0.02,
+        max_false_alarms_per_channel_km: 0.25,
+        floor_m_per_s2: 40.0,
         ..TrainParams::default()
     }
     .validate()
     .expect("valid");
+    let peaks: Vec<f32> = (0..y.len())
+        .map(|i| if i % 2 == 0 { 30.0 } else { 90.0 })
+        .collect();
     let data = Dataset {
         feature: feature(d),
         features: &x,
         labels: &y,
         groups: &groups,
+        peaks_m_per_s2: &peaks,
+        none_channel_km: 32.0,
     };
     let calls = std::cell::Cell::new(0usize);
     let (model, report) = train(&data, &params, &|_| {
@@ -143,13 +145,12 @@ fn training_separates_four_classes_and_meets_its_false_alarm_budget() {
         chosen_is_best,
         "the chosen λ has the lowest held-out loss: {report:?}"
     );
-    // The threshold keeps the out-of-fold false alarms within the budget…
-    let none = report.out_of_fold.counts[Class::None.index()];
-    let false_alarms: usize = none[1..].iter().sum();
-    let n_none: usize = none.iter().sum();
-    #[allow(clippy::cast_precision_loss)]
-    let rate = false_alarms as f64 / n_none as f64;
-    assert!(rate <= 0.02, "out-of-fold false-alarm rate {rate}");
+    // The threshold keeps the out-of-fold reportable false alarms within the budget…
+    assert!(
+        report.out_of_fold_false_alarms_per_channel_km <= 0.25,
+        "{}",
+        report.out_of_fold_false_alarms_per_channel_km
+    );
     // …and clusters this far apart are found out of fold.
     for c in &Class::ALL[1..] {
         let (hit, total) = report.out_of_fold.recall(*c);
@@ -165,6 +166,7 @@ fn datasets_that_cannot_make_a_model_are_refused_with_the_reason() {
     let x = vec![0.0f32; 20];
     let one_class = vec![Class::Squat; 10];
     let groups: Vec<u64> = (0..10).collect();
+    let peaks = vec![50.0f32; 10];
     let cases: Vec<(Dataset<'_>, &str)> = vec![
         (
             Dataset {
@@ -172,6 +174,8 @@ fn datasets_that_cannot_make_a_model_are_refused_with_the_reason() {
                 features: &[],
                 labels: &[],
                 groups: &[],
+                peaks_m_per_s2: &[],
+                none_channel_km: 1.0,
             },
             "no labelled patches",
         ),
@@ -181,6 +185,8 @@ fn datasets_that_cannot_make_a_model_are_refused_with_the_reason() {
                 features: &x,
                 labels: &one_class,
                 groups: &groups,
+                peaks_m_per_s2: &peaks,
+                none_channel_km: 1.0,
             },
             "needs `none` patches",
         ),
@@ -201,6 +207,8 @@ fn datasets_that_cannot_make_a_model_are_refused_with_the_reason() {
         features: &nan,
         labels: &labels,
         groups: &groups,
+        peaks_m_per_s2: &peaks,
+        none_channel_km: 1.0,
     };
     match train(&data, &params, &|_| true) {
         Err(DetectError::Dataset(msg)) => assert_eq!(msg, "row 6 feature 1 is not finite"),
@@ -217,4 +225,34 @@ fn datasets_that_cannot_make_a_model_are_refused_with_the_reason() {
             ..
         })
     ));
+}
+
+#[test]
+fn training_is_reproducible_and_caps_the_none_rows() {
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let d = 6;
+    let sizes = [(Class::None, 600), (Class::Squat, 60), (Class::Weld, 30)];
+    let (x, y) = clusters(&mut rng, d, &sizes, 1.0);
+    let groups: Vec<u64> = (0..y.len() as u64).map(|i| i / 3).collect();
+    let peaks = vec![80.0f32; y.len()];
+    let data = Dataset {
+        feature: feature(d),
+        features: &x,
+        labels: &y,
+        groups: &groups,
+        peaks_m_per_s2: &peaks,
+        none_channel_km: 10.0,
+    };
+    let params = TrainParams {
+        max_none_patches: 200,
+        ..TrainParams::default()
+    }
+    .validate()
+    .expect("valid");
+    let (a, ra) = train(&data, &params, &|_| true).expect("trains");
+    let (b, rb) = train(&data, &params, &|_| true).expect("trains");
+    assert_eq!(ra.rows_per_class, [200, 60, 0, 30]);
+    assert_eq!(ra.none_rows_offered, 600);
+    assert_eq!(a, b, "the same data and settings give the same model");
+    assert_eq!(ra, rb);
 }

@@ -1,0 +1,100 @@
+//! `cargo run --release -p detect --example synth_eval -- TRAIN.json [TEST.json ...]`:
+//! generates the runs of the training campaign with `synth`, trains a model on their
+//! labelled patches (penalty by grouped CV), then detects in every run of each test
+//! campaign and prints the evaluation protocol's tables. A development tool for the
+//! detector; `bench/detect/run` is the benchmark.
+
+mod support;
+
+use std::time::Instant;
+
+use detect::candidates::{Screen, ScreenParams};
+use detect::channel::{ChannelParams, Detection, detect_chunk, fuse};
+use detect::evaluate::{EvalParams, TripResult, evaluate};
+use detect::features::{FeatureDef, PatchExtractor};
+use detect::train::{Dataset, TrainParams, train};
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let screen_params = ScreenParams::default();
+    let params = ChannelParams::default();
+    let train_trips = support::runs(&args[0]);
+    let (patches, groups, none_channel_km) =
+        support::labelled(&train_trips, screen_params, &params);
+    let features: Vec<f32> = patches
+        .iter()
+        .flat_map(|p| p.features.iter().copied())
+        .collect();
+    let labels: Vec<_> = patches.iter().map(|p| p.class).collect();
+    let peaks: Vec<f32> = patches.iter().map(|p| p.peak_m_per_s2).collect();
+    let data = Dataset {
+        feature: FeatureDef::CURRENT,
+        features: &features,
+        labels: &labels,
+        groups: &groups,
+        peaks_m_per_s2: &peaks,
+        none_channel_km,
+    };
+    let t = Instant::now();
+    let (model, report) = train(
+        &data,
+        &TrainParams::default().validate().expect("valid"),
+        &|_| true,
+    )
+    .expect("trains");
+    eprintln!(
+        "trained in {:.1} s: λ = {}, threshold {:.3}, search {:?}",
+        t.elapsed().as_secs_f64(),
+        report.lambda,
+        report.threshold,
+        report
+            .search
+            .iter()
+            .map(|s| (s.lambda, s.mean_log_loss, s.fold_iterations.clone()))
+            .collect::<Vec<_>>()
+    );
+    eprintln!(
+        "out-of-fold confusion {:?}, false alarms {:.2} per channel-km; final fit {:?}",
+        report.out_of_fold.counts, report.out_of_fold_false_alarms_per_channel_km, report.fit
+    );
+    for test in &args[1..] {
+        let trips = support::runs(test);
+        let mut all: Vec<Vec<Detection>> = Vec::new();
+        for trip in &trips {
+            let screen = Screen::new(trip.fs, screen_params).expect("screen");
+            let ex = PatchExtractor::new(trip.fs).expect("extractor");
+            let mut dets = Vec::new();
+            for ch in trip.layout.vertical_channels() {
+                let x = &trip.channels[ch];
+                dets.extend(
+                    detect_chunk(
+                        &trip.layout,
+                        ch,
+                        x,
+                        0,
+                        0..x.len() as u64,
+                        &screen,
+                        &ex,
+                        &model,
+                        &params,
+                    )
+                    .expect("detects"),
+                );
+            }
+            let axles: Vec<u32> = trip.layout.channels().iter().map(|c| c.axle).collect();
+            fuse(&mut dets, &|c| axles[c], params.fusion_radius_m);
+            all.push(dets);
+        }
+        let results: Vec<TripResult<'_>> = trips
+            .iter()
+            .zip(&all)
+            .map(|(t, d)| TripResult {
+                layout: &t.layout,
+                defects: &t.defects,
+                detections: d,
+            })
+            .collect();
+        let ev = evaluate(&results, EvalParams::default()).expect("evaluates");
+        println!("== {test}\n{}", ev.table());
+    }
+}

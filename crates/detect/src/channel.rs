@@ -1,0 +1,317 @@
+//! One channel's patches: labelled ones for training, classified ones for detection,
+//! and the fusion of the two axles of a rail.
+//!
+//! **Labels.** Every passage of a known defect (`layout::TripLayout::passages`) gives
+//! one patch, centred on the largest high-passed sample within ±`passage_radius_m`
+//! of it, whatever its level, labelled with the defect's kind. Every screen
+//! candidate farther than `exclusion_radius_m` from every known defect of the rail
+//! gives a `none` patch; candidates in between are left out (their label is
+//! uncertain) and so are defects of kind `other`.
+//!
+//! **Detections.** Every candidate is classified; a detection is a candidate called
+//! a defect whose peak reaches `floor_m_per_s2` (the seed's 40 m/s²).
+//!
+//! **Fusion.** A rail is passed by both axles of the bogie on that side. A detection
+//! with a detection of the same class on another axle of the same rail within
+//! ±`fusion_radius_m` is `confirmed`; one seen by one axle only is kept, unconfirmed.
+
+use bundle::{Defect, DefectKind};
+use serde::{Deserialize, Serialize};
+
+use crate::candidates::{Candidate, Screen};
+use crate::features::{N_FEATURES, PatchExtractor, half_span_s};
+use crate::layout::{Place, TripLayout};
+use crate::logistic::Model;
+use crate::{Class, DetectError};
+
+/// The class a known defect's patches are labelled with; `None` for `other`.
+pub fn class_of(kind: DefectKind) -> Option<Class> {
+    match kind {
+        DefectKind::Squat => Some(Class::Squat),
+        DefectKind::InsulatedJoint => Some(Class::InsulatedJoint),
+        DefectKind::Weld => Some(Class::Weld),
+        DefectKind::Other => None,
+    }
+}
+
+/// Unchecked labelling and detection settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ChannelParams {
+    /// A passage's patch is centred on the peak within ± this, m.
+    pub passage_radius_m: f64,
+    /// `none` patches keep at least this far from any known defect, m.
+    pub exclusion_radius_m: f64,
+    /// Detections below this peak are discarded, m/s².
+    pub floor_m_per_s2: f64,
+    /// The two axles of a rail confirm each other within ± this, m.
+    pub fusion_radius_m: f64,
+}
+
+impl Default for ChannelParams {
+    /// ±0.5 m (the hit tolerance), 2 m, 40 m/s² (the seed), ±0.5 m.
+    fn default() -> Self {
+        Self {
+            passage_radius_m: 0.5,
+            exclusion_radius_m: 2.0,
+            floor_m_per_s2: 40.0,
+            fusion_radius_m: 0.5,
+        }
+    }
+}
+
+impl ChannelParams {
+    /// Every field checked.
+    pub fn validate(self) -> Result<Self, DetectError> {
+        for (field, v) in [
+            ("passage_radius_m", self.passage_radius_m),
+            ("exclusion_radius_m", self.exclusion_radius_m),
+            ("floor_m_per_s2", self.floor_m_per_s2),
+            ("fusion_radius_m", self.fusion_radius_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(DetectError::InvalidParam {
+                    field,
+                    reason: format!("must be finite and >= 0, got {v}"),
+                });
+            }
+        }
+        Ok(self)
+    }
+}
+
+/// A training patch.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LabelledPatch {
+    /// Its label.
+    pub class: Class,
+    /// The channel it comes from.
+    pub channel: usize,
+    /// The known defect (index in the ground truth), for labelled defects.
+    pub defect: Option<usize>,
+    /// Patch centre, s.
+    pub t_s: f64,
+    /// Vehicle speed there, m/s.
+    pub speed_m_per_s: f64,
+    /// Peak of the high-passed ABA there, m/s².
+    pub peak_m_per_s2: f32,
+    /// rms of the high-passed ABA around it, m/s².
+    pub background_rms_m_per_s2: f32,
+    /// Where it is.
+    pub place: Place,
+    /// The 2 697 feature values.
+    pub features: Vec<f32>,
+}
+
+/// A classified candidate reported as a defect.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Detection {
+    /// The channel.
+    pub channel: usize,
+    /// Candidate sample index.
+    pub sample: u64,
+    /// Candidate time, s.
+    pub t_s: f64,
+    /// Where it is.
+    pub place: Place,
+    /// Vehicle speed, m/s.
+    pub speed_m_per_s: f64,
+    /// The class called (never `none`).
+    pub class: Class,
+    /// `P(class)`.
+    pub probability: f64,
+    /// `1 − P(none)`.
+    pub defect_score: f64,
+    /// Peak of the high-passed ABA, m/s².
+    pub peak_m_per_s2: f32,
+    /// Seen by another axle on the same rail too (see the module docs).
+    pub confirmed: bool,
+}
+
+/// Patch at candidate `c` from the channel's samples `x` (absolute start `x_start`).
+fn patch_at(
+    extractor: &PatchExtractor,
+    x: &[f32],
+    x_start: u64,
+    c: &Candidate,
+    scratch: &mut crate::features::PatchScratch,
+) -> Result<Option<Vec<f32>>, DetectError> {
+    #[allow(clippy::cast_precision_loss)]
+    let centre_s = (c.sample - x_start) as f64 / extractor.sample_rate_hz();
+    let mut out = vec![0.0; N_FEATURES];
+    match extractor.patch(x, centre_s, &mut out, scratch) {
+        Ok(()) => Ok(Some(out)),
+        // Too close to the recording's ends for a patch.
+        Err(DetectError::OutOfRange { .. }) => Ok(None),
+        Err(e) => Err(e),
+    }
+}
+
+/// Samples of ± `metres` at speed `v`.
+fn samples_for(metres: f64, v: f64, fs: f64) -> u64 {
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+    let n = (metres / v.max(0.1) * fs).ceil() as u64;
+    n
+}
+
+/// The labelled patches of channel `channel`, whose samples are all of `x`.
+pub fn labelled_patches(
+    layout: &TripLayout,
+    channel: usize,
+    x: &[f32],
+    defects: &[Defect],
+    screen: &Screen,
+    extractor: &PatchExtractor,
+    params: &ChannelParams,
+) -> Result<Vec<LabelledPatch>, DetectError> {
+    let fs = extractor.sample_rate_hz();
+    let mut scratch = extractor.make_scratch();
+    let mut out = Vec::new();
+    for p in layout.passages(channel, defects) {
+        let Some(class) = class_of(defects[p.defect].kind) else {
+            continue;
+        };
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let centre = (p.t_s * fs).round() as u64;
+        let r = samples_for(params.passage_radius_m, p.speed_m_per_s, fs);
+        let Some(c) = screen.peak_in(
+            x,
+            0,
+            centre.saturating_sub(r)..centre + r + 1,
+            p.speed_m_per_s,
+        ) else {
+            continue;
+        };
+        let (Some(features), Some(place)) = (
+            patch_at(extractor, x, 0, &c, &mut scratch)?,
+            layout.place(channel, c.t_s),
+        ) else {
+            continue;
+        };
+        out.push(LabelledPatch {
+            class,
+            channel,
+            defect: Some(p.defect),
+            t_s: c.t_s,
+            speed_m_per_s: p.speed_m_per_s,
+            peak_m_per_s2: c.peak_m_per_s2,
+            background_rms_m_per_s2: c.background_rms_m_per_s2,
+            place,
+            features,
+        });
+    }
+    let speed = |t: f64| layout.speed_at(t);
+    for c in screen.scan(x, 0, 0..x.len() as u64, &speed) {
+        let Some(place) = layout.place(channel, c.t_s) else {
+            continue;
+        };
+        let near_defect = defects.iter().any(|d| {
+            d.line == place.line
+                && d.rail == place.rail
+                && (d.chainage_m - place.chainage_m).abs() <= params.exclusion_radius_m
+        });
+        if near_defect {
+            continue;
+        }
+        let Some(features) = patch_at(extractor, x, 0, &c, &mut scratch)? else {
+            continue;
+        };
+        out.push(LabelledPatch {
+            class: Class::None,
+            channel,
+            defect: None,
+            t_s: c.t_s,
+            speed_m_per_s: layout.speed_at(c.t_s).unwrap_or(0.0),
+            peak_m_per_s2: c.peak_m_per_s2,
+            background_rms_m_per_s2: c.background_rms_m_per_s2,
+            place,
+            features,
+        });
+    }
+    Ok(out)
+}
+
+/// The detections among the candidates of a chunk of channel `channel`: samples `x`
+/// from absolute index `x_start`, candidates owned in `own` (see [`Screen::scan`]).
+#[allow(clippy::too_many_arguments)]
+pub fn detect_chunk(
+    layout: &TripLayout,
+    channel: usize,
+    x: &[f32],
+    x_start: u64,
+    own: std::ops::Range<u64>,
+    screen: &Screen,
+    extractor: &PatchExtractor,
+    model: &Model,
+    params: &ChannelParams,
+) -> Result<Vec<Detection>, DetectError> {
+    let mut scratch = extractor.make_scratch();
+    let mut work = Vec::new();
+    let speed = |t: f64| layout.speed_at(t);
+    let mut out = Vec::new();
+    for c in screen.scan(x, x_start, own, &speed) {
+        if f64::from(c.peak_m_per_s2) < params.floor_m_per_s2 {
+            continue;
+        }
+        let Some(place) = layout.place(channel, c.t_s) else {
+            continue;
+        };
+        let Some(features) = patch_at(extractor, x, x_start, &c, &mut scratch)? else {
+            continue;
+        };
+        let d = model.decide(&features, &mut work);
+        if d.class == Class::None {
+            continue;
+        }
+        out.push(Detection {
+            channel,
+            sample: c.sample,
+            t_s: c.t_s,
+            place,
+            speed_m_per_s: layout.speed_at(c.t_s).unwrap_or(0.0),
+            class: d.class,
+            probability: d.probability,
+            defect_score: d.defect_score,
+            peak_m_per_s2: c.peak_m_per_s2,
+            confirmed: false,
+        });
+    }
+    Ok(out)
+}
+
+/// Context a chunk needs on each side for [`detect_chunk`], samples.
+pub fn chunk_margin(screen: &Screen, extractor: &PatchExtractor) -> usize {
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+    let patch = (half_span_s() * extractor.sample_rate_hz()).ceil() as usize + 2;
+    screen.margin().max(patch)
+}
+
+/// Marks detections confirmed by another axle of the same rail (module docs).
+/// `axle_of(channel)` gives the channel's axle number.
+pub fn fuse(detections: &mut [Detection], axle_of: &dyn Fn(usize) -> u32, radius_m: f64) {
+    let mut order: Vec<usize> = (0..detections.len()).collect();
+    order.sort_by(|&a, &b| {
+        let (x, y) = (&detections[a].place, &detections[b].place);
+        (&x.line, x.rail as u8, x.chainage_m)
+            .partial_cmp(&(&y.line, y.rail as u8, y.chainage_m))
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
+    let mut confirmed = vec![false; detections.len()];
+    for (k, &i) in order.iter().enumerate() {
+        for &j in &order[k + 1..] {
+            let (a, b) = (&detections[i], &detections[j]);
+            if a.place.line != b.place.line
+                || a.place.rail != b.place.rail
+                || b.place.chainage_m - a.place.chainage_m > radius_m
+            {
+                break;
+            }
+            if a.class == b.class && axle_of(a.channel) != axle_of(b.channel) {
+                confirmed[i] = true;
+                confirmed[j] = true;
+            }
+        }
+    }
+    for (d, c) in detections.iter_mut().zip(confirmed) {
+        d.confirmed = c;
+    }
+}
