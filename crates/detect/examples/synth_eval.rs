@@ -59,6 +59,17 @@ fn main() {
     );
     for test in &args[1..] {
         let trips = support::runs(test);
+        if std::env::var_os("PEAKS").is_some() {
+            // Where the floor alone caps the hit rate: passages whose peak is below it.
+            let (tp, _, _) = support::labelled(&trips, screen_params, &params);
+            let mut below = std::collections::BTreeMap::<String, (usize, usize)>::new();
+            for p in tp.iter().filter(|p| p.defect.is_some()) {
+                let e = below.entry(format!("{:?}", p.class)).or_default();
+                e.1 += 1;
+                e.0 += usize::from(f64::from(p.peak_m_per_s2) < params.floor_m_per_s2);
+            }
+            eprintln!("passages below the floor (below, all): {below:?}");
+        }
         let mut all: Vec<Vec<Detection>> = Vec::new();
         for trip in &trips {
             let screen = Screen::new(trip.fs, screen_params).expect("screen");

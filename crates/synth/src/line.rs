@@ -5,11 +5,12 @@
 use bundle::Rail;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use weran::scenario::{RunLimits, Scenario};
 use weran::surface::{ISO3095_LIMIT, wheel_filter};
 use weran::track::TrackParams;
 
 use crate::campaign::Campaign;
-use crate::roughness::{LevelEnvelope, PROFILE_DX_M, RoughnessProfile, synthesize};
+use crate::roughness::{LevelEnvelope, PROFILE_DX_M, RoughnessProfile, contact_filter, synthesize};
 use crate::{SynthError, stream_seed};
 
 /// Margin of the line model beyond the farthest axle position, m.
@@ -127,11 +128,29 @@ pub struct Line {
     pub sleepers_m: Vec<f64>,
     /// Roughness of the left and right rail (the ground truth).
     pub roughness: [RoughnessProfile; 2],
-    /// The same after the geometric wheel filter (what a point contact on the wheel-centre
-    /// path meets: the input of the linear model, as the Hertz passages filter theirs).
+    /// The same after the contact-patch filter (`roughness::contact_filter` at the static
+    /// load's Hertz patch): what the Hertz passages take, whose point contact does not
+    /// average over the patch itself. The 3D contact takes the ground truth.
+    pub contact_roughness: [RoughnessProfile; 2],
+    /// The contact-filtered roughness after the geometric wheel filter (what a point
+    /// contact on the wheel-centre path meets): the input of the linear model, as the
+    /// Hertz passages filter theirs.
     pub effective_roughness: [RoughnessProfile; 2],
+    /// The Hertz patch's semi-axis along the rail at the static load, m.
+    pub contact_semi_axis_m: f64,
     /// Defects, sorted by position.
     pub defects: Vec<Defect>,
+}
+
+/// The Hertz semi-axis along the rail of the default wheel and rail at `static_load_kn`.
+fn contact_semi_axis_m(static_load_kn: f64) -> Result<f64, SynthError> {
+    let sc = Scenario {
+        static_load_kn,
+        ..Scenario::default()
+    }
+    .validate(&RunLimits::default())
+    .map_err(|e| SynthError::Model(format!("the default contact at {static_load_kn} kN: {e}")))?;
+    Ok(sc.hertz.semi_axes_m(sc.static_load_n).0)
 }
 
 /// Index of a rail in [`Line::roughness`].
@@ -198,8 +217,11 @@ impl Line {
             )
         });
         let radius = weran::scenario::WheelsetSpec::default().radius_m;
+        let contact_semi_axis_m = contact_semi_axis_m(c.static_load_kn)?;
+        let contact_roughness =
+            [0, 1].map(|r: usize| contact_filter(&roughness[r], contact_semi_axis_m));
         let effective_roughness = [0, 1].map(|r: usize| {
-            let p = &roughness[r];
+            let p = &contact_roughness[r];
             let z: Vec<f64> = p.z_m.iter().map(|&v| f64::from(v)).collect();
             RoughnessProfile {
                 z_m: wheel_filter(&z, p.dx_m, radius)
@@ -214,7 +236,9 @@ impl Line {
             sections,
             sleepers_m,
             roughness,
+            contact_roughness,
             effective_roughness,
+            contact_semi_axis_m,
             defects: place_defects(c)?,
         })
     }

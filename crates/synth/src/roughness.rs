@@ -75,6 +75,53 @@ impl RoughnessProfile {
     }
 }
 
+/// The contact-patch filter for roughness uniform across the rail head (synth's rails
+/// have one roughness line each): the height that a point contact would have to meet to
+/// feel what the elastic contact patch feels.
+///
+/// Linearised about the static contact, a small height change `z(x, y)` under the patch
+/// changes the approach by `∫ z·g dA / ∫ g dA`, where `g` is the pressure distribution of
+/// a rigid flat punch of the patch's shape (reciprocity: the force's sensitivity to the
+/// gap at a point is the punch pressure there), `g ∝ 1/√(1 − x²/a² − y²/b²)`. Integrated
+/// across the patch (`|y| ≤ b√(1 − x²/a²)`), `∫ g dy = π b` for every `x`: a height
+/// uniform across the rail is averaged with **equal weight over the patch length**
+/// `[−a, a]`, `H(k) = sin(k a)/(k a)`. The test
+/// `the_contact_filter_is_the_patch_average_and_matches_the_3d_contact` checks it
+/// against the 3D half-space contact of `contact` (within 0.01 up to `ka = 2.4`); the
+/// Hertz-pressure-weighted average often quoted (`2J₁(ka)/ka`) filters less.
+///
+/// `a` is the patch's semi-axis along the rail at the static load. Each sample weighs the
+/// length of its cell inside `[−a, a]`, so the discrete window is `2a` long; weights are
+/// renormalised where the profile ends.
+pub fn contact_filter(p: &RoughnessProfile, semi_axis_m: f64) -> RoughnessProfile {
+    let half = (semi_axis_m / p.dx_m + 0.5).ceil() as usize;
+    let w: Vec<f64> = (0..=half)
+        .map(|i| {
+            // Length of the cell [(i − ½)dx, (i + ½)dx] inside [−a, a], in cells.
+            let lo = (i as f64 - 0.5) * p.dx_m;
+            ((semi_axis_m - lo) / p.dx_m).clamp(0.0, 1.0)
+        })
+        .collect();
+    let n = p.z_m.len();
+    let z_m = (0..n)
+        .map(|i| {
+            let (mut acc, mut norm) = (f64::from(p.z_m[i]) * w[0], w[0]);
+            for (d, &wd) in w.iter().enumerate().skip(1) {
+                if i >= d {
+                    acc += wd * f64::from(p.z_m[i - d]);
+                    norm += wd;
+                }
+                if i + d < n {
+                    acc += wd * f64::from(p.z_m[i + d]);
+                    norm += wd;
+                }
+            }
+            (acc / norm) as f32
+        })
+        .collect();
+    RoughnessProfile { z_m, ..p.clone() }
+}
+
 /// Band edges in wavenumber (cycles/m), ascending, for bands given as
 /// `(centre wavelength m, level dB)` in decreasing wavelength: `(lo, hi, rms m)`.
 pub fn band_edges(bands: &[(f64, f64)]) -> Vec<(f64, f64, f64)> {

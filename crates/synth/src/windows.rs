@@ -203,7 +203,12 @@ pub fn simulate_window(
     cancel: &(dyn Fn() -> bool + Sync),
 ) -> Result<Placed, SynthError> {
     let rail = line.defects[w.defects[0]].rail;
-    let rough = &line.roughness[rail_index(rail)];
+    // The 3D contact averages over its own patch; the Hertz point contact takes the
+    // roughness the patch has already averaged (as the linear response around it does).
+    let rough = match sc.contact_model {
+        weran::contact3d::ContactModel::Hertz => &line.contact_roughness[rail_index(rail)],
+        _ => &line.roughness[rail_index(rail)],
+    };
     // Roughness as met by the axle, on the passage's axis.
     let (xa, xb) = (sc.x_start_m - 0.06, sc.x_end_m + 0.06);
     let n = ((xb - xa) / LINE_DX_M).ceil() as usize + 1;

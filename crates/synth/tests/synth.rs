@@ -338,7 +338,8 @@ fn linear_model_matches_the_nonlinear_model_on_roughness_only_track() {
         ..Campaign::default()
     };
     let g = Generator::new(c).expect("valid");
-    let rough = &g.line().roughness[0];
+    // The Hertz passage takes the contact-filtered roughness, as synth's windows do.
+    let rough = &g.line().contact_roughness[0];
     let effective = &g.line().effective_roughness[0];
     for speed in [60.0, 120.0] {
         let mut sc = Scenario {
@@ -514,4 +515,108 @@ fn the_3d_contact_can_be_selected_for_the_passages() {
         hertz.channels[0], k3d.channels[0],
         "the contact model made no difference"
     );
+}
+
+/// Amplitude of the `cos`/`sin` pair at wavenumber `k` in `z` sampled at `x`.
+fn amplitude_at(x: &[f64], z: &[f64], k: f64) -> f64 {
+    let n = x.len() as f64;
+    let c: f64 = x.iter().zip(z).map(|(x, z)| z * (k * x).cos()).sum::<f64>() * 2.0 / n;
+    let s: f64 = x.iter().zip(z).map(|(x, z)| z * (k * x).sin()).sum::<f64>() * 2.0 / n;
+    c.hypot(s)
+}
+
+#[test]
+fn the_contact_filter_is_the_patch_average_and_matches_the_3d_contact() {
+    use contact::{
+        ContactGeometry, LongitudinalProfile, NormalContactSolver, RailProfile, RailSurface,
+        SolverOptions,
+    };
+    use synth::roughness::{RoughnessProfile, contact_filter};
+
+    let g = Generator::new(Campaign::default()).expect("valid");
+    let a = g.line().contact_semi_axis_m;
+    let sc = Scenario::default()
+        .validate(&RunLimits::default())
+        .expect("valid");
+    assert!((a - sc.hertz.semi_axes_m(sc.static_load_n).0).abs() < 1e-12);
+    // The 3D contact of the same wheel and rail under the same load.
+    let geometry =
+        ContactGeometry::new(sc.contact_params.clone(), RailProfile::Radius).expect("geometry");
+    let grid = geometry
+        .grid_for_force(sc.static_load_n, 2.5e-4, 1.6)
+        .expect("grid");
+    let mut solver = NormalContactSolver::new(
+        grid,
+        geometry.contact_modulus_pa(),
+        SolverOptions::default(),
+    )
+    .expect("solver");
+    let flat = RailSurface::smooth();
+    let delta_flat = solver
+        .solve_for_force(
+            &geometry.gap(&grid, &flat, 0.0).expect("gap"),
+            sc.static_load_n,
+            None,
+        )
+        .expect("flat contact")
+        .approach_m;
+    let amplitude = 1e-6; // ≪ the static approach (~70 µm): the linear regime
+    for wavelength in [0.08, 0.04, 0.025, 0.016] {
+        // ka from 0.48 to 2.4: the filter from 0.96 down to 0.28.
+        let k = 2.0 * std::f64::consts::PI / wavelength;
+        let ka = k * a;
+        // The equal-weight average over the patch length (see `contact_filter`).
+        let closed_form = ka.sin() / ka;
+        // synth's filter on a sinusoid, against its closed form.
+        let dx = PROFILE_DX_M;
+        let n = (1.0 / dx) as usize;
+        let profile = RoughnessProfile {
+            x0_m: 0.0,
+            dx_m: dx,
+            z_m: (0..n)
+                .map(|i| (amplitude * (k * i as f64 * dx).sin()) as f32)
+                .collect(),
+        };
+        let filtered = contact_filter(&profile, a);
+        // Whole periods in the middle of the profile, away from its ends.
+        let per_period = (wavelength / dx).round() as usize;
+        let range = n / 4..n / 4 + (n / 2 / per_period) * per_period;
+        let xs: Vec<f64> = range.clone().map(|i| i as f64 * dx).collect();
+        let zf: Vec<f64> = range.map(|i| f64::from(filtered.z_m[i])).collect();
+        let ours = amplitude_at(&xs, &zf, k) / amplitude;
+        assert!(
+            (ours - closed_form).abs() < 0.01,
+            "λ = {wavelength}: filter {ours} vs sin(ka)/ka = {closed_form}"
+        );
+        // The 3D contact: the approach at the static load along one wavelength; the
+        // rail raised by z needs z less approach, so the equivalent height is δ_flat − δ.
+        let heights: Vec<f64> = (0..n)
+            .map(|i| amplitude * (k * (i as f64 * dx - 0.5)).sin())
+            .collect();
+        let surface = RailSurface::smooth()
+            .with(LongitudinalProfile::new(-0.5, dx, heights).expect("profile"));
+        let positions: Vec<f64> = (0..16).map(|i| wavelength * i as f64 / 16.0).collect();
+        let mut warm: Option<Vec<f64>> = None;
+        let equivalent: Vec<f64> = positions
+            .iter()
+            .map(|&x| {
+                let gap = geometry.gap(&grid, &surface, x).expect("gap");
+                let s = solver
+                    .solve_for_force(&gap, sc.static_load_n, warm.as_deref())
+                    .expect("contact");
+                assert!(!s.touches_edge, "grid too small");
+                warm = Some(s.pressure_pa.clone());
+                delta_flat - s.approach_m
+            })
+            .collect();
+        let contact_3d = amplitude_at(&positions, &equivalent, k) / amplitude;
+        eprintln!(
+            "λ = {:.0} mm, ka = {ka:.2}: filter {ours:.3}, closed form {closed_form:.3}, 3D contact {contact_3d:.3}",
+            wavelength * 1e3
+        );
+        assert!(
+            (contact_3d - closed_form).abs() < 0.01,
+            "λ = {wavelength}: 3D contact {contact_3d} vs the patch average {closed_form}"
+        );
+    }
 }
