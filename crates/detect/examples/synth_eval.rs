@@ -66,7 +66,7 @@ fn main() {
             for p in tp.iter().filter(|p| p.defect.is_some()) {
                 let e = below.entry(format!("{:?}", p.class)).or_default();
                 e.1 += 1;
-                e.0 += usize::from(f64::from(p.peak_m_per_s2) < params.floor_m_per_s2);
+                e.0 += usize::from(f64::from(p.peak_m_per_s2) < params.floors.of(p.class));
             }
             eprintln!("passages below the floor (below, all): {below:?}");
         }
@@ -105,6 +105,26 @@ fn main() {
                 detections: d,
             })
             .collect();
+        if std::env::var_os("FALSE_ALARMS").is_some() {
+            for (ti, r) in results.iter().enumerate() {
+                for d in r.detections.iter().filter(|d| {
+                    !r.defects.iter().any(|k| {
+                        k.rail == d.place.rail && (k.chainage_m - d.place.chainage_m).abs() <= 2.0
+                    })
+                }) {
+                    eprintln!(
+                        "false alarm: run {ti} channel {} at {:.1} m ({:?}), {:?} p = {:.2}, peak {:.0} m/s², {:.0} km/h",
+                        d.channel,
+                        d.place.chainage_m,
+                        d.place.rail,
+                        d.class,
+                        d.probability,
+                        d.peak_m_per_s2,
+                        d.speed_m_per_s * 3.6
+                    );
+                }
+            }
+        }
         let ev = evaluate(&results, EvalParams::default()).expect("evaluates");
         println!("== {test}\n{}", ev.table());
     }

@@ -19,15 +19,7 @@ use detect::candidates::ScreenParams;
 use detect::channel::ChannelParams;
 use detect::features::FeatureDef;
 use detect::lbfgs::LbfgsParams;
-use detect::train::{Dataset, TrainParams, fit_penalty, train};
-
-/// splitmix64, for reproducible choices.
-fn mix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
+use detect::train::{Dataset, TrainParams, fit_penalty, mix, train};
 
 fn write_split(
     dir: &str,

@@ -9,7 +9,10 @@
 //! uncertain) and so are defects of kind `other`.
 //!
 //! **Detections.** Every candidate is classified; a detection is a candidate called
-//! a defect whose peak reaches `floor_m_per_s2` (the seed's 40 m/s²).
+//! a defect whose peak reaches the floor of the class called ([`PeakFloors`]): the
+//! seed's 40 m/s² for squats, and a lower one for joints and welds, whose dips and
+//! crowns ring the wheelset less (in `synth` campaigns 81 % of the joint passages peak
+//! below 40 m/s²) and which are track features to map, not a false-alarm risk to cut.
 //!
 //! **Fusion.** A rail is passed by both axles of the bogie on that side. A detection
 //! with a detection of the same class on another axle of the same rail within
@@ -34,6 +37,57 @@ pub fn class_of(kind: DefectKind) -> Option<Class> {
     }
 }
 
+/// The post-filter: the peak of the high-passed ABA a detection needs, by class.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PeakFloors {
+    /// For squats, m/s² (the seed's 40).
+    pub squat_m_per_s2: f64,
+    /// For insulated joints and welds, m/s².
+    pub track_feature_m_per_s2: f64,
+}
+
+impl Default for PeakFloors {
+    /// 40 m/s² for squats; 20 m/s² (the screen's threshold) for joints and welds.
+    fn default() -> Self {
+        Self {
+            squat_m_per_s2: 40.0,
+            track_feature_m_per_s2: 20.0,
+        }
+    }
+}
+
+impl PeakFloors {
+    /// The floor of a class called (`none` is never reported).
+    pub fn of(&self, class: Class) -> f64 {
+        match class {
+            Class::Squat => self.squat_m_per_s2,
+            Class::InsulatedJoint | Class::Weld => self.track_feature_m_per_s2,
+            Class::None => f64::INFINITY,
+        }
+    }
+
+    /// The lowest floor: candidates below it are not worth classifying.
+    pub fn lowest(&self) -> f64 {
+        self.squat_m_per_s2.min(self.track_feature_m_per_s2)
+    }
+
+    /// Both floors finite and `>= 0`.
+    pub fn validate(self) -> Result<Self, DetectError> {
+        for (field, v) in [
+            ("floors.squat_m_per_s2", self.squat_m_per_s2),
+            ("floors.track_feature_m_per_s2", self.track_feature_m_per_s2),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(DetectError::InvalidParam {
+                    field,
+                    reason: format!("must be finite and >= 0, got {v}"),
+                });
+            }
+        }
+        Ok(self)
+    }
+}
+
 /// Unchecked labelling and detection settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ChannelParams {
@@ -41,19 +95,19 @@ pub struct ChannelParams {
     pub passage_radius_m: f64,
     /// `none` patches keep at least this far from any known defect, m.
     pub exclusion_radius_m: f64,
-    /// Detections below this peak are discarded, m/s².
-    pub floor_m_per_s2: f64,
+    /// Detections below their class's floor are discarded.
+    pub floors: PeakFloors,
     /// The two axles of a rail confirm each other within ± this, m.
     pub fusion_radius_m: f64,
 }
 
 impl Default for ChannelParams {
-    /// ±0.5 m (the hit tolerance), 2 m, 40 m/s² (the seed), ±0.5 m.
+    /// ±0.5 m (the hit tolerance), 2 m, the default floors, ±0.5 m.
     fn default() -> Self {
         Self {
             passage_radius_m: 0.5,
             exclusion_radius_m: 2.0,
-            floor_m_per_s2: 40.0,
+            floors: PeakFloors::default(),
             fusion_radius_m: 0.5,
         }
     }
@@ -65,7 +119,6 @@ impl ChannelParams {
         for (field, v) in [
             ("passage_radius_m", self.passage_radius_m),
             ("exclusion_radius_m", self.exclusion_radius_m),
-            ("floor_m_per_s2", self.floor_m_per_s2),
             ("fusion_radius_m", self.fusion_radius_m),
         ] {
             if !(v.is_finite() && v >= 0.0) {
@@ -75,6 +128,7 @@ impl ChannelParams {
                 });
             }
         }
+        self.floors.validate()?;
         Ok(self)
     }
 }
@@ -249,7 +303,8 @@ pub fn detect_chunk(
     let speed = |t: f64| layout.speed_at(t);
     let mut out = Vec::new();
     for c in screen.scan(x, x_start, own, &speed) {
-        if f64::from(c.peak_m_per_s2) < params.floor_m_per_s2 {
+        let peak = f64::from(c.peak_m_per_s2);
+        if peak < params.floors.lowest() {
             continue;
         }
         let Some(place) = layout.place(channel, c.t_s) else {
@@ -259,7 +314,7 @@ pub fn detect_chunk(
             continue;
         };
         let d = model.decide(&features, &mut work);
-        if d.class == Class::None {
+        if d.class == Class::None || peak < params.floors.of(d.class) {
             continue;
         }
         out.push(Detection {

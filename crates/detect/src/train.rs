@@ -12,7 +12,7 @@
 //!    over the folds is chosen.
 //! 3. **Threshold.** On the out-of-fold probabilities at that `λ`, the defect score
 //!    `1 − P(none)` of the `none` rows the detector would report (peak at or above the
-//!    floor) is ranked; the threshold is the lowest at which at most
+//!    floor of the defect class they would be called) is ranked; the threshold is the lowest at which at most
 //!    `max_false_alarms_per_channel_km × none_channel_km` of them score above it
 //!    (scaled to the `none` rows used), and never below 1/2 (a patch is never called a
 //!    defect while `none` is more probable).
@@ -24,6 +24,7 @@
 
 use serde::Serialize;
 
+use crate::channel::PeakFloors;
 use crate::features::FeatureDef;
 use crate::lbfgs::{self, LbfgsParams, LbfgsReport, ValidLbfgsParams};
 use crate::logistic::{self, Design, Loss, Model, Standardiser};
@@ -60,8 +61,8 @@ pub struct TrainParams {
     pub optimiser: LbfgsParams,
     /// At most this many `none` rows are used (a reproducible choice), `>= 1`.
     pub max_none_patches: usize,
-    /// The detector's post-filter: patches below this peak are never reported, m/s².
-    pub floor_m_per_s2: f64,
+    /// The detector's post-filter: a patch below its class's floor is never reported.
+    pub floors: PeakFloors,
     /// Target false alarms per channel-km of defect-free track, `>= 0`.
     pub max_false_alarms_per_channel_km: f64,
 }
@@ -69,7 +70,8 @@ pub struct TrainParams {
 impl Default for TrainParams {
     /// Five penalties a decade apart (10 … 0.001), three folds, the search to
     /// `‖∇L‖∞ ≤ 1e-4` and the final fit to `1e-5`, 15 000 `none` rows, the 40 m/s²
-    /// floor, and half the spec's 0.5 false alarms per channel-km.
+    /// default floors, and a fifth of the spec's 0.5 false alarms per channel-km (room
+    /// for data that differ from the training data).
     fn default() -> Self {
         Self {
             lambdas: vec![1e1, 1e0, 1e-1, 1e-2, 1e-3],
@@ -85,8 +87,8 @@ impl Default for TrainParams {
                 ..LbfgsParams::default()
             },
             max_none_patches: 15_000,
-            floor_m_per_s2: 40.0,
-            max_false_alarms_per_channel_km: 0.25,
+            floors: PeakFloors::default(),
+            max_false_alarms_per_channel_km: 0.1,
         }
     }
 }
@@ -99,7 +101,7 @@ pub struct ValidTrainParams {
     search_optimiser: ValidLbfgsParams,
     optimiser: ValidLbfgsParams,
     max_none_patches: usize,
-    floor_m_per_s2: f64,
+    floors: PeakFloors,
     max_false_alarms_per_channel_km: f64,
 }
 
@@ -119,16 +121,12 @@ impl TrainParams {
         if self.max_none_patches == 0 {
             return bad("max_none_patches", "must be >= 1".to_owned());
         }
-        for (field, v) in [
-            ("floor_m_per_s2", self.floor_m_per_s2),
-            (
+        let v = self.max_false_alarms_per_channel_km;
+        if !(v.is_finite() && v >= 0.0) {
+            return bad(
                 "max_false_alarms_per_channel_km",
-                self.max_false_alarms_per_channel_km,
-            ),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return bad(field, format!("must be finite and >= 0, got {v}"));
-            }
+                format!("must be finite and >= 0, got {v}"),
+            );
         }
         let mut lambdas = self.lambdas.clone();
         lambdas.sort_by(|a, b| b.total_cmp(a));
@@ -139,7 +137,7 @@ impl TrainParams {
             search_optimiser: self.search_optimiser.validate()?,
             optimiser: self.optimiser.validate()?,
             max_none_patches: self.max_none_patches,
-            floor_m_per_s2: self.floor_m_per_s2,
+            floors: self.floors.validate()?,
             max_false_alarms_per_channel_km: self.max_false_alarms_per_channel_km,
         })
     }
@@ -214,8 +212,9 @@ pub struct TrainReport {
     pub fit: LbfgsReport,
 }
 
-/// splitmix64: a fixed mixing of group ids into a fold order.
-fn mix(mut z: u64) -> u64 {
+/// splitmix64 (Steele, Lea & Flood 2014): the fixed mixing behind every reproducible
+/// choice of training (fold order, the `none` rows kept).
+pub fn mix(mut z: u64) -> u64 {
     z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
@@ -584,14 +583,16 @@ pub fn train(
         .min_by(|a, b| a.1.mean_log_loss.total_cmp(&b.1.mean_log_loss))
         .map_or(0, |(i, _)| i);
     let lambda = params.lambdas[best];
-    // The false-alarm budget: reportable `none` patches (peak at or above the floor)
-    // allowed above the threshold, scaled to the `none` rows kept.
+    // The false-alarm budget: reportable `none` patches (peak at or above the floor of
+    // the defect class they would be called) allowed above the threshold, scaled to the
+    // `none` rows kept.
     let none_scores: Vec<f64> = rows
         .iter()
         .enumerate()
-        .filter(|&(_, &r)| {
+        .filter(|&(i, &r)| {
+            let called = logistic::decide(&Class::ALL, oof[best][i].to_vec(), 0.0).class;
             data.labels[r] == Class::None
-                && f64::from(data.peaks_m_per_s2[r]) >= params.floor_m_per_s2
+                && f64::from(data.peaks_m_per_s2[r]) >= params.floors.of(called)
         })
         .map(|(i, _)| 1.0 - oof[best][i][Class::None.index()])
         .collect();

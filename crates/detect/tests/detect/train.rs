@@ -105,7 +105,10 @@ fn training_separates_four_classes_and_meets_its_false_alarm_budget() {
     // them (2 %) above the threshold. Half the rows peak below the floor and never count.
     let params = TrainParams {
         max_false_alarms_per_channel_km: 0.25,
-        floor_m_per_s2: 40.0,
+        floors: detect::channel::PeakFloors {
+            squat_m_per_s2: 40.0,
+            track_feature_m_per_s2: 40.0,
+        },
         ..TrainParams::default()
     }
     .validate()

@@ -1,0 +1,114 @@
+//! `cargo run --release -p detect --example detect_bench -- CAMPAIGN.json [RUN]`: the
+//! detector's pure part on a `synth` run, as `process_trip` streams it: every vertical
+//! channel in 10 s chunks with the screen's margins, on the rayon pool (the channels in
+//! parallel). A model is fitted on the run's own patches first (its values do not change
+//! the cost). Prints the real-time factor beside the 1 000× (which also counts
+//! reading the recording store) and where the time goes.
+
+mod support;
+
+use std::time::Instant;
+
+use detect::candidates::{Screen, ScreenParams};
+use detect::channel::{ChannelParams, chunk_margin, detect_chunk};
+use detect::features::{FeatureDef, PatchExtractor};
+use detect::lbfgs::LbfgsParams;
+use detect::train::{Dataset, fit_penalty};
+use rayon::prelude::*;
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let run: usize = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(0);
+    let trips = support::runs(&args[0]);
+    let trip = &trips[run.min(trips.len() - 1)];
+    let screen_params = ScreenParams::default();
+    let params = ChannelParams::default();
+    let (patches, groups, km) =
+        support::labelled(std::slice::from_ref(trip), screen_params, &params);
+    let features: Vec<f32> = patches
+        .iter()
+        .flat_map(|p| p.features.iter().copied())
+        .collect();
+    let labels: Vec<_> = patches.iter().map(|p| p.class).collect();
+    let peaks: Vec<f32> = patches.iter().map(|p| p.peak_m_per_s2).collect();
+    let data = Dataset {
+        feature: FeatureDef::CURRENT,
+        features: &features,
+        labels: &labels,
+        groups: &groups,
+        peaks_m_per_s2: &peaks,
+        none_channel_km: km,
+    };
+    let opt = LbfgsParams {
+        grad_tol: 1e-3,
+        ..LbfgsParams::default()
+    };
+    let (model, _) = fit_penalty(&data, 1.0, opt, &|_| true).expect("fits");
+    let screen = Screen::new(trip.fs, screen_params).expect("screen");
+    let ex = PatchExtractor::new(trip.fs).expect("extractor");
+    let margin = chunk_margin(&screen, &ex);
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+    let chunk = 10 * trip.fs as usize;
+    let channels = trip.layout.vertical_channels();
+    let t = Instant::now();
+    let found: Vec<usize> = channels
+        .par_iter()
+        .map(|&ch| {
+            let x = &trip.channels[ch];
+            let mut n = 0;
+            let mut start = 0;
+            while start < x.len() {
+                let end = (start + chunk).min(x.len());
+                let (a, b) = (start.saturating_sub(margin), (end + margin).min(x.len()));
+                n += detect_chunk(
+                    &trip.layout,
+                    ch,
+                    &x[a..b],
+                    a as u64,
+                    start as u64..end as u64,
+                    &screen,
+                    &ex,
+                    &model,
+                    &params,
+                )
+                .expect("detects")
+                .len();
+                start = end;
+            }
+            n
+        })
+        .collect();
+    let wall = t.elapsed().as_secs_f64();
+    let duration = trip.layout.duration_s();
+    // Candidates that reach the floor: the ones classified.
+    let speed = |t: f64| trip.layout.speed_at(t);
+    let classified: usize = channels
+        .iter()
+        .map(|&ch| {
+            let x = &trip.channels[ch];
+            screen
+                .scan(x, 0, 0..x.len() as u64, &speed)
+                .iter()
+                .filter(|c| f64::from(c.peak_m_per_s2) >= params.floors.lowest())
+                .count()
+        })
+        .sum();
+    #[allow(clippy::cast_precision_loss)]
+    let channel_km: f64 = channels
+        .iter()
+        .map(|&ch| trip.layout.distance_m(ch, 0.0, duration) / 1000.0)
+        .sum();
+    println!(
+        "{} channels × {duration:.0} s at {:.0} Hz: {wall:.2} s wall = {:.0}× real time (target ≥ 1000×, reading the store included)",
+        channels.len(),
+        trip.fs,
+        duration / wall
+    );
+    #[allow(clippy::cast_precision_loss)]
+    let per_patch_us = wall * 2.0 / classified.max(1) as f64 * 1e6;
+    println!(
+        "candidates at or above the floor: {classified} ({:.0} per channel-km), detections {}; {per_patch_us:.0} µs of a core per classified candidate at most",
+        classified as f64 / channel_km,
+        found.iter().sum::<usize>()
+    );
+}
