@@ -127,7 +127,17 @@ pub struct PatchScratch {
     resampled: Vec<f32>,
     power: Vec<f32>,
     stft: StftScratch<f32>,
+    /// Kernels by quantised phase ([`PHASE_STEPS`] per sample), each normalised to unit
+    /// sum. Candidates sit on input samples, so every patch of a recording meets the
+    /// same few phases (5 at 20 kHz) and the kernels are computed once.
+    kernels: Vec<(u32, Vec<f64>)>,
 }
+
+/// Resolution of a resampling phase, steps per input sample: a phase error below
+/// 2^-17 samples (under 0.4 ns at 20 kHz, 5e-6 rad at 2 kHz).
+const PHASE_STEPS: f64 = 65_536.0;
+/// Distinct phases kept in a scratch; beyond that kernels are computed each time.
+const MAX_CACHED_PHASES: usize = 256;
 
 /// Modified Bessel function of the first kind, order 0 (power series; converges for
 /// the arguments of a Kaiser window, `x <= β`).
@@ -212,7 +222,20 @@ impl PatchExtractor {
             resampled: vec![0.0; SPAN],
             power: vec![0.0; self.stft.n_bins()],
             stft: self.stft.make_scratch(),
+            kernels: Vec::new(),
         }
+    }
+
+    /// The `2·taps` kernel values for input samples `n0 + 1 − taps ..= n0 + taps` at
+    /// phase `q / PHASE_STEPS` past `n0`, normalised to unit sum (unit DC gain).
+    fn kernel_for_phase(&self, q: u32) -> Vec<f64> {
+        let frac = f64::from(q) / PHASE_STEPS;
+        #[allow(clippy::cast_precision_loss)]
+        let h: Vec<f64> = (0..2 * self.taps)
+            .map(|j| self.kernel_at(j as f64 + 1.0 - self.taps as f64 - frac))
+            .collect();
+        let norm: f64 = h.iter().sum();
+        h.into_iter().map(|v| v / norm).collect()
     }
 
     /// Kernel value at `τ = offset / f_s` (offset in input samples), linearly
@@ -276,35 +299,50 @@ impl PatchExtractor {
         }
         // 1. Band-limited resampling, normalised to unit DC gain at every output:
         // input samples n0 + 1 − taps ..= n0 + taps around t_in = n0 + frac.
-        for (m, y) in scratch.resampled.iter_mut().enumerate() {
+        let PatchScratch {
+            resampled,
+            kernels,
+            power,
+            stft,
+        } = scratch;
+        for (m, y) in resampled.iter_mut().enumerate() {
             #[allow(clippy::cast_precision_loss)]
             let t_in = (first_s + m as f64 / PATCH_RATE_HZ) * fs;
             let base = t_in.floor();
             #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-            let n0 = base as usize;
-            let frac = t_in - base;
-            let (mut acc, mut norm) = (0.0f64, 0.0f64);
-            let window = &x[n0 + 1 - self.taps..=n0 + self.taps];
-            for (j, &v) in window.iter().enumerate() {
-                #[allow(clippy::cast_precision_loss)]
-                let h = self.kernel_at(j as f64 + 1.0 - self.taps as f64 - frac);
-                acc += h * f64::from(v);
-                norm += h;
+            let (mut n0, mut q) = (base as usize, ((t_in - base) * PHASE_STEPS).round() as u32);
+            #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+            if q == PHASE_STEPS as u32 {
+                (n0, q) = (n0 + 1, 0);
             }
+            let window = &x[n0 + 1 - self.taps..=n0 + self.taps];
+            let dot =
+                |h: &[f64]| -> f64 { h.iter().zip(window).map(|(a, b)| a * f64::from(*b)).sum() };
+            let value = match kernels.iter().find(|(k, _)| *k == q) {
+                Some((_, h)) => dot(h),
+                None => {
+                    let h = self.kernel_for_phase(q);
+                    let v = dot(&h);
+                    if kernels.len() < MAX_CACHED_PHASES {
+                        kernels.push((q, h));
+                    }
+                    v
+                }
+            };
             #[allow(clippy::cast_possible_truncation)]
             {
-                *y = (acc / norm) as f32;
+                *y = value as f32;
             }
         }
         // 2.–5. Frames, PSD, dB.
         for j in 0..N_FRAMES {
-            let frame = &scratch.resampled[j * HOP..j * HOP + FRAME_LEN];
+            let frame = &resampled[j * HOP..j * HOP + FRAME_LEN];
             self.stft
-                .frame_power(frame, &mut scratch.power, &mut scratch.stft)
+                .frame_power(frame, power, stft)
                 .map_err(|e| DetectError::Signal(e.to_string()))?;
             for (o, &p) in out[j * N_BINS..(j + 1) * N_BINS]
                 .iter_mut()
-                .zip(&scratch.power)
+                .zip(power.iter())
             {
                 #[allow(clippy::cast_possible_truncation)]
                 {
