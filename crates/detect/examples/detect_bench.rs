@@ -25,12 +25,7 @@ fn main() {
     let params = ChannelParams::default();
     let (patches, groups, km) =
         support::labelled(std::slice::from_ref(trip), screen_params, &params);
-    let features: Vec<f32> = patches
-        .iter()
-        .flat_map(|p| p.features.iter().copied())
-        .collect();
-    let labels: Vec<_> = patches.iter().map(|p| p.class).collect();
-    let peaks: Vec<f32> = patches.iter().map(|p| p.peak_m_per_s2).collect();
+    let (features, labels, peaks) = support::columns(&patches);
     let data = Dataset {
         feature: FeatureDef::CURRENT,
         features: &features,

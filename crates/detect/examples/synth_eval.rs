@@ -21,12 +21,7 @@ fn main() {
     let train_trips = support::runs(&args[0]);
     let (patches, groups, none_channel_km) =
         support::labelled(&train_trips, screen_params, &params);
-    let features: Vec<f32> = patches
-        .iter()
-        .flat_map(|p| p.features.iter().copied())
-        .collect();
-    let labels: Vec<_> = patches.iter().map(|p| p.class).collect();
-    let peaks: Vec<f32> = patches.iter().map(|p| p.peak_m_per_s2).collect();
+    let (features, labels, peaks) = support::columns(&patches);
     let data = Dataset {
         feature: FeatureDef::CURRENT,
         features: &features,

@@ -380,6 +380,27 @@ impl Prepared {
     }
 }
 
+/// The model of a fit on `prepared`'s rows.
+fn model_of(
+    feature: FeatureDef,
+    prepared: Prepared,
+    fit: Fit,
+    lambda: f64,
+    threshold: f64,
+) -> Model {
+    let (coefficients, intercepts) =
+        logistic::split_theta(&fit.theta, feature.len(), fit.classes.len());
+    Model {
+        feature,
+        classes: fit.classes,
+        standardiser: prepared.standardiser,
+        coefficients,
+        intercepts,
+        lambda,
+        threshold,
+    }
+}
+
 /// A fit's classes and `θ`.
 #[derive(Debug, Clone)]
 struct Fit {
@@ -468,18 +489,8 @@ pub fn fit_penalty(
         optimiser.validate()?,
         keep_going,
     )?;
-    let (coefficients, intercepts) =
-        logistic::split_theta(&fit.theta, data.feature.len(), fit.classes.len());
-    let model = Model {
-        feature: data.feature,
-        classes: fit.classes,
-        standardiser: prepared.standardiser,
-        coefficients,
-        intercepts,
-        lambda,
-        threshold: 0.5,
-    };
-    Ok((model, fit.report))
+    let report = fit.report;
+    Ok((model_of(data.feature, prepared, fit, lambda, 0.5), report))
 }
 
 /// The rows training uses: every defect row and at most `max_none` `none` rows, taken
@@ -624,7 +635,6 @@ pub fn train(
         &hook,
     )?;
     debug_assert_eq!(fit.classes, present);
-    let (coefficients, intercepts) = logistic::split_theta(&fit.theta, d, fit.classes.len());
     let mut rows_per_class = [0usize; Class::COUNT];
     for &r in &rows {
         rows_per_class[data.labels[r].index()] += 1;
@@ -632,15 +642,8 @@ pub fn train(
     let mut distinct: Vec<u64> = rows.iter().map(|&r| data.groups[r]).collect();
     distinct.sort_unstable();
     distinct.dedup();
-    let model = Model {
-        feature: data.feature,
-        classes: fit.classes,
-        standardiser: prepared.standardiser,
-        coefficients,
-        intercepts,
-        lambda,
-        threshold,
-    };
+    let final_fit = fit.report;
+    let model = model_of(data.feature, prepared, fit, lambda, threshold);
     #[allow(clippy::cast_precision_loss)]
     let report = TrainReport {
         rows_per_class,
@@ -656,7 +659,7 @@ pub fn train(
         } else {
             0.0
         },
-        fit: fit.report,
+        fit: final_fit,
     };
     Ok((model, report))
 }

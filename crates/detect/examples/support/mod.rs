@@ -108,3 +108,17 @@ pub fn labelled(
     );
     (patches, groups, none_channel_km)
 }
+
+/// Row-major features, labels and peaks of `patches`, as a `train::Dataset` takes them.
+// Each example compiles its own copy of this module; `train_bench` selects rows itself.
+#[allow(dead_code)]
+pub fn columns(patches: &[LabelledPatch]) -> (Vec<f32>, Vec<Class>, Vec<f32>) {
+    (
+        patches
+            .iter()
+            .flat_map(|p| p.features.iter().copied())
+            .collect(),
+        patches.iter().map(|p| p.class).collect(),
+        patches.iter().map(|p| p.peak_m_per_s2).collect(),
+    )
+}
