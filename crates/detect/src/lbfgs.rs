@@ -47,6 +47,17 @@ impl Default for LbfgsParams {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ValidLbfgsParams(LbfgsParams);
 
+impl ValidLbfgsParams {
+    /// The same settings with `grad_tol` at most `tol` (finite, `> 0`; else unchanged).
+    pub fn with_grad_tol_at_most(self, tol: f64) -> Self {
+        let mut p = self.0;
+        if tol.is_finite() && tol > 0.0 {
+            p.grad_tol = p.grad_tol.min(tol);
+        }
+        Self(p)
+    }
+}
+
 impl LbfgsParams {
     /// Every out-of-range field, or the checked settings.
     pub fn validate(self) -> Result<ValidLbfgsParams, DetectError> {

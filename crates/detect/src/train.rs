@@ -69,15 +69,15 @@ pub struct TrainParams {
 
 impl Default for TrainParams {
     /// Five penalties a decade apart (10 … 0.001), three folds, the search to
-    /// `‖∇L‖∞ ≤ 1e-4` and the final fit to `1e-5`, 15 000 `none` rows, the 40 m/s²
-    /// default floors, and a fifth of the spec's 0.5 false alarms per channel-km (room
+    /// `‖∇L‖∞ ≤ min(3e-4, 0.01·λ)` (every fit equally close to its optimum) and the final
+    /// fit to `1e-5`, 15 000 `none` rows, the default floors, and a fifth of the spec's 0.5 false alarms per channel-km (room
     /// for data that differ from the training data).
     fn default() -> Self {
         Self {
             lambdas: vec![1e1, 1e0, 1e-1, 1e-2, 1e-3],
             folds: 3,
             search_optimiser: LbfgsParams {
-                grad_tol: 1e-4,
+                grad_tol: 3e-4,
                 max_iter: 500,
                 ..LbfgsParams::default()
             },
@@ -564,7 +564,12 @@ pub fn train(
             // Fold 0 walks down the penalties; later folds start where the previous
             // fold ended at the same penalty (closer than the next penalty's solution).
             let warm = previous_fold[li].as_ref().or(previous_lambda.as_ref());
-            let fit = prepared.fit(d, params.lambdas[li], warm, params.search_optimiser, &hook)?;
+            // ‖θ − θ*‖ ≤ ‖∇L‖/λ (the loss is λ-strongly convex in W): a gradient
+            // tolerance of 1 % of λ keeps every fit of the search as close to its optimum,
+            // so a weak penalty is not scored on a fit stopped early.
+            let lambda = params.lambdas[li];
+            let optimiser = params.search_optimiser.with_grad_tol_at_most(0.01 * lambda);
+            let fit = prepared.fit(d, lambda, warm, optimiser, &hook)?;
             let p = predict_rows(data, &test_rows, &prepared.standardiser, &fit);
             fold_loss[li][f] = balanced_log_loss(data.labels, &test_rows, &p);
             fold_iterations[li][f] = fit.report.iterations;
