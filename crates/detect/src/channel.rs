@@ -227,12 +227,21 @@ pub fn labelled_patches(
         #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
         let centre = (p.t_s * fs).round() as u64;
         let r = samples_for(params.passage_radius_m, p.speed_m_per_s, fs);
-        let Some(c) = screen.peak_in(
-            x,
-            0,
-            centre.saturating_sub(r)..centre + r + 1,
-            p.speed_m_per_s,
-        ) else {
+        // Only the passage's neighbourhood (plus the screen's context) is high-passed,
+        // not the whole channel once per passage.
+        let lo = centre.saturating_sub(r);
+        let hi = centre + r + 1;
+        let margin = screen.margin() as u64;
+        let (a, b) = (
+            usize::try_from(lo.saturating_sub(margin)).unwrap_or(0),
+            usize::try_from(hi + margin)
+                .unwrap_or(usize::MAX)
+                .min(x.len()),
+        );
+        if a >= b {
+            continue;
+        }
+        let Some(c) = screen.peak_in(&x[a..b], a as u64, lo..hi, p.speed_m_per_s) else {
             continue;
         };
         let (Some(features), Some(place)) = (
