@@ -55,6 +55,24 @@ impl ApiError {
     pub fn not_found(what: impl Into<String>) -> Self {
         ApiError::NotFound { what: what.into() }
     }
+
+    /// 422 with every offending item (at least one), the detail listing them all.
+    pub fn invalid(errors: Vec<ProblemItem>) -> Self {
+        let detail = errors
+            .iter()
+            .map(|e| format!("{}: {}", e.location, e.reason))
+            .collect::<Vec<_>>()
+            .join("; ");
+        ApiError::BadRequest { detail, errors }
+    }
+
+    /// 422 for one offending item.
+    pub fn invalid_at(location: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self::invalid(vec![ProblemItem {
+            location: location.into(),
+            reason: reason.into(),
+        }])
+    }
 }
 
 impl IntoResponse for ApiError {

@@ -8,9 +8,11 @@
 //!   `x-request-id`, which is also on every log line of the request.
 
 mod bundles;
+mod detections;
 pub mod error;
 mod jobs;
 mod metrics;
+mod models;
 mod tiles;
 mod trips;
 mod tus;
@@ -75,7 +77,14 @@ impl AppState {
         trips::list_trips,
         tiles::get_trip,
         tiles::tile,
-        tiles::trace
+        tiles::trace,
+        detections::trip_detections,
+        detections::process_trip,
+        models::create_model,
+        models::list_models,
+        models::get_model,
+        models::get_artefact,
+        models::activate_model
     ),
     components(schemas(
         Problem,
@@ -90,7 +99,16 @@ impl AppState {
         tiles::TripView,
         tiles::TileGeometry,
         tiles::TraceView,
-        tiles::FixView
+        tiles::FixView,
+        detections::DetectionView,
+        detections::ProcessingView,
+        detections::TripDetections,
+        detections::ProcessRequest,
+        detections::ProcessQueued,
+        models::NewModelRequest,
+        models::ModelView,
+        models::ModelList,
+        models::ActivationView
     ))
 )]
 struct ApiDoc;
@@ -129,7 +147,22 @@ pub fn router(state: AppState) -> Router {
             "/trips/{trip}/channels/{ch}/tiles/{z}/{x}",
             get(tiles::tile),
         )
-        .route("/trips/{trip}/channels/{ch}/trace", get(tiles::trace));
+        .route("/trips/{trip}/channels/{ch}/trace", get(tiles::trace))
+        .route("/trips/{trip}/detections", get(detections::trip_detections))
+        .route(
+            "/trips/{trip}/process",
+            axum::routing::post(detections::process_trip),
+        )
+        .route(
+            "/models",
+            get(models::list_models).post(models::create_model),
+        )
+        .route("/models/{id}", get(models::get_model))
+        .route("/models/{id}/artefact", get(models::get_artefact))
+        .route(
+            "/models/{id}/activate",
+            axum::routing::post(models::activate_model),
+        );
     Router::new()
         .route("/livez", get(livez))
         .route("/readyz", get(readyz))

@@ -25,6 +25,8 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Enqueue(a) => block_on(enqueue(a)),
         Command::Upload(a) => block_on(crate::upload::run(a)),
         Command::Synth(a) => crate::synth::synth(&a),
+        Command::Train(a) => crate::detection::train(&a),
+        Command::Detect(a) => crate::detection::detect(&a),
     }
 }
 
@@ -127,7 +129,13 @@ async fn work(a: WorkArgs) -> anyhow::Result<()> {
         .unwrap_or(64)
         .saturating_add(4);
     let (pool, blobs) = open_stores(&url, &a.store, conns).await?;
-    let w = worker::Worker::start(pool, Some(blobs), worker::Registry::standard(), config).await?;
+    let green = a
+        .green_cache
+        .clone()
+        .unwrap_or_else(|| a.store.data_dir.join("green-cache"));
+    let registry =
+        worker::Registry::standard_with_green(std::sync::Arc::new(crate::synth::DiskGreen(green)));
+    let w = worker::Worker::start(pool, Some(blobs), registry, config).await?;
     tracing::info!(worker_id = w.worker_id(), "worker started");
     tokio::select! {
         () = shutdown_signal() => {}
@@ -203,7 +211,7 @@ fn simulate(a: &SimulateArgs) -> anyhow::Result<()> {
     let valid = scenario
         .validate(&weran::RunLimits::default())
         .with_context(|| format!("{}: invalid scenario", a.scenario.display()))?;
-    let green = cached_green_functions(&a.cache_dir, &valid.green_inputs())?;
+    let green = cached_green_functions(&a.green.cache_dir, &valid.green_inputs())?;
     let sim = weran::simulate(&valid, &green).context("simulation failed")?;
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create {}", a.out.display()))?;
@@ -228,7 +236,7 @@ use std::io::Write;
 
 /// Writes `path` through a temporary file and a rename, so a failed run never leaves
 /// a half-written output behind.
-fn write_file(
+pub(crate) fn write_file(
     path: &Path,
     body: impl FnOnce(&mut std::io::BufWriter<std::fs::File>) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {

@@ -54,6 +54,48 @@ pub enum Command {
     Upload(UploadArgs),
     /// Generate synthetic trip bundles from a campaign file (docs/synthetic-campaigns.md).
     Synth(SynthArgs),
+    /// Train a detector offline from a dataset definition of campaigns (docs/detection.md).
+    Train(TrainArgs),
+    /// Detect defects in a trip bundle offline (folder or .tar): detections as CSV.
+    Detect(DetectArgs),
+}
+
+/// The on-disk cache of Green's functions, shared by `simulate`, `synth` and `train`.
+#[derive(Debug, Clone, Args)]
+pub struct GreenCache {
+    /// Green's function cache folder.
+    #[arg(
+        long,
+        env = "SQUATWATCH_GREEN_CACHE",
+        default_value = "data/green-cache"
+    )]
+    pub cache_dir: PathBuf,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct TrainArgs {
+    /// Dataset definition (JSON, `squatwatch-dataset/1`; offline, campaigns only: trips
+    /// live on a server, train those through `POST /api/v1/models`).
+    pub dataset: PathBuf,
+    /// Where the trained detector goes (JSON), with its report beside it
+    /// (`<out>.report.json`).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub green: GreenCache,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct DetectArgs {
+    /// A trip bundle: a folder or a `.tar`.
+    pub bundle: PathBuf,
+    /// A trained detector (`squatwatch train --out`, or a server's
+    /// `GET /api/v1/models/{id}/artefact`).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Write the CSV here instead of standard output.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -69,13 +111,8 @@ pub struct SynthArgs {
     /// Only these runs (1-based; repeatable). Default: all.
     #[arg(long)]
     pub run: Vec<usize>,
-    /// Green's function cache folder (shared with `simulate`).
-    #[arg(
-        long,
-        env = "SQUATWATCH_GREEN_CACHE",
-        default_value = "data/green-cache"
-    )]
-    pub cache_dir: PathBuf,
+    #[command(flatten)]
+    pub green: GreenCache,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -177,6 +214,10 @@ pub struct UpArgs {
     /// Do not load the demo campaign (loaded by default on the first start).
     #[arg(long, env = "SQUATWATCH_NO_DEMO")]
     pub no_demo: bool,
+    /// Do not train the default detector model (`docs/examples/default-model.json`,
+    /// trained in the background on the first start when no model exists).
+    #[arg(long, env = "SQUATWATCH_NO_DEFAULT_MODEL")]
+    pub no_default_model: bool,
     #[command(flatten)]
     pub work: WorkerTuning,
 }
@@ -193,6 +234,10 @@ pub struct ServeArgs {
 pub struct WorkArgs {
     #[command(flatten)]
     pub store: StoreArgs,
+    /// Green's function cache folder of the training jobs' campaigns (default:
+    /// `<data-dir>/green-cache`).
+    #[arg(long, env = "SQUATWATCH_GREEN_CACHE")]
+    pub green_cache: Option<PathBuf>,
     #[command(flatten)]
     pub work: WorkerTuning,
     /// Stop when this process is no longer the parent (set by `up` for its workers).
@@ -311,13 +356,8 @@ pub struct SimulateArgs {
     /// Output folder (created).
     #[arg(long)]
     pub out: PathBuf,
-    /// Green's function cache folder.
-    #[arg(
-        long,
-        env = "SQUATWATCH_GREEN_CACHE",
-        default_value = "data/green-cache"
-    )]
-    pub cache_dir: PathBuf,
+    #[command(flatten)]
+    pub green: GreenCache,
 }
 
 #[derive(Debug, Clone, Args)]

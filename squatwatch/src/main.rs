@@ -4,10 +4,12 @@
 //! set, local blob folder, the HTTP server, and worker *processes*); `serve` and `work`
 //! are the two halves for a real deployment; `db` manages the embedded cluster;
 //! `simulate` and `contact` run the WERAN model and the 3D contact solver from files;
-//! `synth` writes synthetic trip bundles; `upload` sends a bundle to a server.
+//! `synth` writes synthetic trip bundles; `upload` sends a bundle to a server; `train`
+//! and `detect` are the detector's offline path (no server).
 
 mod commands;
 mod config;
+mod detection;
 mod synth;
 mod up;
 mod upload;

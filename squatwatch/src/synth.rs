@@ -12,15 +12,16 @@ use crate::config::{SynthArgs, read_text};
 /// The demo campaign (`docs/examples/demo-campaign.json`).
 pub const DEMO_CAMPAIGN: &str = include_str!("../../docs/examples/demo-campaign.json");
 
-/// Green's functions from the on-disk cache shared with `simulate`.
-struct DiskGreen<'a>(&'a Path);
+/// Green's functions from the on-disk cache shared with `simulate` (this folder).
+#[derive(Debug, Clone)]
+pub struct DiskGreen(pub PathBuf);
 
-impl synth::GreenSource for DiskGreen<'_> {
+impl synth::GreenSource for DiskGreen {
     fn green(
         &self,
         inputs: &weran::GreenInputs,
     ) -> Result<weran::GreenFunctions, synth::GreenSourceError> {
-        cached_green_functions(self.0, inputs).map_err(Into::into)
+        cached_green_functions(&self.0, inputs).map_err(Into::into)
     }
 }
 
@@ -40,7 +41,7 @@ fn write_run(
     cache_dir: &Path,
 ) -> anyhow::Result<(PathBuf, synth::RunBundle)> {
     let b = g
-        .generate_run(k, &DiskGreen(cache_dir), &|| false)
+        .generate_run(k, &DiskGreen(cache_dir.to_path_buf()), &|| false)
         .with_context(|| format!("generating run {}", k + 1))?;
     let (tmp, done) = if tar {
         (
@@ -95,7 +96,7 @@ pub fn synth(a: &SynthArgs) -> anyhow::Result<()> {
         .with_context(|| format!("cannot create {}", a.out.display()))?;
     for k in runs {
         let t = std::time::Instant::now();
-        let (path, b) = write_run(&g, k, &a.out, a.tar, &a.cache_dir)?;
+        let (path, b) = write_run(&g, k, &a.out, a.tar, &a.green.cache_dir)?;
         let summary = serde_json::json!({
             "run": k + 1,
             "bundle": path.display().to_string(),

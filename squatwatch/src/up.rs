@@ -9,6 +9,10 @@
 //! Unless `--no-demo`, the demo campaign (`docs/examples/demo-campaign.json`) is
 //! generated once into `<data>/demo/`, uploaded through the public upload API like any
 //! depot's bundle and ingested by the workers, so a new user sees trips at once.
+//!
+//! Unless `--no-default-model`, a first start (no model in the database) queues the
+//! training of the default detector from `docs/examples/default-model.json`, to be
+//! activated when trained: every trip, the demo's included, is then processed with it.
 
 use std::time::Duration;
 
@@ -41,6 +45,9 @@ pub async fn up(a: UpArgs) -> anyhow::Result<()> {
         )));
     }
 
+    if !a.no_default_model {
+        queue_default_model(&pool).await?;
+    }
     println!("squatwatch is up: http://{addr}  (API browser: http://{addr}/api/docs)");
     if !a.no_demo {
         tokio::spawn(load_demo(addr, a.store.data_dir.clone()));
@@ -102,6 +109,39 @@ async fn load_demo(addr: std::net::SocketAddr, data_dir: std::path::PathBuf) {
         tracing::warn!(error = %e, "cannot write the demo marker");
     }
     tracing::info!("demo campaign loaded");
+}
+
+/// The default model's dataset (`docs/examples/default-model.json`).
+pub const DEFAULT_MODEL_DATASET: &str = include_str!("../../docs/examples/default-model.json");
+
+/// Queues the default model's training when no model exists (a first start).
+async fn queue_default_model(pool: &db::PgPool) -> anyhow::Result<()> {
+    if db::models::any(pool).await? {
+        return Ok(());
+    }
+    let def: detect::dataset::DatasetDef =
+        serde_json::from_str(DEFAULT_MODEL_DATASET).context("docs/examples/default-model.json")?;
+    if let Some(i) = def.issues().first() {
+        anyhow::bail!(
+            "docs/examples/default-model.json: `{}`: {}",
+            i.field,
+            i.reason
+        );
+    }
+    let new = db::models::NewModel {
+        name: def.name.clone(),
+        feature_version: i32::try_from(detect::features::FEATURE_VERSION).unwrap_or(i32::MAX),
+        dataset: serde_json::to_value(&def)?,
+        activate_when_ready: true,
+    };
+    let mut tx = pool.begin().await?;
+    let id = db::models::create(&mut tx, &new).await?;
+    tx.commit().await?;
+    tracing::info!(
+        model = id,
+        "training the default detector model in the background"
+    );
+    Ok(())
 }
 
 fn spawn_worker(url: &str, a: &UpArgs) -> anyhow::Result<Child> {

@@ -211,11 +211,23 @@ fn http_get(addr: &str, path: &str) -> std::io::Result<(u16, String)> {
 /// One request on a fresh connection: (status, body). tus requests carry
 /// `Tus-Resumable`; for `HEAD` the body is the response's header block.
 fn http(addr: &str, method: &str, path: &str) -> std::io::Result<(u16, String)> {
+    http_with(addr, method, path, "", "")
+}
+
+/// A request with extra header lines (each ending in CRLF) and a body.
+fn http_with(
+    addr: &str,
+    method: &str,
+    path: &str,
+    headers: &str,
+    body: &str,
+) -> std::io::Result<(u16, String)> {
     let mut s = TcpStream::connect(addr)?;
     s.set_read_timeout(Some(Duration::from_secs(10)))?;
     write!(
         s,
-        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nTus-Resumable: 1.0.0\r\nConnection: close\r\n\r\n"
+        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nTus-Resumable: 1.0.0\r\nConnection: close\r\n{headers}Content-Length: {}\r\n\r\n{body}",
+        body.len()
     )?;
     let mut bytes = Vec::new();
     s.read_to_end(&mut bytes)?;
@@ -248,7 +260,14 @@ async fn up_starts_the_whole_system_on_its_embedded_defaults_and_stops_cleanly()
         .arg("up")
         .arg("--data-dir")
         .arg(data.path())
-        .args(["--bind", &addr, "--workers", "2", "--no-demo"])
+        .args([
+            "--bind",
+            &addr,
+            "--workers",
+            "2",
+            "--no-demo",
+            "--no-default-model",
+        ])
         .env_remove("DATABASE_URL")
         .env("SQUATWATCH_LOG", "warn")
         .stdout(Stdio::piped())
@@ -435,6 +454,43 @@ async fn up_loads_the_demo_campaign_on_the_first_start_and_not_again() {
         }
     })
     .await;
+    // The default model (docs/examples/default-model.json) trains in the background,
+    // activates itself, and every demo trip is processed with it.
+    let started = Instant::now();
+    let a = addr.clone();
+    wait_until(
+        "the default model active",
+        Duration::from_secs(1200),
+        || {
+            let a = a.clone();
+            async move {
+                let v = get_json(&a, "/api/v1/models");
+                let m = &v["models"][0];
+                assert_ne!(m["state"], "failed", "{v}");
+                m["state"] == "active"
+            }
+        },
+    )
+    .await;
+    eprintln!(
+        "default model active {:.1} s later",
+        started.elapsed().as_secs_f64()
+    );
+    let models = get_json(&addr, "/api/v1/models")["models"].clone();
+    assert_eq!(models.as_array().map(Vec::len), Some(1), "{models}");
+    assert_eq!(models[0]["name"], "default");
+    let model = models[0]["id"].clone();
+    for t in trips(&addr) {
+        let path = format!("/api/v1/trips/{}/detections", t["id"]);
+        let a = addr.clone();
+        wait_until("a demo trip processed", Duration::from_secs(300), || {
+            let (a, path) = (a.clone(), path.clone());
+            async move { get_json(&a, &path)["processing"]["state"] == "processed" }
+        })
+        .await;
+        let v = get_json(&addr, &path);
+        assert_eq!(v["processing"]["model_id"], model, "{v}");
+    }
     stop(up).await;
 
     let up = start_up(data.path(), &addr);
@@ -446,6 +502,12 @@ async fn up_loads_the_demo_campaign_on_the_first_start_and_not_again() {
     .await;
     tokio::time::sleep(Duration::from_secs(3)).await;
     assert_eq!(trips(&addr).len(), runs, "a second start made new trips");
+    let models = get_json(&addr, "/api/v1/models")["models"].clone();
+    assert_eq!(
+        models.as_array().map(Vec::len),
+        Some(1),
+        "a second default model: {models}"
+    );
     stop(up).await;
 }
 
@@ -503,6 +565,7 @@ async fn the_upload_cli_killed_mid_file_resumes_where_it_stopped() {
             .args(["--bind", &addr, "--workers", "1"])
             .env_remove("DATABASE_URL")
             .env("SQUATWATCH_NO_DEMO", "true")
+            .env("SQUATWATCH_NO_DEFAULT_MODEL", "true")
             .env("SQUATWATCH_LOG", "warn")
             .stdout(Stdio::null())
             .stdin(Stdio::null())
@@ -603,5 +666,302 @@ async fn the_upload_cli_killed_mid_file_resumes_where_it_stopped() {
         },
     )
     .await;
+    stop(up).await;
+}
+
+/// A small labelled campaign for the detection tests: three deep squats placed by hand,
+/// random ones, a joint and welds, run twice (both directions, both orientations).
+fn detection_campaign() -> serde_json::Value {
+    json!({
+        "format": "squatwatch-campaign/1", "name": "e2e-detect", "seed": 4242,
+        "line": "7001", "start_km": 20.0, "length_m": 900,
+        "contact": "hertz", "lateral_channels": false,
+        "track_sections": [{"start_m": 0, "pad_stiffness_mn_per_m": 400, "sleeper_spacing_m": 0.6}],
+        "squats": [
+            {"id": "S1", "position_m": 150.0, "rail": "right", "depth_mm": 1.3, "length_mm": 50, "width_mm": 40},
+            {"id": "S2", "position_m": 420.0, "rail": "left", "depth_mm": 1.2, "length_mm": 45, "width_mm": 35},
+            {"id": "S3", "position_m": 700.0, "rail": "right", "depth_mm": 1.4, "length_mm": 55, "width_mm": 45}
+        ],
+        "random_squats": {"count": 10, "depth_mm": [0.3, 1.2], "length_mm": [20, 60], "min_spacing_m": 30},
+        "joints": [{"id": "J1", "position_m": 560.0}],
+        "welds": [
+            {"id": "W1", "position_m": 300.0, "rail": "left", "height_mm": 0.2, "length_mm": 40},
+            {"id": "W2", "position_m": 800.0, "rail": "right", "height_mm": 0.25, "length_mm": 50}
+        ],
+        "runs": [
+            {"recorded_at": "2026-05-01T08:00:00Z", "travel": "increasing", "orientation": "forward", "cruise_speed_kmh": 80},
+            {"recorded_at": "2026-05-02T08:00:00Z", "travel": "decreasing", "orientation": "reverse", "cruise_speed_kmh": 110}
+        ]
+    })
+}
+
+fn json_of(
+    addr: &str,
+    method: &str,
+    path: &str,
+    body: &serde_json::Value,
+) -> (u16, serde_json::Value) {
+    let text = body.to_string();
+    let (status, out) = http_with(
+        addr,
+        method,
+        path,
+        "Content-Type: application/json\r\n",
+        if body.is_null() { "" } else { &text },
+    )
+    .expect("request");
+    (
+        status,
+        serde_json::from_str(&out).unwrap_or(serde_json::Value::String(out)),
+    )
+}
+
+fn get_json(addr: &str, path: &str) -> serde_json::Value {
+    json_of(addr, "GET", path, &serde_json::Value::Null).1
+}
+
+/// Truths: the campaign's ground truth (where its deep squats are), the API's own
+/// contract (CSV rows = JSON detections, problem+json naming the field), and
+/// determinism (the same model on the same trip gives the same detections). A campaign
+/// is uploaded, trained on, processed and mapped end to end by real worker processes;
+/// reprocessing keeps the old detections until the new ones replace them whole.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_campaign_is_uploaded_trained_on_processed_and_its_detections_served() {
+    let data = DataDir::new();
+    let addr = format!("127.0.0.1:{}", free_port());
+    let up = Proc(
+        Command::new(BIN)
+            .arg("up")
+            .arg("--data-dir")
+            .arg(data.path().join("data"))
+            .args([
+                "--bind",
+                &addr,
+                "--workers",
+                "2",
+                "--no-demo",
+                "--no-default-model",
+            ])
+            .env_remove("DATABASE_URL")
+            .env("SQUATWATCH_LOG", "warn")
+            .stdout(Stdio::null())
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("spawn up"),
+    );
+    let campaign = detection_campaign();
+    let cfile = data.path().join("campaign.json");
+    std::fs::write(&cfile, campaign.to_string()).expect("campaign");
+    let bundles = data.path().join("bundles");
+    let status = Command::new(BIN)
+        .arg("synth")
+        .arg(&cfile)
+        .arg("--out")
+        .arg(&bundles)
+        .arg("--cache-dir")
+        .arg(data.path().join("green"))
+        .env("SQUATWATCH_LOG", "warn")
+        .status()
+        .expect("synth");
+    assert!(status.success());
+    let a = addr.clone();
+    wait_until("readyz", Duration::from_secs(120), || {
+        let a = a.clone();
+        async move { http_get(&a, "/readyz").is_ok_and(|(s, _)| s == 200) }
+    })
+    .await;
+    // Before any model: nothing requested, and processing on demand needs a model.
+    let mut dirs: Vec<_> = std::fs::read_dir(&bundles)
+        .expect("bundles")
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    dirs.sort();
+    assert_eq!(dirs.len(), 2);
+    for d in &dirs {
+        let st = Command::new(BIN)
+            .arg("upload")
+            .arg(d)
+            .args(["--server", &format!("http://{addr}")])
+            .arg("--state-dir")
+            .arg(data.path().join("upload-state"))
+            .env("SQUATWATCH_LOG", "warn")
+            .status()
+            .expect("upload");
+        assert!(st.success(), "upload {}", d.display());
+    }
+    let list = trips(&addr);
+    assert_eq!(list.len(), 2);
+    let ids: Vec<i64> = list.iter().map(|t| t["id"].as_i64().expect("id")).collect();
+    let t0 = ids[0];
+    let v = get_json(&addr, &format!("/api/v1/trips/{t0}/detections"));
+    assert_eq!(v["processing"]["state"], "not_requested", "{v}");
+    let (s, v) = json_of(
+        &addr,
+        "POST",
+        &format!("/api/v1/trips/{t0}/process"),
+        &json!({}),
+    );
+    assert_eq!(s, 409, "{v}");
+
+    // Bad datasets: 422 naming the field, nothing created.
+    let bad = [
+        (
+            json!({"format": "squatwatch-dataset/1", "name": "x"}),
+            "body.dataset.trips",
+        ),
+        (
+            json!({"format": "squatwatch-dataset/1", "name": "x", "trips": [t0, 999_999]}),
+            "body.dataset.trips[1]",
+        ),
+        (
+            json!({"format": "squatwatch-dataset/1", "name": "x", "campaigns": [{"format": "squatwatch-campaign/1", "length_m": -5}]}),
+            "body.dataset.campaigns[0]",
+        ),
+        (
+            json!({"format": "squatwatch-dataset/2", "name": "x", "trips": [t0]}),
+            "body.dataset.format",
+        ),
+    ];
+    for (dataset, field) in bad {
+        let (s, v) = json_of(
+            &addr,
+            "POST",
+            "/api/v1/models",
+            &json!({"dataset": dataset}),
+        );
+        assert_eq!(s, 422, "{v}");
+        let named = v["errors"]
+            .as_array()
+            .is_some_and(|e| e.iter().any(|i| i["location"] == field));
+        assert!(named, "{field} not named: {v}");
+    }
+    assert_eq!(get_json(&addr, "/api/v1/models")["models"], json!([]));
+    let (s, v) = json_of(
+        &addr,
+        "POST",
+        "/api/v1/models/77/activate",
+        &serde_json::Value::Null,
+    );
+    assert_eq!(s, 404, "{v}");
+
+    // Train on both trips.
+    let (s, m) = json_of(
+        &addr,
+        "POST",
+        "/api/v1/models",
+        &json!({"dataset": {"format": "squatwatch-dataset/1", "name": "e2e", "trips": ids}}),
+    );
+    assert_eq!(s, 202, "{m}");
+    let model = m["id"].as_i64().expect("model id");
+    let (s, v) = json_of(
+        &addr,
+        "POST",
+        &format!("/api/v1/models/{model}/activate"),
+        &serde_json::Value::Null,
+    );
+    let state = get_json(&addr, &format!("/api/v1/models/{model}"))["state"].clone();
+    if state == "training" {
+        assert_eq!(s, 409, "activating a model in training: {v}");
+    }
+    let a = addr.clone();
+    wait_until("the model trained", Duration::from_secs(600), || {
+        let a = a.clone();
+        async move {
+            let st = get_json(&a, &format!("/api/v1/models/{model}"))["state"].clone();
+            assert_ne!(st, "failed", "training failed");
+            st == "ready" || st == "active"
+        }
+    })
+    .await;
+    let m = get_json(&addr, &format!("/api/v1/models/{model}"));
+    assert!(
+        m["provenance"]["patches_per_class"]["squat"].as_u64() > Some(0),
+        "{m}"
+    );
+    assert!(m["report"]["threshold"].as_f64().is_some(), "{m}");
+    eprintln!("model {model}: provenance {}", m["provenance"]);
+    let (s, v) = json_of(
+        &addr,
+        "POST",
+        &format!("/api/v1/models/{model}/activate"),
+        &serde_json::Value::Null,
+    );
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["trips_queued"], 2, "{v}");
+    let processed = |a: String, t: i64| async move {
+        let v = get_json(&a, &format!("/api/v1/trips/{t}/detections"));
+        assert_ne!(v["processing"]["state"], "failed", "{v}");
+        v["processing"]["state"] == "processed"
+    };
+    for &t in &ids {
+        wait_until("the trip processed", Duration::from_secs(300), || {
+            processed(addr.clone(), t)
+        })
+        .await;
+    }
+
+    // Every deep squat placed by hand is found on its rail, on every trip.
+    let start_km = campaign["start_km"].as_f64().expect("km");
+    for &t in &ids {
+        let v = get_json(&addr, &format!("/api/v1/trips/{t}/detections"));
+        let dets = v["detections"].as_array().expect("detections");
+        eprintln!(
+            "trip {t}: {} detections, {}",
+            dets.len(),
+            v["processing"]["summary"]
+        );
+        for sq in campaign["squats"].as_array().expect("squats") {
+            let km = start_km + sq["position_m"].as_f64().expect("pos") / 1000.0;
+            let found = dets.iter().any(|d| {
+                d["kind"] == "squat"
+                    && d["rail"] == sq["rail"]
+                    && (d["km"].as_f64().unwrap_or(0.0) - km).abs() <= 0.0005
+                    && d["model_id"] == model
+            });
+            assert!(found, "trip {t}: squat {} not detected: {dets:?}", sq["id"]);
+        }
+        let (s, csv) = http_with(
+            &addr,
+            "GET",
+            &format!("/api/v1/trips/{t}/detections"),
+            "Accept: text/csv\r\n",
+            "",
+        )
+        .expect("csv");
+        assert_eq!(s, 200);
+        let mut lines = csv.lines();
+        assert_eq!(
+            lines.next(),
+            Some(
+                "trip_id,channel,t_s,line,track,km,rail,kind,probability,peak_aba_m_per_s2,site_id"
+            )
+        );
+        assert_eq!(lines.count(), dets.len());
+    }
+
+    // Reprocessing: the old detections stay until the new ones replace them whole.
+    let before = get_json(&addr, &format!("/api/v1/trips/{t0}/detections"))["detections"].clone();
+    let (s, v) = json_of(
+        &addr,
+        "POST",
+        &format!("/api/v1/trips/{t0}/process"),
+        &json!({"model_id": model}),
+    );
+    assert_eq!(s, 202, "{v}");
+    let mid = get_json(&addr, &format!("/api/v1/trips/{t0}/detections"));
+    if mid["processing"]["state"] != "processed" {
+        assert_eq!(
+            mid["detections"], before,
+            "detections changed before the commit"
+        );
+    }
+    wait_until("the trip reprocessed", Duration::from_secs(300), || {
+        processed(addr.clone(), t0)
+    })
+    .await;
+    let after = get_json(&addr, &format!("/api/v1/trips/{t0}/detections"))["detections"].clone();
+    assert_eq!(after, before, "the same model on the same trip");
     stop(up).await;
 }

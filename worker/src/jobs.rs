@@ -11,9 +11,10 @@ use serde_json::Value;
 
 use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler, Registry};
 
-pub fn register_all(r: &mut Registry) {
+pub fn register_all(r: &mut Registry, green: Arc<dyn synth::GreenSource + Send + Sync>) {
     r.register("noop", Noop).register("sleep", Sleep);
     crate::ingest::register(r);
+    crate::detection::register(r, green);
 }
 
 /// Does nothing: for queue tests and the throughput benchmark.

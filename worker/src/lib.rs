@@ -10,6 +10,7 @@
 //! `UPDATE` for all the completions that queued up while the previous one ran, as in
 //! River); jobs with results complete in the transaction that writes them.
 
+pub mod detection;
 pub mod ingest;
 pub mod jobs;
 
@@ -127,9 +128,16 @@ impl Registry {
         self
     }
     /// Every job kind of the product.
+    /// Every job kind; campaigns computing their Green's functions in process.
     pub fn standard() -> Self {
+        Self::standard_with_green(Arc::new(synth::ComputeGreen))
+    }
+
+    /// Every job kind; campaigns taking their Green's functions from `green` (e.g. an
+    /// on-disk cache).
+    pub fn standard_with_green(green: Arc<dyn synth::GreenSource + Send + Sync>) -> Self {
         let mut r = Registry::default();
-        jobs::register_all(&mut r);
+        jobs::register_all(&mut r, green);
         r
     }
 }

@@ -50,7 +50,7 @@ pub enum Severity {
 }
 
 /// One known defect, SI units.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Defect {
     /// Unique id within the file.
     pub id: String,

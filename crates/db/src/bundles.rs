@@ -34,6 +34,7 @@ use sqlx::{PgConnection, PgExecutor, PgPool};
 use uuid::Uuid;
 
 use crate::DbError;
+use crate::detections;
 use crate::queue::{self, NewJob};
 use crate::trips::{self, NewTrip};
 
@@ -631,7 +632,10 @@ pub async fn record_verdict(
                     trip_id,
                 };
                 finish(tx, bundle_id, accepted).await?;
-                json!({ "state": "accepted", "trip_id": trip_id })
+                // Trip processing hooks in here: the new trip is queued with the
+                // active model in the transaction that accepts it.
+                let process_job = detections::request_with_active(tx, trip_id).await?;
+                json!({ "state": "accepted", "trip_id": trip_id, "process_job_id": process_job })
             }
             None => {
                 // A concurrent identical bundle committed first.

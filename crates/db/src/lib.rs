@@ -5,12 +5,16 @@
 //! - [`queue`] is the job queue;
 //! - [`uploads`] holds tus uploads and their parts; [`bundles`] a bundle's states and
 //!   transitions; [`trips`] writes trips; [`catalog`] lists them;
+//! - [`models`] holds a detector model's states and transitions; [`detections`] a
+//!   trip's processing requests and its detections, replaced as a whole;
 //! - [`embedded`] starts a private PostgreSQL cluster when no `DATABASE_URL` is given;
 //! - [`testing`] gives each test a fresh database on a real server.
 
 pub mod bundles;
 pub mod catalog;
+pub mod detections;
 pub mod embedded;
+pub mod models;
 pub mod queue;
 pub mod testing;
 pub mod trips;

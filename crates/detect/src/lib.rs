@@ -11,6 +11,10 @@
 //!   over known defects.
 //! - [`channel`]: one channel's labelled patches, detections, and the fusion of the
 //!   two axles of a rail.
+//! - [`dataset`]: labelled patches of many trips as training columns, with the groups
+//!   of the cross-validation.
+//! - [`detector`]: the deployable artefact (model and settings) and a trip processed
+//!   in windows of bounded size.
 //! - [`evaluate`]: the evaluation protocol: hit rates per severity and speed band,
 //!   confusion, false alarms per channel-km.
 //! - [`lbfgs`]: the optimiser, limited-memory BFGS with a strong-Wolfe line search.
@@ -21,6 +25,8 @@
 
 pub mod candidates;
 pub mod channel;
+pub mod dataset;
+pub mod detector;
 pub mod evaluate;
 pub mod features;
 pub mod layout;

@@ -1,0 +1,229 @@
+//! A trip's processing and its detections (`migrations/0008_detection.sql`).
+//!
+//! * [`request`] queues a `process_trip` job and makes it the one whose result counts
+//!   (`trip_processing.job_id`); an older job still running then commits nothing.
+//! * [`commit`] runs in the job's completion transaction and replaces the trip's
+//!   detections as a whole: a crash before it leaves the previous ones.
+//! * A job that ends without its commit (discarded, cancelled) records the failure on
+//!   the request (trigger `detection_job_ended`).
+
+use chrono::{DateTime, Utc};
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+use sqlx::{PgConnection, PgExecutor};
+
+use crate::DbError;
+use crate::queue::{self, NewJob};
+
+/// Job kind that processes a trip.
+pub const PROCESS_KIND: &str = "process_trip";
+/// Attempts of a processing job (faults of the stores retry).
+pub const PROCESS_MAX_ATTEMPTS: i32 = 5;
+
+/// The arguments of a `process_trip` job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessJob {
+    pub trip_id: i64,
+    pub model_id: i64,
+}
+
+/// Queues the processing of `trip_id` with `model_id`; returns the job id.
+pub async fn request(tx: &mut PgConnection, trip_id: i64, model_id: i64) -> Result<i64, DbError> {
+    let job = NewJob::new(PROCESS_KIND, json!(ProcessJob { trip_id, model_id }))
+        .unique_key(format!("{PROCESS_KIND}:{trip_id}:{model_id}"))
+        .max_attempts(PROCESS_MAX_ATTEMPTS);
+    let job_id = queue::enqueue(tx, &job).await?;
+    sqlx::query(
+        "INSERT INTO trip_processing (trip_id, job_id, requested_model_id)
+         VALUES ($1, $2, $3)
+         ON CONFLICT (trip_id) DO UPDATE
+            SET job_id = EXCLUDED.job_id, requested_model_id = EXCLUDED.requested_model_id,
+                requested_at = now(), failure = NULL",
+    )
+    .bind(trip_id)
+    .bind(job_id)
+    .bind(model_id)
+    .execute(&mut *tx)
+    .await?;
+    Ok(job_id)
+}
+
+/// Queues every trip's processing with `model_id`; returns how many.
+pub async fn request_all(tx: &mut PgConnection, model_id: i64) -> Result<u64, DbError> {
+    let trips: Vec<(i64,)> = sqlx::query_as("SELECT id FROM trip ORDER BY id")
+        .fetch_all(&mut *tx)
+        .await?;
+    for &(trip_id,) in &trips {
+        request(tx, trip_id, model_id).await?;
+    }
+    Ok(trips.len() as u64)
+}
+
+/// Queues a new trip's processing with the active model, if there is one (in the
+/// transaction that accepts the trip).
+pub async fn request_with_active(
+    tx: &mut PgConnection,
+    trip_id: i64,
+) -> Result<Option<i64>, DbError> {
+    // Shared with other new trips, exclusive with an activation: a trip accepted while
+    // a model is activated is either seen by the activation's reprocessing or sees the
+    // new model here.
+    sqlx::query("SELECT pg_advisory_xact_lock_shared($1)")
+        .bind(crate::models::ACTIVATION_LOCK)
+        .execute(&mut *tx)
+        .await?;
+    match crate::models::active(&mut *tx).await? {
+        Some(model_id) => Ok(Some(request(tx, trip_id, model_id).await?)),
+        None => Ok(None),
+    }
+}
+
+/// A detection, SI.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow, Serialize)]
+pub struct Detection {
+    pub channel: i32,
+    pub t_s: f64,
+    pub line: String,
+    pub track: Option<String>,
+    pub chainage_m: f64,
+    /// `left` or `right`.
+    pub rail: String,
+    /// `squat`, `insulated_joint` or `weld`.
+    pub kind: String,
+    pub probability: f64,
+    pub defect_score: f64,
+    pub peak_aba_m_per_s2: f64,
+    pub speed_m_s: f64,
+    pub confirmed: bool,
+}
+
+/// A processing's result.
+#[derive(Debug, Clone)]
+pub struct Processed {
+    pub model_id: i64,
+    /// Counts, coverage, timings.
+    pub summary: Value,
+    pub detections: Vec<Detection>,
+}
+
+/// Replaces the trip's detections with `p`'s, in the completion transaction of job
+/// `job_id`; returns the job's result summary. A job superseded by a newer request
+/// changes nothing.
+pub async fn commit(
+    tx: &mut PgConnection,
+    trip_id: i64,
+    job_id: i64,
+    p: &Processed,
+) -> Result<Value, DbError> {
+    let current: Option<(i64,)> =
+        sqlx::query_as("SELECT job_id FROM trip_processing WHERE trip_id = $1 FOR UPDATE")
+            .bind(trip_id)
+            .fetch_optional(&mut *tx)
+            .await?;
+    if current.map(|(j,)| j) != Some(job_id) {
+        return Ok(json!({ "state": "superseded" }));
+    }
+    sqlx::query("DELETE FROM trip_detection WHERE trip_id = $1")
+        .bind(trip_id)
+        .execute(&mut *tx)
+        .await?;
+    // One statement per 5 000 rows (arrays bound as parameters).
+    for (k, chunk) in p.detections.chunks(5000).enumerate() {
+        let seq0 = i32::try_from(k * 5000).unwrap_or(i32::MAX);
+        let col = |f: &dyn Fn(&Detection) -> f64| chunk.iter().map(f).collect::<Vec<f64>>();
+        sqlx::query(
+            "INSERT INTO trip_detection (trip_id, seq, model_id, channel, t_s, line, track,
+                                         chainage_m, rail, kind, probability, defect_score,
+                                         peak_aba_m_per_s2, speed_m_s, confirmed)
+             SELECT $1, $2 + d.o::int - 1, $3, d.channel, d.t_s, d.line, d.track, d.chainage_m,
+                    d.rail, d.kind, d.probability, d.defect_score, d.peak, d.speed, d.confirmed
+               FROM unnest($4::int[], $5::float8[], $6::text[], $7::text[], $8::float8[],
+                           $9::text[], $10::text[], $11::float8[], $12::float8[],
+                           $13::float8[], $14::float8[], $15::bool[])
+                    WITH ORDINALITY AS d(channel, t_s, line, track, chainage_m, rail, kind,
+                                         probability, defect_score, peak, speed, confirmed, o)",
+        )
+        .bind(trip_id)
+        .bind(seq0)
+        .bind(p.model_id)
+        .bind(chunk.iter().map(|d| d.channel).collect::<Vec<_>>())
+        .bind(col(&|d| d.t_s))
+        .bind(chunk.iter().map(|d| d.line.clone()).collect::<Vec<_>>())
+        .bind(chunk.iter().map(|d| d.track.clone()).collect::<Vec<_>>())
+        .bind(col(&|d| d.chainage_m))
+        .bind(chunk.iter().map(|d| d.rail.clone()).collect::<Vec<_>>())
+        .bind(chunk.iter().map(|d| d.kind.clone()).collect::<Vec<_>>())
+        .bind(col(&|d| d.probability))
+        .bind(col(&|d| d.defect_score))
+        .bind(col(&|d| d.peak_aba_m_per_s2))
+        .bind(col(&|d| d.speed_m_s))
+        .bind(chunk.iter().map(|d| d.confirmed).collect::<Vec<_>>())
+        .execute(&mut *tx)
+        .await?;
+    }
+    sqlx::query(
+        "UPDATE trip_processing
+            SET model_id = $2, processed_at = now(), summary = $3, failure = NULL
+          WHERE trip_id = $1",
+    )
+    .bind(trip_id)
+    .bind(p.model_id)
+    .bind(crate::storable_json(&p.summary).as_ref())
+    .execute(&mut *tx)
+    .await?;
+    Ok(json!({ "state": "processed", "detections": p.detections.len() }))
+}
+
+/// A trip's processing as stored.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow, Serialize)]
+pub struct ProcessingRecord {
+    pub trip_id: i64,
+    pub job_id: i64,
+    pub requested_model_id: i64,
+    pub requested_at: DateTime<Utc>,
+    pub failure: Option<String>,
+    pub model_id: Option<i64>,
+    pub processed_at: Option<DateTime<Utc>>,
+    pub summary: Option<Value>,
+}
+
+pub async fn processing(
+    conn: impl PgExecutor<'_>,
+    trip_id: i64,
+) -> Result<Option<ProcessingRecord>, DbError> {
+    Ok(sqlx::query_as::<_, ProcessingRecord>(
+        "SELECT trip_id, job_id, requested_model_id, requested_at, failure, model_id,
+                processed_at, summary
+           FROM trip_processing WHERE trip_id = $1",
+    )
+    .bind(trip_id)
+    .fetch_optional(conn)
+    .await?)
+}
+
+/// A stored detection, SI.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow, Serialize)]
+pub struct DetectionRecord {
+    pub trip_id: i64,
+    pub seq: i32,
+    pub model_id: i64,
+    #[sqlx(flatten)]
+    #[serde(flatten)]
+    pub detection: Detection,
+}
+
+/// A trip's detections, in time order.
+pub async fn list(
+    conn: impl PgExecutor<'_>,
+    trip_id: i64,
+) -> Result<Vec<DetectionRecord>, DbError> {
+    Ok(sqlx::query_as::<_, DetectionRecord>(
+        "SELECT trip_id, seq, model_id, channel, t_s, line, track, chainage_m, rail, kind,
+                probability, defect_score, peak_aba_m_per_s2, speed_m_s, confirmed
+           FROM trip_detection WHERE trip_id = $1 ORDER BY seq",
+    )
+    .bind(trip_id)
+    .fetch_all(conn)
+    .await?)
+}

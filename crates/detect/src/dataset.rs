@@ -1,0 +1,382 @@
+//! Labelled patches of many trips gathered into the columns [`train::train`] reads,
+//! with the groups of its cross-validation.
+//!
+//! **Groups.** The passages of one physical defect stay in one fold, whichever trip
+//! they come from: a defect's group is its line, rail and chainage rounded to the
+//! metre, so two runs over the same squat (or two campaigns on one line) share it.
+//! `none` rows are grouped by trip and 100 m of chainage: neighbouring candidates on
+//! plain track are alike (the same roughness passed by both axles).
+//!
+//! [`train::train`]: crate::train::train
+
+use bundle::Defect;
+use serde::{Deserialize, Serialize};
+
+use crate::candidates::{Screen, ScreenParams};
+use crate::channel::{ChannelParams, PeakFloors, labelled_patches};
+use crate::evaluate::defect_free_km_by_band;
+use crate::features::{FeatureDef, PatchExtractor};
+use crate::layout::TripLayout;
+use crate::train::{Dataset, TrainParams, mix};
+use crate::{Class, DetectError};
+
+/// Stretch of plain track whose `none` rows form one group, m.
+const NONE_GROUP_M: f64 = 100.0;
+
+/// Row-major labelled patches of any number of trips.
+#[derive(Debug, Clone, Default)]
+pub struct TrainingSet {
+    features: Vec<f32>,
+    labels: Vec<Class>,
+    groups: Vec<u64>,
+    peaks_m_per_s2: Vec<f32>,
+    none_channel_km: f64,
+}
+
+/// A 64-bit FNV-1a hash of `bytes`, then mixed: stable across builds and platforms.
+fn stable_hash(parts: &[&[u8]]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for p in parts {
+        for &b in *p {
+            h ^= u64::from(b);
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+        // A separator, so ("ab", "c") and ("a", "bc") differ.
+        h ^= 0xff;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    mix(h)
+}
+
+/// The group of a known defect's passages (module docs).
+pub fn defect_group(d: &Defect) -> u64 {
+    #[allow(clippy::cast_possible_truncation)]
+    let metre = d.chainage_m.round() as i64;
+    stable_hash(&[
+        b"defect",
+        d.line.as_bytes(),
+        &[d.rail as u8],
+        &metre.to_le_bytes(),
+    ])
+}
+
+/// The group of a `none` row of trip `trip` at `chainage_m` on `line`.
+pub fn plain_track_group(trip: u64, line: &str, chainage_m: f64) -> u64 {
+    #[allow(clippy::cast_possible_truncation)]
+    let stretch = (chainage_m / NONE_GROUP_M).floor() as i64;
+    stable_hash(&[
+        b"none",
+        &trip.to_le_bytes(),
+        line.as_bytes(),
+        &stretch.to_le_bytes(),
+    ])
+}
+
+impl TrainingSet {
+    /// An empty set.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds the labelled patches of channel `channel` of trip `trip` (any number
+    /// unique to the trip within this set), whose samples are all of `x`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_channel(
+        &mut self,
+        trip: u64,
+        layout: &TripLayout,
+        channel: usize,
+        x: &[f32],
+        defects: &[Defect],
+        screen: &Screen,
+        extractor: &PatchExtractor,
+        params: &ChannelParams,
+    ) -> Result<(), DetectError> {
+        self.none_channel_km +=
+            defect_free_km_by_band(layout, channel, defects, params.exclusion_radius_m)
+                .values()
+                .sum::<f64>();
+        for p in labelled_patches(layout, channel, x, defects, screen, extractor, params)? {
+            let group = match p.defect {
+                Some(d) => defect_group(&defects[d]),
+                None => plain_track_group(trip, &p.place.line, p.place.chainage_m),
+            };
+            self.features.extend_from_slice(&p.features);
+            self.labels.push(p.class);
+            self.groups.push(group);
+            self.peaks_m_per_s2.push(p.peak_m_per_s2);
+        }
+        Ok(())
+    }
+
+    /// Rows per class, in [`Class::ALL`] order.
+    pub fn rows_per_class(&self) -> [usize; Class::COUNT] {
+        let mut n = [0; Class::COUNT];
+        for c in &self.labels {
+            n[c.index()] += 1;
+        }
+        n
+    }
+
+    /// Channel-km of defect-free track screened for `none` rows.
+    pub fn none_channel_km(&self) -> f64 {
+        self.none_channel_km
+    }
+
+    /// The set as [`train::train`](crate::train::train) reads it.
+    pub fn dataset(&self) -> Dataset<'_> {
+        Dataset {
+            feature: FeatureDef::CURRENT,
+            features: &self.features,
+            labels: &self.labels,
+            groups: &self.groups,
+            peaks_m_per_s2: &self.peaks_m_per_s2,
+            none_channel_km: self.none_channel_km,
+        }
+    }
+}
+
+/// Format tag of a dataset definition.
+pub const DATASET_FORMAT: &str = "squatwatch-dataset/1";
+
+/// What a model is trained on (`docs/detection.md`, "Datasets"): uploaded trips that
+/// carry ground truth, and synthetic campaigns generated inside the training job, so a
+/// model is reproducible from its definition.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetDef {
+    /// Must be [`DATASET_FORMAT`].
+    pub format: String,
+    /// The model's name.
+    pub name: String,
+    /// Ids of uploaded trips whose `defects.csv` labels their passages.
+    #[serde(default)]
+    pub trips: Vec<i64>,
+    /// `synth` campaigns; every run of each is generated and labelled.
+    #[serde(default)]
+    pub campaigns: Vec<synth::Campaign>,
+    /// The post-filter's peak floors (default: 40 m/s² for squats, 20 for joints and
+    /// welds).
+    #[serde(default)]
+    pub floors: PeakFloors,
+    /// The false-alarm budget the threshold is set for, per channel-km.
+    #[serde(default = "default_false_alarm_budget")]
+    pub max_false_alarms_per_channel_km: f64,
+}
+
+fn default_false_alarm_budget() -> f64 {
+    TrainParams::default().max_false_alarms_per_channel_km
+}
+
+/// Most trips one dataset may name.
+pub const MAX_DATASET_TRIPS: usize = 1000;
+/// Most campaigns one dataset may hold.
+pub const MAX_DATASET_CAMPAIGNS: usize = 16;
+
+/// One thing wrong with a dataset definition.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct DatasetIssue {
+    /// The JSON path of the field, e.g. `campaigns[1]`.
+    pub field: String,
+    /// What is wrong.
+    pub reason: String,
+}
+
+impl DatasetDef {
+    /// Every finding of a definition on its own (whether its trips exist and carry
+    /// ground truth is the caller's to check).
+    pub fn issues(&self) -> Vec<DatasetIssue> {
+        let mut out = Vec::new();
+        let mut bad = |field: String, reason: String| out.push(DatasetIssue { field, reason });
+        if self.format != DATASET_FORMAT {
+            bad(
+                "format".into(),
+                format!("must be `{DATASET_FORMAT}`, got `{}`", self.format),
+            );
+        }
+        if self.name.trim().is_empty() || self.name.chars().count() > 100 {
+            bad("name".into(), "must be 1 to 100 characters".into());
+        } else if self.name.chars().any(char::is_control) {
+            bad("name".into(), "must not contain control characters".into());
+        }
+        if self.trips.is_empty() && self.campaigns.is_empty() {
+            bad(
+                "trips".into(),
+                "the dataset is empty: name trips or campaigns".into(),
+            );
+        }
+        if self.trips.len() > MAX_DATASET_TRIPS {
+            bad(
+                "trips".into(),
+                format!(
+                    "at most {MAX_DATASET_TRIPS} trips, got {}",
+                    self.trips.len()
+                ),
+            );
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        for (i, t) in self.trips.iter().enumerate() {
+            if !seen.insert(t) {
+                bad(format!("trips[{i}]"), format!("trip {t} is named twice"));
+            }
+        }
+        if self.campaigns.len() > MAX_DATASET_CAMPAIGNS {
+            bad(
+                "campaigns".into(),
+                format!(
+                    "at most {MAX_DATASET_CAMPAIGNS} campaigns, got {}",
+                    self.campaigns.len()
+                ),
+            );
+        }
+        for (i, c) in self.campaigns.iter().enumerate() {
+            if let Err(e) = synth::Generator::new(c.clone()) {
+                bad(format!("campaigns[{i}]"), e.to_string());
+            } else if !campaign_has_defects(c) {
+                bad(
+                    format!("campaigns[{i}]"),
+                    "has no squats, joints or welds: nothing to learn a defect from".into(),
+                );
+            }
+        }
+        if let Err(e) = self.floors.validate() {
+            bad("floors".into(), e.to_string());
+        }
+        let fa = self.max_false_alarms_per_channel_km;
+        if !(fa.is_finite() && fa >= 0.0) {
+            bad(
+                "max_false_alarms_per_channel_km".into(),
+                format!("must be finite and >= 0, got {fa}"),
+            );
+        }
+        out
+    }
+
+    /// Training settings of this definition: the defaults with its budget and floors.
+    pub fn train_params(&self) -> TrainParams {
+        TrainParams {
+            floors: self.floors,
+            max_false_alarms_per_channel_km: self.max_false_alarms_per_channel_km,
+            ..TrainParams::default()
+        }
+    }
+
+    /// Channel settings of this definition: the defaults with its floors.
+    pub fn channel_params(&self) -> ChannelParams {
+        ChannelParams {
+            floors: self.floors,
+            ..ChannelParams::default()
+        }
+    }
+}
+
+fn campaign_has_defects(c: &synth::Campaign) -> bool {
+    !c.squats.is_empty()
+        || c.random_squats.as_ref().is_some_and(|r| r.count > 0)
+        || !c.joints.is_empty()
+        || !c.welds.is_empty()
+}
+
+/// A trip as the detector reads it: parsed ground truth and layout, and every channel.
+#[derive(Debug, Clone)]
+pub struct LabelledTrip {
+    /// Geometry.
+    pub layout: TripLayout,
+    /// Ground truth.
+    pub defects: Vec<Defect>,
+    /// Sample rate, Hz.
+    pub sample_rate_hz: f64,
+}
+
+/// A generated `synth` run parsed as an uploaded trip would be, with its channels.
+pub fn parse_run(run: synth::RunBundle) -> Result<(LabelledTrip, Vec<Vec<f32>>), DetectError> {
+    let bad =
+        |what: &str, e: String| DetectError::Dataset(format!("run `{}`: {what}: {e}", run.name));
+    let mut warnings = Vec::new();
+    let trip = bundle::parse_trip(&run.trip_json, &mut warnings)
+        .map_err(|e| bad("trip.json", format!("{e:?}")))?;
+    let fixes = bundle::parse_positions(run.position_csv.as_bytes(), &mut warnings)
+        .map_err(|e| bad("position.csv", format!("{e:?}")))?;
+    let defects = bundle::parse_defects(run.defects_csv.as_bytes(), &mut warnings)
+        .map_err(|e| bad("defects.csv", format!("{e:?}")))?;
+    let fs = f64::from(run.sample_rate_hz);
+    #[allow(clippy::cast_precision_loss)]
+    let duration = run.channels.first().map_or(0, Vec::len) as f64 / fs;
+    let layout = TripLayout::new(
+        &trip,
+        &fixes,
+        duration,
+        bundle::trajectory::SmoothingParams::default(),
+    )?;
+    Ok((
+        LabelledTrip {
+            layout,
+            defects,
+            sample_rate_hz: fs,
+        },
+        run.channels,
+    ))
+}
+
+impl TrainingSet {
+    /// Adds every vertical channel of `trip` (numbered `trip_no` in this set), whose
+    /// samples `channel(i)` gives for channel `i`.
+    pub fn add_trip<'x>(
+        &mut self,
+        trip_no: u64,
+        trip: &LabelledTrip,
+        screen: ScreenParams,
+        params: &ChannelParams,
+        channel: &mut dyn FnMut(usize) -> Result<std::borrow::Cow<'x, [f32]>, DetectError>,
+    ) -> Result<(), DetectError> {
+        let s = Screen::new(trip.sample_rate_hz, screen)?;
+        let ex = PatchExtractor::new(trip.sample_rate_hz)?;
+        for ch in trip.layout.vertical_channels() {
+            let x = channel(ch)?;
+            self.add_channel(
+                trip_no,
+                &trip.layout,
+                ch,
+                &x,
+                &trip.defects,
+                &s,
+                &ex,
+                params,
+            )?;
+        }
+        Ok(())
+    }
+}
+
+impl TrainingSet {
+    /// Generates run `run` of campaign `g` (number `campaign` in its dataset) and adds
+    /// its patches. `cancel` stops the generation.
+    #[allow(clippy::too_many_arguments)]
+    pub fn add_campaign_run(
+        &mut self,
+        g: &synth::Generator,
+        campaign: usize,
+        run: usize,
+        green: &dyn synth::GreenSource,
+        cancel: &(dyn Fn() -> bool + Sync),
+        screen: ScreenParams,
+        params: &ChannelParams,
+    ) -> Result<(), DetectError> {
+        let bundle = g.generate_run(run, green, cancel).map_err(|e| match e {
+            synth::SynthError::Cancelled => DetectError::Cancelled,
+            e => DetectError::Dataset(format!("campaigns[{campaign}] run {run}: {e}")),
+        })?;
+        let (trip, channels) = parse_run(bundle)?;
+        // Trip numbers of campaign runs stay clear of uploaded trips' ids.
+        let trip_no = (1 << 40) + ((campaign as u64) << 20) + run as u64;
+        let mut next = |ch: usize| {
+            channels
+                .get(ch)
+                .map(|x| std::borrow::Cow::Borrowed(x.as_slice()))
+                .ok_or(DetectError::Dataset(format!(
+                    "campaigns[{campaign}] run {run}: channel {ch} missing"
+                )))
+        };
+        self.add_trip(trip_no, &trip, screen, params, &mut next)
+    }
+}

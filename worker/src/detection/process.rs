@@ -1,0 +1,195 @@
+//! `process_trip`: a trip's detections with one model, in bounded memory.
+//!
+//! Each vertical channel is read from the recording store one window at a time
+//! (`detect::detector::chunk_windows`: [`WINDOW_S`] owned plus the screen's context)
+//! on a blocking thread of its own, so one channel's reads overlap another's
+//! computation; memory is a few windows whatever the recording's length. The
+//! detections of all channels are fused across axles and replace the trip's previous
+//! ones in the job's completion transaction (`db::detections::commit`).
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use db::detections::{self, Detection as StoredDetection, ProcessJob, Processed};
+use db::trips::wire_name;
+use detect::channel::Detection;
+use detect::detector::{ChunkWindow, Coverage, Detector, chunk_windows};
+use futures_util::future::BoxFuture;
+use serde_json::{Value, json};
+use tokio::runtime::Handle;
+
+use super::{load_trip, retry, sample_key};
+use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler};
+
+/// Samples a window owns, in seconds of recording: long against the screen's context
+/// (2.5 s at its lowest speed), short enough that a window is a few MB.
+pub const WINDOW_S: f64 = 60.0;
+
+const KIND: &str = detections::PROCESS_KIND;
+
+/// Processes one trip with one model.
+#[derive(Debug)]
+pub struct ProcessTrip;
+
+struct ProcessRecord {
+    trip_id: i64,
+    job_id: i64,
+    processed: Processed,
+}
+
+impl CommitResults for ProcessRecord {
+    fn commit<'c>(
+        self: Box<Self>,
+        tx: &'c mut db::PgConnection,
+    ) -> BoxFuture<'c, Result<Option<Value>, db::DbError>> {
+        Box::pin(async move {
+            let s = detections::commit(tx, self.trip_id, self.job_id, &self.processed).await?;
+            Ok(Some(s))
+        })
+    }
+}
+
+fn stored(d: &Detection) -> StoredDetection {
+    StoredDetection {
+        channel: i32::try_from(d.channel).unwrap_or(i32::MAX),
+        t_s: d.t_s,
+        line: d.place.line.clone(),
+        track: d.place.track.clone(),
+        chainage_m: d.place.chainage_m,
+        rail: wire_name(&d.place.rail),
+        kind: d.class.name().to_owned(),
+        probability: d.probability,
+        defect_score: d.defect_score,
+        peak_aba_m_per_s2: f64::from(d.peak_m_per_s2),
+        speed_m_s: d.speed_m_per_s,
+        confirmed: d.confirmed,
+    }
+}
+
+impl JobHandler for ProcessTrip {
+    fn run(&self, ctx: Arc<JobContext>) -> BoxFuture<'static, Result<Completion, JobFailure>> {
+        Box::pin(async move {
+            let started = Instant::now();
+            let args: ProcessJob = db::bundles::job_args(KIND, &ctx.job.args)
+                .map_err(|e| JobFailure::Permanent(e.to_string()))?;
+            let blobs = ctx.blobs.clone().ok_or_else(|| {
+                JobFailure::Permanent(format!("{KIND}: worker has no blob store"))
+            })?;
+            let current = detections::processing(&ctx.pool, args.trip_id)
+                .await
+                .map_err(|e| retry(KIND)(&e))?;
+            // Superseded by a newer request, or the trip is gone: nothing to do.
+            if current.is_none_or(|p| p.job_id != ctx.job.id) {
+                return Ok(Completion::Done);
+            }
+            let Some(trip) = load_trip(&ctx.pool, args.trip_id).await? else {
+                return Ok(Completion::Done);
+            };
+            let detector: Detector = db::models::detector(&ctx.pool, args.model_id)
+                .await
+                .map_err(|e| retry(KIND)(&e))?
+                .ok_or_else(|| {
+                    JobFailure::Permanent(format!("model {} is not trained", args.model_id))
+                })
+                .and_then(|v| {
+                    serde_json::from_value(v).map_err(|e| {
+                        JobFailure::Permanent(format!("model {}: artefact: {e}", args.model_id))
+                    })
+                })?;
+            detector.validate().map_err(|e| {
+                JobFailure::Permanent(format!("model {} cannot run here: {e}", args.model_id))
+            })?;
+            let layout = Arc::new(trip.labelled.layout);
+            let fs = trip.labelled.sample_rate_hz;
+            let n_samples = u64::try_from(trip.record.n_frames).unwrap_or(0);
+            let channels = layout.vertical_channels();
+            let detector = Arc::new(detector);
+            let done = Arc::new(AtomicU64::new(0));
+            let total = n_samples * channels.len() as u64;
+            let mut tasks = Vec::new();
+            for &ch in &channels {
+                let (layout, detector, done, ctx2) =
+                    (layout.clone(), detector.clone(), done.clone(), ctx.clone());
+                let (blobs, key, rt) = (
+                    blobs.clone(),
+                    sample_key(&trip.record, ch),
+                    Handle::current(),
+                );
+                tasks.push(tokio::task::spawn_blocking(move || {
+                    let prepared = detector
+                        .prepare(fs)
+                        .map_err(|e| JobFailure::Permanent(format!("{KIND}: {e}")))?;
+                    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+                    let window = (WINDOW_S * fs) as u64;
+                    let mut found = Vec::new();
+                    for w in chunk_windows(n_samples, window, prepared.margin()) {
+                        if ctx2.cancel.is_set() {
+                            return Err(JobFailure::Stopped);
+                        }
+                        let x = read_window(&rt, &blobs, &key, &w)?;
+                        found.extend(
+                            prepared
+                                .detect(&layout, ch, &w, &x)
+                                .map_err(|e| JobFailure::Permanent(format!("{KIND}: {e}")))?,
+                        );
+                        let d = done.fetch_add(w.own.end - w.own.start, Ordering::Relaxed);
+                        #[allow(clippy::cast_precision_loss)]
+                        ctx2.set_progress(json!({
+                            "phase": "detecting",
+                            "fraction": (d + w.own.end - w.own.start) as f64 / total.max(1) as f64,
+                        }));
+                    }
+                    Ok::<_, JobFailure>(found)
+                }));
+            }
+            let mut all = Vec::new();
+            for t in tasks {
+                all.extend(t.await.map_err(|e| retry(KIND)(&e))??);
+            }
+            let prepared = detector
+                .prepare(fs)
+                .map_err(|e| JobFailure::Permanent(format!("{KIND}: {e}")))?;
+            let all = prepared.finish(&layout, all);
+            let mut by_kind = std::collections::BTreeMap::<&str, usize>::new();
+            for d in &all {
+                *by_kind.entry(d.class.name()).or_default() += 1;
+            }
+            let seconds = started.elapsed().as_secs_f64();
+            let coverage = Coverage::of(&layout);
+            let summary = json!({
+                "model_id": args.model_id,
+                "channels": channels,
+                "detections": all.len(),
+                "by_kind": by_kind,
+                "confirmed": all.iter().filter(|d| d.confirmed).count(),
+                "coverage": coverage,
+                "seconds": seconds,
+                "real_time_factor": layout.duration_s() / seconds.max(1e-9),
+            });
+            Ok(Completion::Commit(Box::new(ProcessRecord {
+                trip_id: args.trip_id,
+                job_id: ctx.job.id,
+                processed: Processed {
+                    model_id: args.model_id,
+                    summary,
+                    detections: all.iter().map(stored).collect(),
+                },
+            })))
+        })
+    }
+}
+
+/// The samples of window `w` (m/s²), read past the page cache.
+fn read_window(
+    rt: &Handle,
+    blobs: &blob::BlobStore,
+    key: &str,
+    w: &ChunkWindow,
+) -> Result<Vec<f32>, JobFailure> {
+    let bytes = rt
+        .block_on(blobs.get_range_uncached(key, w.read.start * 4..w.read.end * 4))
+        .map_err(|e| retry(KIND)(&e))?;
+    bundle::store::read_samples(&bytes, 0, w.read.end - w.read.start)
+        .map_err(|e| JobFailure::Permanent(format!("{KIND}: recording store {key}: {e}")))
+}

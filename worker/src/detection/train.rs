@@ -1,0 +1,216 @@
+//! `train_model`: a model from its dataset definition (`detect::dataset::DatasetDef`).
+//!
+//! The uploaded trips it names are read back from the recording store one channel at
+//! a time; its campaigns are generated with `synth` here, run by run, so a model is
+//! reproducible from its definition (`synth` is byte-reproducible from the seed and
+//! the training deterministic). The artefact, its provenance and the training report
+//! are written in the job's completion transaction (`db::models::finish_trained`).
+
+use std::borrow::Cow;
+use std::sync::Arc;
+use std::time::Instant;
+
+use db::models::{self, TrainJob, Trained};
+use detect::candidates::ScreenParams;
+use detect::dataset::{DatasetDef, TrainingSet};
+use detect::detector::Detector;
+use detect::{Class, DetectError};
+use futures_util::future::BoxFuture;
+use serde_json::{Value, json};
+
+use super::{load_trip, retry, sample_key};
+use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler};
+
+const KIND: &str = models::TRAIN_KIND;
+
+/// Trains one model.
+pub struct TrainModel {
+    /// Green's functions for the dataset's campaigns.
+    pub green: Arc<dyn synth::GreenSource + Send + Sync>,
+}
+
+impl std::fmt::Debug for TrainModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("TrainModel")
+    }
+}
+
+struct TrainRecord {
+    model_id: i64,
+    job_id: i64,
+    trained: Trained,
+}
+
+impl CommitResults for TrainRecord {
+    fn commit<'c>(
+        self: Box<Self>,
+        tx: &'c mut db::PgConnection,
+    ) -> BoxFuture<'c, Result<Option<Value>, db::DbError>> {
+        Box::pin(async move {
+            let s = models::finish_trained(tx, self.model_id, self.job_id, &self.trained).await?;
+            Ok(Some(s))
+        })
+    }
+}
+
+/// A refusal of the data themselves: retrying cannot help.
+fn refused(e: &DetectError) -> JobFailure {
+    match e {
+        DetectError::Cancelled => JobFailure::Stopped,
+        e => JobFailure::Permanent(format!("{KIND}: {e}")),
+    }
+}
+
+impl JobHandler for TrainModel {
+    fn run(&self, ctx: Arc<JobContext>) -> BoxFuture<'static, Result<Completion, JobFailure>> {
+        let green = self.green.clone();
+        Box::pin(async move {
+            let started = Instant::now();
+            let args: TrainJob = db::bundles::job_args(KIND, &ctx.job.args)
+                .map_err(|e| JobFailure::Permanent(e.to_string()))?;
+            let Some(model) = models::get(&ctx.pool, args.model_id)
+                .await
+                .map_err(|e| retry(KIND)(&e))?
+            else {
+                return Ok(Completion::Done);
+            };
+            if model.state != models::ModelState::Training || model.job_id != Some(ctx.job.id) {
+                return Ok(Completion::Done);
+            }
+            let def: DatasetDef = serde_json::from_value(model.dataset.clone())
+                .map_err(|e| JobFailure::Permanent(format!("{KIND}: dataset definition: {e}")))?;
+            if let Some(i) = def.issues().first() {
+                return Err(JobFailure::Permanent(format!(
+                    "{KIND}: dataset `{}`: {}",
+                    i.field, i.reason
+                )));
+            }
+            let screen = ScreenParams::default();
+            let channel_params = def.channel_params();
+            let mut set = TrainingSet::new();
+            let mut trips_read = Vec::new();
+            // Uploaded trips, one channel at a time from the recording store.
+            for (k, &trip_id) in def.trips.iter().enumerate() {
+                ctx.set_progress(json!({
+                    "phase": "reading trips", "done": k, "total": def.trips.len()
+                }));
+                let Some(trip) = load_trip(&ctx.pool, trip_id).await? else {
+                    return Err(JobFailure::Permanent(format!(
+                        "{KIND}: dataset `trips[{k}]`: trip {trip_id} does not exist"
+                    )));
+                };
+                let blobs = ctx.blobs.clone().ok_or_else(|| {
+                    JobFailure::Permanent(format!("{KIND}: worker has no blob store"))
+                })?;
+                let mut samples = Vec::new();
+                for ch in trip.labelled.layout.vertical_channels() {
+                    let key = sample_key(&trip.record, ch);
+                    let bytes = blobs.get(&key).await.map_err(|e| retry(KIND)(&e))?;
+                    let n = u64::try_from(trip.record.n_frames).unwrap_or(0);
+                    let x = bundle::store::read_samples(&bytes, 0, n).map_err(|e| {
+                        JobFailure::Permanent(format!("{KIND}: recording store {key}: {e}"))
+                    })?;
+                    samples.push((ch, x));
+                }
+                let labelled = trip.labelled;
+                let n_defects = labelled.defects.len();
+                set = tokio::task::spawn_blocking(move || {
+                    let mut next = |ch: usize| {
+                        samples
+                            .iter()
+                            .find(|(c, _)| *c == ch)
+                            .map(|(_, x)| Cow::Borrowed(x.as_slice()))
+                            .ok_or(DetectError::Dataset(format!("channel {ch} not read")))
+                    };
+                    set.add_trip(
+                        trip_id as u64,
+                        &labelled,
+                        screen,
+                        &channel_params,
+                        &mut next,
+                    )
+                    .map(|()| set)
+                })
+                .await
+                .map_err(|e| retry(KIND)(&e))?
+                .map_err(|e| refused(&e))?;
+                trips_read.push(json!({
+                    "trip_id": trip_id,
+                    "digest": trip.record.digest,
+                    "defects": n_defects,
+                }));
+            }
+            // Campaigns, generated run by run.
+            let mut campaigns_read = Vec::new();
+            let runs_total: usize = def.campaigns.iter().map(|c| c.runs.len()).sum();
+            let mut runs_done = 0;
+            for (ci, campaign) in def.campaigns.iter().enumerate() {
+                let g = synth::Generator::new(campaign.clone()).map_err(|e| {
+                    JobFailure::Permanent(format!("{KIND}: dataset `campaigns[{ci}]`: {e}"))
+                })?;
+                let g = Arc::new(g);
+                for r in 0..campaign.runs.len() {
+                    ctx.set_progress(json!({
+                        "phase": "generating campaigns", "done": runs_done, "total": runs_total
+                    }));
+                    let (g2, green2, ctx2) = (g.clone(), green.clone(), ctx.clone());
+                    set = tokio::task::spawn_blocking(move || {
+                        let cancel = || ctx2.cancel.is_set();
+                        let green: &dyn synth::GreenSource = green2.as_ref();
+                        set.add_campaign_run(&g2, ci, r, green, &cancel, screen, &channel_params)
+                            .map(|()| set)
+                    })
+                    .await
+                    .map_err(|e| retry(KIND)(&e))?
+                    .map_err(|e| refused(&e))?;
+                    runs_done += 1;
+                }
+                campaigns_read.push(json!({
+                    "index": ci, "name": campaign.name, "seed": campaign.seed,
+                    "runs": campaign.runs.len(),
+                }));
+            }
+            let rows = set.rows_per_class();
+            let none_channel_km = set.none_channel_km();
+            let params = def.train_params();
+            let ctx2 = ctx.clone();
+            let (detector, report) = tokio::task::spawn_blocking(move || {
+                let hook = |p: detect::train::Progress| {
+                    ctx2.set_progress(json!({
+                        "phase": "training", "fits_done": p.fits_done,
+                        "fits_total": p.fits_total, "iteration": p.iteration,
+                    }));
+                    !ctx2.cancel.is_set()
+                };
+                Detector::train(&set, screen, channel_params, &params, &hook)
+            })
+            .await
+            .map_err(|e| retry(KIND)(&e))?
+            .map_err(|e| refused(&e))?;
+            let per_class: serde_json::Map<String, Value> = Class::ALL
+                .iter()
+                .map(|c| (c.name().to_owned(), json!(rows[c.index()])))
+                .collect();
+            let provenance = json!({
+                "feature": detector.model.feature,
+                "trips": trips_read,
+                "campaigns": campaigns_read,
+                "patches_per_class": per_class,
+                "none_channel_km": none_channel_km,
+                "seconds": started.elapsed().as_secs_f64(),
+            });
+            let trained = Trained {
+                detector: serde_json::to_value(&detector)
+                    .map_err(|e| JobFailure::Permanent(format!("{KIND}: {e}")))?,
+                provenance,
+                report: serde_json::to_value(&report)
+                    .map_err(|e| JobFailure::Permanent(format!("{KIND}: {e}")))?,
+            };
+            Ok(Completion::Commit(Box::new(TrainRecord {
+                model_id: args.model_id,
+                job_id: ctx.job.id,
+                trained,
+            })))
+        })
+    }
+}
