@@ -4,6 +4,7 @@
 //!   progress while it runs, failure, coverage) and the detections, as JSON, or as CSV
 //!   (`Accept: text/csv` or `format=csv`) with the columns
 //!   `trip_id,channel,t_s,line,track,km,rail,kind,probability,peak_aba_m_per_s2,site_id`.
+//!   A line or track holding a comma or quote is quoted (RFC 4180).
 //! * `POST /api/v1/trips/{trip}/process` — (re)process a trip, with the active model
 //!   or the one named.
 
@@ -47,6 +48,13 @@ pub struct DetectionView {
     pub confirmed: bool,
     /// The model that made it.
     pub model_id: i64,
+    /// The defect site it belongs to.
+    pub site_id: Option<i64>,
+    pub lat: Option<f64>,
+    pub lon: Option<f64>,
+    /// A squat's estimated depth and length, mm.
+    pub depth_mm: Option<f64>,
+    pub length_mm: Option<f64>,
 }
 
 impl From<&DetectionRecord> for DetectionView {
@@ -66,6 +74,11 @@ impl From<&DetectionRecord> for DetectionView {
             speed_kmh: d.speed_m_s * 3.6,
             confirmed: d.confirmed,
             model_id: r.model_id,
+            site_id: d.site_id,
+            lat: d.lat_deg,
+            lon: d.lon_deg,
+            depth_mm: d.depth_m.map(|v| v * 1e3),
+            length_mm: d.length_m.map(|v| v * 1e3),
         }
     }
 }
@@ -226,7 +239,7 @@ pub async fn trip_detections(
             let d = &r.detection;
             let _ = writeln!(
                 out,
-                "{},{},{:.4},{},{},{:.4},{},{},{:.4},{:.1},",
+                "{},{},{:.4},{},{},{:.4},{},{},{:.4},{:.1},{}",
                 r.trip_id,
                 d.channel,
                 d.t_s,
@@ -237,6 +250,7 @@ pub async fn trip_detections(
                 d.kind,
                 d.probability,
                 d.peak_aba_m_per_s2,
+                d.site_id.map(|s| s.to_string()).unwrap_or_default(),
             );
         }
         let mut r = out.into_response();

@@ -13,6 +13,7 @@ pub mod error;
 mod jobs;
 mod metrics;
 mod models;
+mod sites;
 mod tiles;
 mod trips;
 mod tus;
@@ -84,7 +85,10 @@ impl AppState {
         models::list_models,
         models::get_model,
         models::get_artefact,
-        models::activate_model
+        models::activate_model,
+        sites::line_sites,
+        sites::get_site,
+        sites::put_verdict
     ),
     components(schemas(
         Problem,
@@ -108,7 +112,12 @@ impl AppState {
         models::NewModelRequest,
         models::ModelView,
         models::ModelList,
-        models::ActivationView
+        models::ActivationView,
+        sites::SiteView,
+        sites::SiteMap,
+        sites::SiteDetail,
+        sites::PassView,
+        sites::VerdictRequest
     ))
 )]
 struct ApiDoc;
@@ -158,6 +167,12 @@ pub fn router(state: AppState) -> Router {
             get(models::list_models).post(models::create_model),
         )
         .route("/models/{id}", get(models::get_model))
+        .route("/lines/{line}/sites", get(sites::line_sites))
+        .route("/sites/{id}", get(sites::get_site))
+        .route(
+            "/sites/{id}/verdict",
+            axum::routing::put(sites::put_verdict),
+        )
         .route("/models/{id}/artefact", get(models::get_artefact))
         .route(
             "/models/{id}/activate",

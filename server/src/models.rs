@@ -128,22 +128,30 @@ async fn dataset_issues(state: &AppState, raw: &Value) -> Result<DatasetDef, Api
             reason: i.reason,
         })
         .collect();
-    let mut labelled_trips = 0;
+    // Known defects the trips carry: their defects.csv rows and confirmed sites.
+    let mut known_defects = 0;
     for (i, &t) in def.trips.iter().enumerate() {
         if t <= 0 || db::trips::get_trip(&state.pool, t).await?.is_none() {
             errors.push(ProblemItem {
                 location: format!("body.dataset.trips[{i}]"),
                 reason: format!("trip {t} does not exist"),
             });
-        } else if !db::trips::trip_defects(&state.pool, t).await?.is_empty() {
-            labelled_trips += 1;
+            continue;
+        }
+        known_defects += db::trips::trip_defects(&state.pool, t).await?.len();
+        for line in db::sites::lines_of(&state.pool, t, &[]).await? {
+            known_defects += db::sites::with_verdicts(&state.pool, &line)
+                .await?
+                .iter()
+                .filter(|s| s.verdict.as_deref() == Some("confirmed"))
+                .count();
         }
     }
-    if errors.is_empty() && def.campaigns.is_empty() && labelled_trips == 0 {
+    if errors.is_empty() && def.campaigns.is_empty() && known_defects == 0 {
         errors.push(ProblemItem {
             location: "body.dataset.trips".into(),
-            reason: "none of the named trips carries ground truth (defects.csv): a model \
-                     needs labelled defects besides plain track"
+            reason: "the named trips carry no known defect (defects.csv rows or confirmed \
+                     sites): a model needs defects besides plain track"
                 .into(),
         });
     }

@@ -133,8 +133,14 @@ async fn work(a: WorkArgs) -> anyhow::Result<()> {
         .green_cache
         .clone()
         .unwrap_or_else(|| a.store.data_dir.join("green-cache"));
-    let registry =
-        worker::Registry::standard_with_green(std::sync::Arc::new(crate::synth::DiskGreen(green)));
+    let registry = worker::Registry::standard_with(worker::detection::Settings {
+        green: std::sync::Arc::new(crate::synth::DiskGreen(green)),
+        sites: detect::sites::SiteParams {
+            tolerance_m: a.site_tolerance_m,
+        }
+        .validate()
+        .context("--site-tolerance-m")?,
+    });
     let w = worker::Worker::start(pool, Some(blobs), registry, config).await?;
     tracing::info!(worker_id = w.worker_id(), "worker started");
     tokio::select! {

@@ -238,6 +238,9 @@ pub struct WorkArgs {
     /// `<data-dir>/green-cache`).
     #[arg(long, env = "SQUATWATCH_GREEN_CACHE")]
     pub green_cache: Option<PathBuf>,
+    /// Detections within ± this many metres of a defect site are that site.
+    #[arg(long, env = "SQUATWATCH_SITE_TOLERANCE_M", default_value_t = 1.0)]
+    pub site_tolerance_m: f64,
     #[command(flatten)]
     pub work: WorkerTuning,
     /// Stop when this process is no longer the parent (set by `up` for its workers).

@@ -677,6 +677,7 @@ fn detection_campaign() -> serde_json::Value {
         "line": "7001", "start_km": 20.0, "length_m": 900,
         "contact": "hertz", "lateral_channels": false,
         "track_sections": [{"start_m": 0, "pad_stiffness_mn_per_m": 400, "sleeper_spacing_m": 0.6}],
+        "geometry": {"start_lat_deg": 50.1, "start_lon_deg": 8.6, "heading_deg": 45},
         "squats": [
             {"id": "S1", "position_m": 150.0, "rail": "right", "depth_mm": 1.3, "length_mm": 50, "width_mm": 40},
             {"id": "S2", "position_m": 420.0, "rail": "left", "depth_mm": 1.2, "length_mm": 45, "width_mm": 35},
@@ -939,6 +940,137 @@ async fn a_campaign_is_uploaded_trained_on_processed_and_its_detections_served()
             )
         );
         assert_eq!(lines.count(), dets.len());
+    }
+
+    // The squat map: each deep squat is one site of its rail, detected by both trips
+    // (opposite directions and orientations), with a size estimate.
+    let map = get_json(&addr, "/api/v1/lines/7001/sites");
+    let site_list = map["sites"].as_array().expect("sites").clone();
+    let mut s1_site = 0;
+    for sq in campaign["squats"].as_array().expect("squats") {
+        let km = start_km + sq["position_m"].as_f64().expect("pos") / 1000.0;
+        let here: Vec<_> = site_list
+            .iter()
+            .filter(|s| {
+                s["rail"] == sq["rail"] && (s["km"].as_f64().unwrap_or(0.0) - km).abs() <= 0.001
+            })
+            .collect();
+        assert_eq!(here.len(), 1, "squat {}: sites {here:?}", sq["id"]);
+        let s = here[0];
+        assert_eq!(
+            (
+                s["kind"].as_str(),
+                s["passes_over"].as_i64(),
+                s["passes_detected"].as_i64()
+            ),
+            (Some("squat"), Some(2), Some(2)),
+            "{s}"
+        );
+        assert!(s["depth_mm"].as_f64().is_some_and(|d| d > 0.0), "{s}");
+        assert!(s["lat"].as_f64().is_some(), "{s}");
+        if sq["id"] == "S1" {
+            s1_site = s["id"].as_i64().expect("id");
+        }
+    }
+    for t in &ids {
+        let v = get_json(&addr, &format!("/api/v1/trips/{t}/detections"));
+        for d in v["detections"].as_array().expect("detections") {
+            assert!(
+                d["site_id"].as_i64().is_some(),
+                "a detection without its site: {d}"
+            );
+        }
+    }
+    let (s, csv) =
+        http_with(&addr, "GET", "/api/v1/lines/7001/sites?format=csv", "", "").expect("csv");
+    assert_eq!(s, 200);
+    assert_eq!(csv.lines().count(), site_list.len() + 1);
+    let geo = get_json(&addr, "/api/v1/lines/7001/sites?format=geojson");
+    assert_eq!(
+        geo["features"].as_array().map(Vec::len),
+        Some(site_list.len()),
+        "{geo}"
+    );
+    let section = get_json(
+        &addr,
+        "/api/v1/lines/7001/sites?from_km=20.1&to_km=20.5&kind=squat",
+    );
+    for s in section["sites"].as_array().expect("sites") {
+        let km = s["km"].as_f64().expect("km");
+        assert!((20.1..=20.5).contains(&km) && s["kind"] == "squat", "{s}");
+    }
+    for (path, status, field) in [
+        (
+            "/api/v1/lines/7001/sites?from_km=21&to_km=20",
+            422,
+            "query.from_km",
+        ),
+        ("/api/v1/lines/7001/sites?kind=crack", 422, "query.kind"),
+        (
+            "/api/v1/lines/7001/sites?since=yesterday",
+            422,
+            "query.since",
+        ),
+        ("/api/v1/lines/9999/sites", 404, ""),
+    ] {
+        let (s, v) = json_of(&addr, "GET", path, &serde_json::Value::Null);
+        assert_eq!(s, status, "{path}: {v}");
+        if !field.is_empty() {
+            assert_eq!(v["errors"][0]["location"], field, "{v}");
+        }
+    }
+    // Verdicts: bad ones refused; a rejection changes the next training set.
+    let (s, v) = json_of(
+        &addr,
+        "PUT",
+        "/api/v1/sites/999999/verdict",
+        &json!({"verdict": "confirmed"}),
+    );
+    assert_eq!(s, 404, "{v}");
+    let verdict_path = format!("/api/v1/sites/{s1_site}/verdict");
+    let (s, v) = json_of(&addr, "PUT", &verdict_path, &json!({"verdict": "maybe"}));
+    assert_eq!(
+        (s, v["errors"][0]["location"].as_str()),
+        (422, Some("body.verdict")),
+        "{v}"
+    );
+    let (s, v) = json_of(
+        &addr,
+        "PUT",
+        &verdict_path,
+        &json!({"verdict": "rejected", "comment": "a weld repair"}),
+    );
+    assert_eq!((s, v["verdict"].as_str()), (200, Some("rejected")), "{v}");
+    let detail = get_json(&addr, &format!("/api/v1/sites/{s1_site}"));
+    assert_eq!(
+        detail["passes"].as_array().map(Vec::len),
+        Some(2),
+        "{detail}"
+    );
+    let (s, m2) = json_of(
+        &addr,
+        "POST",
+        "/api/v1/models",
+        &json!({"dataset": {"format": "squatwatch-dataset/1", "name": "e2e-verdicts", "trips": ids}}),
+    );
+    assert_eq!(s, 202, "{m2}");
+    let model2 = m2["id"].as_i64().expect("id");
+    let a = addr.clone();
+    wait_until("the second model trained", Duration::from_secs(600), || {
+        let a = a.clone();
+        async move {
+            let st = get_json(&a, &format!("/api/v1/models/{model2}"))["state"].clone();
+            assert_ne!(st, "failed");
+            st == "ready"
+        }
+    })
+    .await;
+    let p2 = get_json(&addr, &format!("/api/v1/models/{model2}"))["provenance"].clone();
+    let squats = |p: &serde_json::Value| p["patches_per_class"]["squat"].as_i64().unwrap_or(0);
+    // S1 is on the right rail: two axles per trip passed it.
+    assert_eq!(squats(&m["provenance"]) - squats(&p2), 4, "{p2}");
+    for t in p2["trips"].as_array().expect("trips") {
+        assert_eq!(t["verdicts"]["defects_rejected"], 1, "{t}");
     }
 
     // Reprocessing: the old detections stay until the new ones replace them whole.

@@ -10,6 +10,7 @@ use std::sync::Arc;
 use bundle::layout;
 use db::PgPool;
 use db::trips::{self, TripRecord};
+use detect::channel::PlainTrack;
 use detect::dataset::LabelledTrip;
 use detect::layout::TripLayout;
 
@@ -18,11 +19,43 @@ use crate::{JobFailure, Registry};
 pub use process::ProcessTrip;
 pub use train::TrainModel;
 
-/// Registers both kinds; campaigns of a dataset take their Green's functions from
-/// `green`.
-pub fn register(r: &mut Registry, green: Arc<dyn synth::GreenSource + Send + Sync>) {
-    r.register(db::detections::PROCESS_KIND, ProcessTrip)
-        .register(db::models::TRAIN_KIND, TrainModel { green });
+/// What the detection jobs need besides their arguments.
+#[derive(Clone)]
+pub struct Settings {
+    /// Green's functions of the datasets' campaigns.
+    pub green: Arc<dyn synth::GreenSource + Send + Sync>,
+    /// How detections cluster into sites.
+    pub sites: detect::sites::SiteParams,
+}
+
+impl std::fmt::Debug for Settings {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Settings")
+            .field("sites", &self.sites)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Default for Settings {
+    /// Green's functions computed in process; sites ±1 m.
+    fn default() -> Self {
+        Self {
+            green: Arc::new(synth::ComputeGreen),
+            sites: detect::sites::SiteParams::default(),
+        }
+    }
+}
+
+/// Registers both kinds.
+pub fn register(r: &mut Registry, s: Settings) {
+    r.register(db::detections::PROCESS_KIND, ProcessTrip { sites: s.sites })
+        .register(
+            db::models::TRAIN_KIND,
+            TrainModel {
+                green: s.green,
+                sites: s.sites,
+            },
+        );
 }
 
 /// A failure to retry: the database or the blob store, out of reach for now.
@@ -34,6 +67,8 @@ fn retry(kind: &str) -> impl Fn(&dyn std::fmt::Display) -> JobFailure + '_ {
 struct StoredTrip {
     record: TripRecord,
     labelled: LabelledTrip,
+    /// Its position fixes, in time order.
+    fixes: Vec<bundle::Fix>,
 }
 
 /// Loads trip `trip_id` (its layout from the stored trip.json and fixes, and its
@@ -73,6 +108,14 @@ async fn load_trip(pool: &PgPool, trip_id: i64) -> Result<Option<StoredTrip>, Jo
             "trip {trip_id}: stored trip.json unreadable: {e:?}"
         ))
     })?;
+    let plain = if trips::has_defects_file(pool, trip_id)
+        .await
+        .map_err(|e| retry(kind)(&e))?
+    {
+        PlainTrack::AwayFromDefects
+    } else {
+        PlainTrack::Near(Vec::new())
+    };
     let layout = TripLayout::new(
         &trip,
         &fixes,
@@ -84,9 +127,11 @@ async fn load_trip(pool: &PgPool, trip_id: i64) -> Result<Option<StoredTrip>, Jo
         labelled: LabelledTrip {
             layout,
             defects,
+            plain,
             sample_rate_hz: f64::from(record.sample_rate_hz),
         },
         record,
+        fixes,
     }))
 }
 

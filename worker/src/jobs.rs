@@ -11,10 +11,10 @@ use serde_json::Value;
 
 use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler, Registry};
 
-pub fn register_all(r: &mut Registry, green: Arc<dyn synth::GreenSource + Send + Sync>) {
+pub fn register_all(r: &mut Registry, detection: crate::detection::Settings) {
     r.register("noop", Noop).register("sleep", Sleep);
     crate::ingest::register(r);
-    crate::detection::register(r, green);
+    crate::detection::register(r, detection);
 }
 
 /// Does nothing: for queue tests and the throughput benchmark.

@@ -128,16 +128,16 @@ impl Registry {
         self
     }
     /// Every job kind of the product.
-    /// Every job kind; campaigns computing their Green's functions in process.
+    /// Every job kind, with the default detection settings.
     pub fn standard() -> Self {
-        Self::standard_with_green(Arc::new(synth::ComputeGreen))
+        Self::standard_with(detection::Settings::default())
     }
 
-    /// Every job kind; campaigns taking their Green's functions from `green` (e.g. an
-    /// on-disk cache).
-    pub fn standard_with_green(green: Arc<dyn synth::GreenSource + Send + Sync>) -> Self {
+    /// Every job kind; the detection jobs with these settings (e.g. Green's functions
+    /// from an on-disk cache).
+    pub fn standard_with(detection: detection::Settings) -> Self {
         let mut r = Registry::default();
-        jobs::register_all(&mut r, green);
+        jobs::register_all(&mut r, detection);
         r
     }
 }

@@ -49,6 +49,30 @@ pub enum Severity {
     Severe,
 }
 
+impl Severity {
+    /// The severity class of a squat (`shared/spec/detection.md`, "Severity"): light
+    /// below 0.3 mm deep; severe deeper than 0.7 mm, or longer than 50 mm and deeper
+    /// than 0.4 mm; moderate otherwise.
+    pub fn of_squat(depth_m: f64, length_m: f64) -> Self {
+        if depth_m > 0.7e-3 || (length_m > 50e-3 && depth_m > 0.4e-3) {
+            Self::Severe
+        } else if depth_m < 0.3e-3 {
+            Self::Light
+        } else {
+            Self::Moderate
+        }
+    }
+
+    /// The name used in files and the API.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Light => "light",
+            Self::Moderate => "moderate",
+            Self::Severe => "severe",
+        }
+    }
+}
+
 /// One known defect, SI units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Defect {

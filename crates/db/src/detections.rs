@@ -2,8 +2,9 @@
 //!
 //! * [`request`] queues a `process_trip` job and makes it the one whose result counts
 //!   (`trip_processing.job_id`); an older job still running then commits nothing.
-//! * [`commit`] runs in the job's completion transaction and replaces the trip's
-//!   detections as a whole: a crash before it leaves the previous ones.
+//! * [`is_current`] then [`replace`] run in the job's completion transaction and
+//!   replace the trip's detections as a whole (with their sites, `db::sites`): a crash
+//!   before it leaves the previous ones.
 //! * A job that ends without its commit (discarded, cancelled) records the failure on
 //!   the request (trigger `detection_job_ended`).
 
@@ -96,6 +97,16 @@ pub struct Detection {
     pub peak_aba_m_per_s2: f64,
     pub speed_m_s: f64,
     pub confirmed: bool,
+    /// Interpolated from the trip's fixes, when they carry coordinates.
+    pub lat_deg: Option<f64>,
+    pub lon_deg: Option<f64>,
+    /// A squat's estimated size and the σ of its logarithm.
+    pub depth_m: Option<f64>,
+    pub depth_ln_sd: Option<f64>,
+    pub length_m: Option<f64>,
+    pub length_ln_sd: Option<f64>,
+    /// The defect site it belongs to (`db::sites`).
+    pub site_id: Option<i64>,
 }
 
 /// A processing's result.
@@ -107,23 +118,22 @@ pub struct Processed {
     pub detections: Vec<Detection>,
 }
 
-/// Replaces the trip's detections with `p`'s, in the completion transaction of job
-/// `job_id`; returns the job's result summary. A job superseded by a newer request
-/// changes nothing.
-pub async fn commit(
-    tx: &mut PgConnection,
-    trip_id: i64,
-    job_id: i64,
-    p: &Processed,
-) -> Result<Value, DbError> {
+/// Whether job `job_id` is the one whose result counts for the trip (its request is the
+/// latest); locks the trip's processing row until the transaction ends. Called first in
+/// the job's completion transaction.
+pub async fn is_current(tx: &mut PgConnection, trip_id: i64, job_id: i64) -> Result<bool, DbError> {
     let current: Option<(i64,)> =
         sqlx::query_as("SELECT job_id FROM trip_processing WHERE trip_id = $1 FOR UPDATE")
             .bind(trip_id)
             .fetch_optional(&mut *tx)
             .await?;
-    if current.map(|(j,)| j) != Some(job_id) {
-        return Ok(json!({ "state": "superseded" }));
-    }
+    Ok(current.map(|(j,)| j) == Some(job_id))
+}
+
+/// Replaces the trip's detections with `p`'s, in the completion transaction of the
+/// current job ([`is_current`], which the caller checked); returns the job's result
+/// summary.
+pub async fn replace(tx: &mut PgConnection, trip_id: i64, p: &Processed) -> Result<Value, DbError> {
     sqlx::query("DELETE FROM trip_detection WHERE trip_id = $1")
         .bind(trip_id)
         .execute(&mut *tx)
@@ -132,17 +142,24 @@ pub async fn commit(
     for (k, chunk) in p.detections.chunks(5000).enumerate() {
         let seq0 = i32::try_from(k * 5000).unwrap_or(i32::MAX);
         let col = |f: &dyn Fn(&Detection) -> f64| chunk.iter().map(f).collect::<Vec<f64>>();
+        let opt = |f: &dyn Fn(&Detection) -> Option<f64>| chunk.iter().map(f).collect::<Vec<_>>();
         sqlx::query(
             "INSERT INTO trip_detection (trip_id, seq, model_id, channel, t_s, line, track,
                                          chainage_m, rail, kind, probability, defect_score,
-                                         peak_aba_m_per_s2, speed_m_s, confirmed)
+                                         peak_aba_m_per_s2, speed_m_s, confirmed, lat_deg,
+                                         lon_deg, depth_m, depth_ln_sd, length_m, length_ln_sd,
+                                         site_id)
              SELECT $1, $2 + d.o::int - 1, $3, d.channel, d.t_s, d.line, d.track, d.chainage_m,
-                    d.rail, d.kind, d.probability, d.defect_score, d.peak, d.speed, d.confirmed
+                    d.rail, d.kind, d.probability, d.defect_score, d.peak, d.speed, d.confirmed,
+                    d.lat, d.lon, d.depth, d.depth_sd, d.length, d.length_sd, d.site
                FROM unnest($4::int[], $5::float8[], $6::text[], $7::text[], $8::float8[],
                            $9::text[], $10::text[], $11::float8[], $12::float8[],
-                           $13::float8[], $14::float8[], $15::bool[])
+                           $13::float8[], $14::float8[], $15::bool[], $16::float8[],
+                           $17::float8[], $18::float8[], $19::float8[], $20::float8[],
+                           $21::float8[], $22::int8[])
                     WITH ORDINALITY AS d(channel, t_s, line, track, chainage_m, rail, kind,
-                                         probability, defect_score, peak, speed, confirmed, o)",
+                                         probability, defect_score, peak, speed, confirmed,
+                                         lat, lon, depth, depth_sd, length, length_sd, site, o)",
         )
         .bind(trip_id)
         .bind(seq0)
@@ -159,6 +176,13 @@ pub async fn commit(
         .bind(col(&|d| d.peak_aba_m_per_s2))
         .bind(col(&|d| d.speed_m_s))
         .bind(chunk.iter().map(|d| d.confirmed).collect::<Vec<_>>())
+        .bind(opt(&|d| d.lat_deg))
+        .bind(opt(&|d| d.lon_deg))
+        .bind(opt(&|d| d.depth_m))
+        .bind(opt(&|d| d.depth_ln_sd))
+        .bind(opt(&|d| d.length_m))
+        .bind(opt(&|d| d.length_ln_sd))
+        .bind(chunk.iter().map(|d| d.site_id).collect::<Vec<_>>())
         .execute(&mut *tx)
         .await?;
     }
@@ -220,7 +244,8 @@ pub async fn list(
 ) -> Result<Vec<DetectionRecord>, DbError> {
     Ok(sqlx::query_as::<_, DetectionRecord>(
         "SELECT trip_id, seq, model_id, channel, t_s, line, track, chainage_m, rail, kind,
-                probability, defect_score, peak_aba_m_per_s2, speed_m_s, confirmed
+                probability, defect_score, peak_aba_m_per_s2, speed_m_s, confirmed, lat_deg,
+                lon_deg, depth_m, depth_ln_sd, length_m, length_ln_sd, site_id
            FROM trip_detection WHERE trip_id = $1 ORDER BY seq",
     )
     .bind(trip_id)

@@ -6,7 +6,8 @@
 //! - [`uploads`] holds tus uploads and their parts; [`bundles`] a bundle's states and
 //!   transitions; [`trips`] writes trips; [`catalog`] lists them;
 //! - [`models`] holds a detector model's states and transitions; [`detections`] a
-//!   trip's processing requests and its detections, replaced as a whole;
+//!   trip's processing requests and its detections, replaced as a whole; [`sites`]
+//!   defect sites, passes over them, verdicts and the squat map;
 //! - [`embedded`] starts a private PostgreSQL cluster when no `DATABASE_URL` is given;
 //! - [`testing`] gives each test a fresh database on a real server.
 
@@ -16,6 +17,7 @@ pub mod detections;
 pub mod embedded;
 pub mod models;
 pub mod queue;
+pub mod sites;
 pub mod testing;
 pub mod trips;
 pub mod uploads;

@@ -322,6 +322,20 @@ pub async fn trip_defects(
     .await?)
 }
 
+/// Whether the trip's bundle held a `defects.csv` (complete ground truth: every
+/// candidate away from its rows is plain track), even one without rows.
+pub async fn has_defects_file(conn: impl PgExecutor<'_>, trip_id: i64) -> Result<bool, DbError> {
+    let row: Option<(bool,)> = sqlx::query_as(
+        "SELECT EXISTS (SELECT 1 FROM jsonb_array_elements(file_sha256) f
+                         WHERE f ->> 0 = 'defects.csv')
+           FROM trip WHERE id = $1",
+    )
+    .bind(trip_id)
+    .fetch_optional(conn)
+    .await?;
+    Ok(row.is_some_and(|(b,)| b))
+}
+
 /// Number of trips (tests and metrics).
 pub async fn count_trips(conn: impl PgExecutor<'_>) -> Result<i64, DbError> {
     let (n,): (i64,) = sqlx::query_as("SELECT count(*) FROM trip")

@@ -85,6 +85,13 @@ fn detection(channel: i32, chainage_m: f64) -> Detection {
         peak_aba_m_per_s2: 80.0,
         speed_m_s: 20.0,
         confirmed: true,
+        lat_deg: None,
+        lon_deg: None,
+        depth_m: None,
+        depth_ln_sd: None,
+        length_m: None,
+        length_ln_sd: None,
+        site_id: None,
     }
 }
 
@@ -95,9 +102,15 @@ async fn commit(t: &TestDb, trip: i64, job: i64, model: i64, n: usize) -> serde_
         detections: (0..n).map(|i| detection(0, 100.0 + i as f64)).collect(),
     };
     let mut tx = t.pool.begin().await.expect("tx");
-    let v = detections::commit(&mut tx, trip, job, &p)
+    if !detections::is_current(&mut tx, trip, job)
         .await
-        .expect("commit");
+        .expect("current")
+    {
+        return json!({"state": "superseded"});
+    }
+    let v = detections::replace(&mut tx, trip, &p)
+        .await
+        .expect("replace");
     tx.commit().await.expect("commit");
     v
 }

@@ -45,6 +45,29 @@ fn main() {
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
     let chunk = 10 * trip.fs as usize;
     let channels = trip.layout.vertical_channels();
+    // PROFILE_REPEAT=k runs the detection k times before the timed run (for a profiler).
+    let repeat: usize = std::env::var("PROFILE_REPEAT")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    for _ in 0..repeat {
+        for &ch in &channels {
+            let x = &trip.channels[ch];
+            detect_chunk(
+                &trip.layout,
+                ch,
+                x,
+                0,
+                0..x.len() as u64,
+                &screen,
+                &ex,
+                &model,
+                None,
+                &params,
+            )
+            .expect("detects");
+        }
+    }
     let t = Instant::now();
     let found: Vec<usize> = channels
         .par_iter()
@@ -64,6 +87,7 @@ fn main() {
                     &screen,
                     &ex,
                     &model,
+                    None,
                     &params,
                 )
                 .expect("detects")

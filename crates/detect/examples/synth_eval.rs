@@ -82,6 +82,7 @@ fn main() {
                         &screen,
                         &ex,
                         &model,
+                        None,
                         &params,
                     )
                     .expect("detects"),

@@ -169,7 +169,6 @@ impl Screen {
         speed_at: &dyn Fn(f64) -> Option<f64>,
     ) -> Vec<Candidate> {
         let e = self.high_passed_magnitude(x);
-        let energy = prefix_energy(&e);
         let len = e.len();
         let to_rel = |abs: u64| usize::try_from(abs.saturating_sub(x_start)).unwrap_or(usize::MAX);
         let lo = to_rel(own.start.max(x_start)).min(len);
@@ -215,8 +214,7 @@ impl Screen {
             if !self.dominates(&e, n, r, &block_max, offset, &block_range) {
                 continue;
             }
-            let background =
-                background_rms(&energy, n, self.radius(self.params.background_radius_m, v));
+            let background = background_rms(&e, n, self.radius(self.params.background_radius_m, v));
             if f64::from(peak) < self.params.min_peak_to_background * background {
                 continue;
             }
@@ -291,7 +289,6 @@ impl Screen {
         speed_m_per_s: f64,
     ) -> Option<Candidate> {
         let e = self.high_passed_magnitude(x);
-        let energy = prefix_energy(&e);
         let to_rel = |abs: u64| usize::try_from(abs.saturating_sub(x_start)).unwrap_or(usize::MAX);
         let (lo, hi) = (
             to_rel(range.start).min(e.len()),
@@ -309,11 +306,8 @@ impl Screen {
         #[allow(clippy::cast_precision_loss)]
         let t_s = abs as f64 / self.sample_rate_hz;
         let v = self.params.min_speed_m_per_s.max(speed_m_per_s);
-        let background = background_rms(
-            &energy,
-            lo + n,
-            self.radius(self.params.background_radius_m, v),
-        );
+        let background =
+            background_rms(&e, lo + n, self.radius(self.params.background_radius_m, v));
         #[allow(clippy::cast_possible_truncation)]
         Some(Candidate {
             sample: abs,
@@ -326,45 +320,86 @@ impl Screen {
     /// `e[n]` of step 1 over `x`, the moving mean clipped at `x`'s ends.
     fn high_passed_magnitude(&self, x: &[f32]) -> Vec<f32> {
         let h = self.half_window;
-        // Prefix sums in f64: exact enough for any recording chunk (see module docs).
-        let mut prefix = Vec::with_capacity(x.len() + 1);
-        prefix.push(0.0f64);
-        let mut acc = 0.0f64;
-        for &v in x {
-            acc += f64::from(v);
-            prefix.push(acc);
+        let n = x.len();
+        let mut out = vec![0.0f32; n];
+        let clipped = |i: usize| -> f32 {
+            let (a, b) = (i.saturating_sub(h), (i + h + 1).min(n));
+            let sum: f64 = x[a..b].iter().map(|&v| f64::from(v)).sum();
+            #[allow(clippy::cast_precision_loss, clippy::cast_possible_truncation)]
+            let d = (f64::from(x[i]) - sum / (b - a) as f64) as f32;
+            d.abs()
+        };
+        let w = 2 * h + 1;
+        if n < w + LANES {
+            for (i, o) in out.iter_mut().enumerate() {
+                *o = clipped(i);
+            }
+            return out;
         }
-        x.iter()
-            .enumerate()
-            .map(|(i, &v)| {
-                let (a, b) = (i.saturating_sub(h), (i + h + 1).min(x.len()));
-                #[allow(clippy::cast_precision_loss)]
-                let mean = (prefix[b] - prefix[a]) / (b - a) as f64;
+        // Where the window is whole, its sum slides in f64 along LANES interleaved
+        // chains (independent additions, so they pipeline): chain k holds the sum
+        // around i ≡ k, and steps by LANES samples entering and leaving. Exact enough
+        // for any recording chunk (the candidates' ties are decided on f32 values).
+        let first = h;
+        let last = n - h - 1; // the last i with a whole window
+        let mut sums = [0.0f64; LANES];
+        for (k, s) in sums.iter_mut().enumerate() {
+            let i = first + k;
+            *s = x[i - h..=i + h].iter().map(|&v| f64::from(v)).sum();
+        }
+        #[allow(clippy::cast_precision_loss)]
+        let inv = 1.0 / w as f64;
+        let mut i = first;
+        while i + LANES - 1 <= last {
+            for k in 0..LANES {
                 #[allow(clippy::cast_possible_truncation)]
-                let d = (f64::from(v) - mean) as f32;
-                d.abs()
-            })
-            .collect()
+                let d = (f64::from(x[i + k]) - sums[k] * inv) as f32;
+                out[i + k] = d.abs();
+            }
+            if i + 2 * LANES - 1 > last {
+                i += LANES;
+                break;
+            }
+            for (k, s) in sums.iter_mut().enumerate() {
+                let j = i + k;
+                let entering: f64 = x[j + h + 1..j + h + 1 + LANES]
+                    .iter()
+                    .map(|&v| f64::from(v))
+                    .sum();
+                let leaving: f64 = x[j - h..j - h + LANES].iter().map(|&v| f64::from(v)).sum();
+                *s += entering - leaving;
+            }
+            i += LANES;
+        }
+        for (j, o) in out.iter_mut().enumerate() {
+            if j < first || j >= i {
+                *o = clipped(j);
+            }
+        }
+        out
     }
 }
 
-/// `P[i] = Σ_{m<i} e[m]²` in f64.
-fn prefix_energy(e: &[f32]) -> Vec<f64> {
-    let mut p = Vec::with_capacity(e.len() + 1);
-    let mut acc = 0.0f64;
-    p.push(acc);
-    for &v in e {
-        acc += f64::from(v) * f64::from(v);
-        p.push(acc);
-    }
-    p
-}
+/// Interleaved chains of the high-pass's sliding sum.
+const LANES: usize = 4;
 
-/// rms of `e` over `[n − r, n + r]` clipped to `e`, from its prefix energy.
-fn background_rms(energy: &[f64], n: usize, r: usize) -> f64 {
-    let len = energy.len() - 1;
-    let (a, b) = (n.saturating_sub(r), (n + r + 1).min(len));
+/// rms of `e` over `[n − r, n + r]` clipped to `e`, summed in f64 (four lanes).
+fn background_rms(e: &[f32], n: usize, r: usize) -> f64 {
+    let (a, b) = (n.saturating_sub(r), (n + r + 1).min(e.len()));
+    let w = &e[a..b];
+    let mut lanes = [0.0f64; 4];
+    let mut chunks = w.chunks_exact(4);
+    for c in &mut chunks {
+        for (l, &v) in lanes.iter_mut().zip(c) {
+            *l += f64::from(v) * f64::from(v);
+        }
+    }
+    let tail: f64 = chunks
+        .remainder()
+        .iter()
+        .map(|&v| f64::from(v) * f64::from(v))
+        .sum();
     #[allow(clippy::cast_precision_loss)]
-    let mean = (energy[b] - energy[a]) / (b - a).max(1) as f64;
+    let mean = (lanes.iter().sum::<f64>() + tail) / w.len().max(1) as f64;
     mean.max(0.0).sqrt()
 }

@@ -6,7 +6,9 @@
 //! of it, whatever its level, labelled with the defect's kind. Every screen
 //! candidate farther than `exclusion_radius_m` from every known defect of the rail
 //! gives a `none` patch; candidates in between are left out (their label is
-//! uncertain) and so are defects of kind `other`.
+//! uncertain) and so are defects of kind `other`. A trip without complete ground truth
+//! (measured, with engineers' verdicts only) gives `none` patches only where plain
+//! track is known ([`PlainTrack::Near`]).
 //!
 //! **Detections.** Every candidate is classified; a detection is a candidate called
 //! a defect whose peak reaches the floor of the class called ([`PeakFloors`]): the
@@ -25,6 +27,7 @@ use crate::candidates::{Candidate, Screen};
 use crate::features::{N_FEATURES, PatchExtractor, half_span_s};
 use crate::layout::{Place, TripLayout};
 use crate::logistic::Model;
+use crate::size::{SizeEstimate, SizeModel};
 use crate::{Class, DetectError};
 
 /// The class a known defect's patches are labelled with; `None` for `other`.
@@ -179,6 +182,8 @@ pub struct Detection {
     pub peak_m_per_s2: f32,
     /// Seen by another axle on the same rail too (see the module docs).
     pub confirmed: bool,
+    /// For a squat, its estimated size (when the detector has a size model).
+    pub size: Option<SizeEstimate>,
 }
 
 /// Patch at candidate `c` from the channel's samples `x` (absolute start `x_start`).
@@ -207,12 +212,26 @@ fn samples_for(metres: f64, v: f64, fs: f64) -> u64 {
     n
 }
 
+/// Where a trip's plain track is known.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum PlainTrack {
+    /// The ground truth is complete (a `defects.csv`): every candidate away from its
+    /// defects is plain track.
+    #[default]
+    AwayFromDefects,
+    /// Only at these places (e.g. sites an engineer rejected): `(line, rail,
+    /// chainage_m)`, within ±`exclusion_radius_m`.
+    Near(Vec<(String, bundle::Rail, f64)>),
+}
+
 /// The labelled patches of channel `channel`, whose samples are all of `x`.
+#[allow(clippy::too_many_arguments)]
 pub fn labelled_patches(
     layout: &TripLayout,
     channel: usize,
     x: &[f32],
     defects: &[Defect],
+    plain: &PlainTrack,
     screen: &Screen,
     extractor: &PatchExtractor,
     params: &ChannelParams,
@@ -272,7 +291,15 @@ pub fn labelled_patches(
                 && d.rail == place.rail
                 && (d.chainage_m - place.chainage_m).abs() <= params.exclusion_radius_m
         });
-        if near_defect {
+        let known_plain = match plain {
+            PlainTrack::AwayFromDefects => true,
+            PlainTrack::Near(places) => places.iter().any(|(line, rail, chainage_m)| {
+                *line == place.line
+                    && *rail == place.rail
+                    && (chainage_m - place.chainage_m).abs() <= params.exclusion_radius_m
+            }),
+        };
+        if near_defect || !known_plain {
             continue;
         }
         let Some(features) = patch_at(extractor, x, 0, &c, &mut scratch)? else {
@@ -305,6 +332,7 @@ pub fn detect_chunk(
     screen: &Screen,
     extractor: &PatchExtractor,
     model: &Model,
+    size: Option<&SizeModel>,
     params: &ChannelParams,
 ) -> Result<Vec<Detection>, DetectError> {
     let mut scratch = extractor.make_scratch();
@@ -326,17 +354,23 @@ pub fn detect_chunk(
         if d.class == Class::None || peak < params.floors.of(d.class) {
             continue;
         }
+        let speed_m_per_s = layout.speed_at(c.t_s).unwrap_or(0.0);
+        let size = match (d.class, size) {
+            (Class::Squat, Some(s)) => Some(s.estimate(&features, speed_m_per_s, peak, &mut work)),
+            _ => None,
+        };
         out.push(Detection {
             channel,
             sample: c.sample,
             t_s: c.t_s,
             place,
-            speed_m_per_s: layout.speed_at(c.t_s).unwrap_or(0.0),
+            speed_m_per_s,
             class: d.class,
             probability: d.probability,
             defect_score: d.defect_score,
             peak_m_per_s2: c.peak_m_per_s2,
             confirmed: false,
+            size,
         });
     }
     Ok(out)

@@ -13,10 +13,11 @@ use bundle::Defect;
 use serde::{Deserialize, Serialize};
 
 use crate::candidates::{Screen, ScreenParams};
-use crate::channel::{ChannelParams, PeakFloors, labelled_patches};
+use crate::channel::{ChannelParams, PeakFloors, PlainTrack, labelled_patches};
 use crate::evaluate::defect_free_km_by_band;
 use crate::features::{FeatureDef, PatchExtractor};
 use crate::layout::TripLayout;
+use crate::size::SizeRow;
 use crate::train::{Dataset, TrainParams, mix};
 use crate::{Class, DetectError};
 
@@ -30,6 +31,9 @@ pub struct TrainingSet {
     labels: Vec<Class>,
     groups: Vec<u64>,
     peaks_m_per_s2: Vec<f32>,
+    speeds_m_per_s: Vec<f64>,
+    /// Depth and length (m) of the squat a row is a passage of, when known.
+    squat_sizes_m: Vec<Option<(f64, f64)>>,
     none_channel_km: f64,
 }
 
@@ -88,6 +92,7 @@ impl TrainingSet {
         channel: usize,
         x: &[f32],
         defects: &[Defect],
+        plain: &PlainTrack,
         screen: &Screen,
         extractor: &PatchExtractor,
         params: &ChannelParams,
@@ -96,15 +101,26 @@ impl TrainingSet {
             defect_free_km_by_band(layout, channel, defects, params.exclusion_radius_m)
                 .values()
                 .sum::<f64>();
-        for p in labelled_patches(layout, channel, x, defects, screen, extractor, params)? {
+        for p in labelled_patches(
+            layout, channel, x, defects, plain, screen, extractor, params,
+        )? {
             let group = match p.defect {
                 Some(d) => defect_group(&defects[d]),
                 None => plain_track_group(trip, &p.place.line, p.place.chainage_m),
             };
+            let size = p.defect.and_then(|d| {
+                let k = &defects[d];
+                match (p.class, k.depth_m, k.length_m) {
+                    (Class::Squat, Some(depth), Some(length)) => Some((depth, length)),
+                    _ => None,
+                }
+            });
             self.features.extend_from_slice(&p.features);
             self.labels.push(p.class);
             self.groups.push(group);
             self.peaks_m_per_s2.push(p.peak_m_per_s2);
+            self.speeds_m_per_s.push(p.speed_m_per_s);
+            self.squat_sizes_m.push(size);
         }
         Ok(())
     }
@@ -116,6 +132,25 @@ impl TrainingSet {
             n[c.index()] += 1;
         }
         n
+    }
+
+    /// The squat passages of known size, as the size model reads them.
+    pub fn size_rows(&self) -> Vec<SizeRow<'_>> {
+        let d = FeatureDef::CURRENT.len();
+        self.squat_sizes_m
+            .iter()
+            .enumerate()
+            .filter_map(|(i, s)| {
+                s.map(|(depth_m, length_m)| SizeRow {
+                    patch: &self.features[i * d..(i + 1) * d],
+                    speed_m_per_s: self.speeds_m_per_s[i],
+                    peak_m_per_s2: f64::from(self.peaks_m_per_s2[i]),
+                    depth_m,
+                    length_m,
+                    group: self.groups[i],
+                })
+            })
+            .collect()
     }
 
     /// Channel-km of defect-free track screened for `none` rows.
@@ -284,6 +319,8 @@ pub struct LabelledTrip {
     pub layout: TripLayout,
     /// Ground truth.
     pub defects: Vec<Defect>,
+    /// Where plain track is known.
+    pub plain: PlainTrack,
     /// Sample rate, Hz.
     pub sample_rate_hz: f64,
 }
@@ -312,6 +349,7 @@ pub fn parse_run(run: synth::RunBundle) -> Result<(LabelledTrip, Vec<Vec<f32>>),
         LabelledTrip {
             layout,
             defects,
+            plain: PlainTrack::AwayFromDefects,
             sample_rate_hz: fs,
         },
         run.channels,
@@ -339,6 +377,7 @@ impl TrainingSet {
                 ch,
                 &x,
                 &trip.defects,
+                &trip.plain,
                 &s,
                 &ex,
                 params,
@@ -378,5 +417,91 @@ impl TrainingSet {
                 )))
         };
         self.add_trip(trip_no, &trip, screen, params, &mut next)
+    }
+}
+
+/// An engineer's verdict on a defect site: labelled data beyond `defects.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SiteVerdict {
+    /// The site.
+    pub site_id: i64,
+    /// Line.
+    pub line: String,
+    /// Rail.
+    pub rail: bundle::Rail,
+    /// Position, m.
+    pub chainage_m: f64,
+    /// What the site was called.
+    pub kind: Class,
+    /// Confirmed (a defect of that kind) or rejected (plain track).
+    pub confirmed: bool,
+}
+
+/// What [`LabelledTrip::apply_verdicts`] changed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct VerdictsApplied {
+    /// Confirmed sites added as known defects.
+    pub confirmed_added: usize,
+    /// Known defects removed by a rejection.
+    pub defects_rejected: usize,
+    /// Rejected sites that label plain track.
+    pub rejected: usize,
+}
+
+fn kind_of(c: Class) -> Option<bundle::DefectKind> {
+    match c {
+        Class::Squat => Some(bundle::DefectKind::Squat),
+        Class::InsulatedJoint => Some(bundle::DefectKind::InsulatedJoint),
+        Class::Weld => Some(bundle::DefectKind::Weld),
+        Class::None => None,
+    }
+}
+
+impl LabelledTrip {
+    /// Engineers' verdicts override the ground truth within ±`tolerance_m`: a confirmed
+    /// site is a known defect of its kind (added when `defects.csv` has none there); a
+    /// rejected one is plain track (a `defects.csv` row there is dropped, and its
+    /// candidates are `none` patches even when the ground truth is otherwise unknown).
+    pub fn apply_verdicts(
+        &mut self,
+        verdicts: &[SiteVerdict],
+        tolerance_m: f64,
+    ) -> VerdictsApplied {
+        let mut applied = VerdictsApplied::default();
+        let near = |d: &Defect, v: &SiteVerdict| {
+            d.line == v.line
+                && d.rail == v.rail
+                && (d.chainage_m - v.chainage_m).abs() <= tolerance_m
+        };
+        for v in verdicts {
+            if v.confirmed {
+                let Some(kind) = kind_of(v.kind) else {
+                    continue;
+                };
+                if !self.defects.iter().any(|d| near(d, v)) {
+                    self.defects.push(Defect {
+                        id: format!("site-{}", v.site_id),
+                        line: v.line.clone(),
+                        chainage_m: v.chainage_m,
+                        rail: v.rail,
+                        kind,
+                        severity: None,
+                        depth_m: None,
+                        length_m: None,
+                        width_m: None,
+                    });
+                    applied.confirmed_added += 1;
+                }
+            } else {
+                let before = self.defects.len();
+                self.defects.retain(|d| !near(d, v));
+                applied.defects_rejected += before - self.defects.len();
+                if let PlainTrack::Near(places) = &mut self.plain {
+                    places.push((v.line.clone(), v.rail, v.chainage_m));
+                }
+                applied.rejected += 1;
+            }
+        }
+        applied
     }
 }

@@ -19,6 +19,7 @@ use crate::dataset::TrainingSet;
 use crate::features::PatchExtractor;
 use crate::layout::TripLayout;
 use crate::logistic::Model;
+use crate::size::{SizeModel, fit_size};
 use crate::train::{Progress, TrainParams, TrainReport, train};
 
 /// A model and the settings it reads its patches with: the artefact a model row
@@ -31,6 +32,10 @@ pub struct Detector {
     pub screen: ScreenParams,
     /// Labelling, post-filter floors and fusion.
     pub channel: ChannelParams,
+    /// A squat's depth and length from its patch; absent when the training data held
+    /// too few squats of known size.
+    #[serde(default)]
+    pub size: Option<SizeModel>,
 }
 
 /// A window of one channel: samples `read` are loaded, candidates in `own` reported.
@@ -106,6 +111,9 @@ impl Detector {
         self.model.reads_current_features()?;
         self.screen.validate()?;
         self.channel.validate()?;
+        if let Some(s) = &self.size {
+            s.validate(self.model.feature.len())?;
+        }
         Ok(())
     }
 
@@ -151,6 +159,7 @@ impl Prepared<'_> {
             &self.screen,
             &self.extractor,
             &self.detector.model,
+            self.detector.size.as_ref(),
             &self.detector.channel,
         )
     }
@@ -188,11 +197,24 @@ impl Detector {
         }
         .validate()?;
         let (model, report) = train(&set.dataset(), &params, keep_going)?;
+        let size = match fit_size(&set.size_rows(), &|| {
+            keep_going(Progress {
+                fits_done: report.search.len() * report.folds,
+                fits_total: report.search.len() * report.folds + 1,
+                iteration: 0,
+            })
+        }) {
+            Ok(s) => Some(s),
+            Err(DetectError::Cancelled) => return Err(DetectError::Cancelled),
+            // Too few squats of known size: the detector estimates none.
+            Err(_) => None,
+        };
         Ok((
             Self {
                 model,
                 screen,
                 channel,
+                size,
             },
             report,
         ))

@@ -316,8 +316,7 @@ impl PatchExtractor {
                 (n0, q) = (n0 + 1, 0);
             }
             let window = &x[n0 + 1 - self.taps..=n0 + self.taps];
-            let dot =
-                |h: &[f64]| -> f64 { h.iter().zip(window).map(|(a, b)| a * f64::from(*b)).sum() };
+            let dot = |h: &[f64]| -> f64 { dot4(h, window) };
             let value = match kernels.iter().find(|(k, _)| *k == q) {
                 Some((_, h)) => dot(h),
                 None => {
@@ -352,6 +351,21 @@ impl PatchExtractor {
         }
         Ok(())
     }
+}
+
+/// `Σ h[i]·x[i]` in f64 over four lanes (the serial sum of one lane was the patch's
+/// bottleneck; the lanes' order is fixed, so the result is deterministic).
+fn dot4(h: &[f64], x: &[f32]) -> f64 {
+    let mut lanes = [0.0f64; 4];
+    let (hc, xc) = (h.chunks_exact(4), x.chunks_exact(4));
+    let (hr, xr) = (hc.remainder(), xc.remainder());
+    for (a, b) in hc.zip(xc) {
+        for k in 0..4 {
+            lanes[k] += a[k] * f64::from(b[k]);
+        }
+    }
+    let tail: f64 = hr.iter().zip(xr).map(|(a, b)| a * f64::from(*b)).sum();
+    (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + tail
 }
 
 /// Frequency of bin `k`, Hz.

@@ -20,6 +20,9 @@
 //! - [`lbfgs`]: the optimiser, limited-memory BFGS with a strong-Wolfe line search.
 //! - [`logistic`]: multinomial logistic regression over [`Class`]: standardisation,
 //!   L2-penalised class-weighted loss, the fitted [`logistic::Model`] and its decision.
+//! - [`sites`]: detections of all trips clustered into defect sites.
+//! - [`size`]: a squat's depth and length from its signature (ridge regression), with
+//!   the estimate's uncertainty.
 //! - [`train`]: grouped cross-validation of the penalty, out-of-fold probabilities and
 //!   the decision threshold for a target false-alarm rate.
 
@@ -32,6 +35,8 @@ pub mod features;
 pub mod layout;
 pub mod lbfgs;
 pub mod logistic;
+pub mod sites;
+pub mod size;
 pub mod train;
 
 use serde::{Deserialize, Serialize};

@@ -9,5 +9,9 @@ mod features;
 mod lbfgs;
 #[path = "detect/logistic.rs"]
 mod logistic;
+#[path = "detect/sites.rs"]
+mod sites;
+#[path = "detect/size.rs"]
+mod size;
 #[path = "detect/train.rs"]
 mod train;

@@ -105,18 +105,6 @@ impl Defect {
     }
 }
 
-/// Squat severity class written to `defects.csv`, from the depth (our labelling
-/// convention for synthetic data): light below 0.3 mm, moderate below 0.7 mm, else severe.
-pub fn squat_severity(depth_m: f64) -> &'static str {
-    if depth_m < 0.3e-3 {
-        "light"
-    } else if depth_m < 0.7e-3 {
-        "moderate"
-    } else {
-        "severe"
-    }
-}
-
 /// The line: sections, sleepers, rails, defects.
 #[derive(Debug, Clone)]
 pub struct Line {

@@ -14,7 +14,7 @@ use rayon::prelude::*;
 use weran::GreenFunctions;
 
 use crate::campaign::{Campaign, WavEncoding};
-use crate::line::{Line, Shape, gauss, rail_index, squat_severity};
+use crate::line::{Line, Shape, gauss, rail_index};
 use crate::linear::LinearResponse;
 use crate::motion::{Motion, position_csv};
 use crate::windows::{
@@ -453,7 +453,7 @@ fn defects_csv(c: &Campaign, line: &Line, k: usize) -> String {
                 ..
             } => (
                 "squat",
-                squat_severity(depth_m),
+                bundle::Severity::of_squat(depth_m, length_m).name(),
                 format!("{:.3}", depth_m * 1e3),
                 format!("{:.1}", length_m * 1e3),
                 format!("{:.1}", width_m * 1e3),

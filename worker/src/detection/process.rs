@@ -11,10 +11,14 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
+use bundle::Rail;
 use db::detections::{self, Detection as StoredDetection, ProcessJob, Processed};
+use db::sites;
 use db::trips::wire_name;
+use detect::Class;
 use detect::channel::Detection;
 use detect::detector::{ChunkWindow, Coverage, Detector, chunk_windows};
+use detect::sites::{KnownSite, Located, SiteOf, SiteParams, assign, site_kind};
 use futures_util::future::BoxFuture;
 use serde_json::{Value, json};
 use tokio::runtime::Handle;
@@ -30,12 +34,16 @@ const KIND: &str = detections::PROCESS_KIND;
 
 /// Processes one trip with one model.
 #[derive(Debug)]
-pub struct ProcessTrip;
+pub struct ProcessTrip {
+    /// How detections cluster into sites.
+    pub sites: SiteParams,
+}
 
 struct ProcessRecord {
     trip_id: i64,
     job_id: i64,
     processed: Processed,
+    sites: SiteParams,
 }
 
 impl CommitResults for ProcessRecord {
@@ -44,13 +52,124 @@ impl CommitResults for ProcessRecord {
         tx: &'c mut db::PgConnection,
     ) -> BoxFuture<'c, Result<Option<Value>, db::DbError>> {
         Box::pin(async move {
-            let s = detections::commit(tx, self.trip_id, self.job_id, &self.processed).await?;
-            Ok(Some(s))
+            let mut me = *self;
+            if !detections::is_current(tx, me.trip_id, me.job_id).await? {
+                return Ok(Some(json!({ "state": "superseded" })));
+            }
+            let (before, created) =
+                assign_sites(tx, me.trip_id, &mut me.processed, me.sites).await?;
+            let mut summary = detections::replace(tx, me.trip_id, &me.processed).await?;
+            sites::refresh(tx, me.trip_id, &before, &created).await?;
+            summary["sites_created"] = json!(created.len());
+            Ok(Some(summary))
         })
     }
 }
 
-fn stored(d: &Detection) -> StoredDetection {
+/// Assigns the detections of `p` to sites (`detect::sites`) under the lines' locks,
+/// creating the new ones; returns the sites the trip touched before and those created
+/// (for `sites::refresh` once the detections are replaced).
+async fn assign_sites(
+    tx: &mut db::PgConnection,
+    trip_id: i64,
+    p: &mut Processed,
+    params: SiteParams,
+) -> Result<(Vec<i64>, Vec<i64>), db::DbError> {
+    let before = sites::touched_by(&mut *tx, trip_id).await?;
+    let mut lines: Vec<String> = p.detections.iter().map(|d| d.line.clone()).collect();
+    lines.extend(sites::lines_of(&mut *tx, trip_id, &before).await?);
+    sites::lock_lines(tx, &lines).await?;
+    lines.sort();
+    lines.dedup();
+    let mut known = Vec::new();
+    for line in &lines {
+        let on_line = p.detections.iter().filter(|d| &d.line == line);
+        let (lo, hi) = on_line.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), d| {
+            (lo.min(d.chainage_m), hi.max(d.chainage_m))
+        });
+        if lo > hi {
+            continue;
+        }
+        let tol = params.tolerance_m;
+        for s in sites::near(&mut *tx, line, lo - tol, hi + tol).await? {
+            if let Some(rail) = rail_of(&s.rail) {
+                known.push(KnownSite {
+                    id: s.id,
+                    line: s.line,
+                    rail,
+                    chainage_m: s.chainage_m,
+                });
+            }
+        }
+    }
+    let located: Vec<Located<'_>> = p
+        .detections
+        .iter()
+        .map(|d| Located {
+            line: &d.line,
+            rail: rail_of(&d.rail).unwrap_or(Rail::Left),
+            chainage_m: d.chainage_m,
+        })
+        .collect();
+    let (of, new) = assign(&known, &located, params);
+    let kinds: Vec<String> = (0..new.len())
+        .map(|k| {
+            let calls = p
+                .detections
+                .iter()
+                .zip(&of)
+                .filter(|(_, o)| **o == SiteOf::New(k))
+                .filter_map(|(d, _)| class_named(&d.kind));
+            site_kind(calls).map_or("squat", Class::name).to_owned()
+        })
+        .collect();
+    let rows: Vec<sites::NewSite> = new
+        .iter()
+        .zip(kinds)
+        .map(|(s, kind)| sites::NewSite {
+            line: s.line.clone(),
+            rail: wire_name(&s.rail),
+            chainage_m: s.chainage_m,
+            kind,
+        })
+        .collect();
+    let ids = sites::create(tx, &rows).await?;
+    for (d, o) in p.detections.iter_mut().zip(&of) {
+        d.site_id = match *o {
+            SiteOf::Known(id) => Some(id),
+            SiteOf::New(k) => ids.get(k).copied(),
+        };
+    }
+    Ok((before, ids))
+}
+
+fn rail_of(s: &str) -> Option<Rail> {
+    serde_json::from_value(json!(s)).ok()
+}
+
+fn class_named(s: &str) -> Option<Class> {
+    Class::ALL.into_iter().find(|c| c.name() == s)
+}
+
+/// Latitude and longitude at `t_s`, linear between the two fixes around it that carry
+/// coordinates (`fixes` in time order).
+fn lat_lon_at(fixes: &[bundle::Fix], t_s: f64) -> Option<(f64, f64)> {
+    let k = fixes.partition_point(|f| f.t_s <= t_s);
+    let (a, b) = (
+        fixes.get(k.checked_sub(1)?)?,
+        fixes.get(k).or(fixes.get(k - 1))?,
+    );
+    let (la, oa, lb, ob) = (a.lat_deg?, a.lon_deg?, b.lat_deg?, b.lon_deg?);
+    let u = if b.t_s > a.t_s {
+        ((t_s - a.t_s) / (b.t_s - a.t_s)).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    Some((la + u * (lb - la), oa + u * (ob - oa)))
+}
+
+fn stored(d: &Detection, fixes: &[bundle::Fix]) -> StoredDetection {
+    let at = lat_lon_at(fixes, d.t_s);
     StoredDetection {
         channel: i32::try_from(d.channel).unwrap_or(i32::MAX),
         t_s: d.t_s,
@@ -64,11 +183,19 @@ fn stored(d: &Detection) -> StoredDetection {
         peak_aba_m_per_s2: f64::from(d.peak_m_per_s2),
         speed_m_s: d.speed_m_per_s,
         confirmed: d.confirmed,
+        lat_deg: at.map(|p| p.0),
+        lon_deg: at.map(|p| p.1),
+        depth_m: d.size.map(|s| s.depth_m),
+        depth_ln_sd: d.size.map(|s| s.depth_ln_sd),
+        length_m: d.size.map(|s| s.length_m),
+        length_ln_sd: d.size.map(|s| s.length_ln_sd),
+        site_id: None,
     }
 }
 
 impl JobHandler for ProcessTrip {
     fn run(&self, ctx: Arc<JobContext>) -> BoxFuture<'static, Result<Completion, JobFailure>> {
+        let sites_params = self.sites;
         Box::pin(async move {
             let started = Instant::now();
             let args: ProcessJob = db::bundles::job_args(KIND, &ctx.job.args)
@@ -100,6 +227,7 @@ impl JobHandler for ProcessTrip {
             detector.validate().map_err(|e| {
                 JobFailure::Permanent(format!("model {} cannot run here: {e}", args.model_id))
             })?;
+            let fixes = trip.fixes;
             let layout = Arc::new(trip.labelled.layout);
             let fs = trip.labelled.sample_rate_hz;
             let n_samples = u64::try_from(trip.record.n_frames).unwrap_or(0);
@@ -170,10 +298,11 @@ impl JobHandler for ProcessTrip {
             Ok(Completion::Commit(Box::new(ProcessRecord {
                 trip_id: args.trip_id,
                 job_id: ctx.job.id,
+                sites: sites_params,
                 processed: Processed {
                     model_id: args.model_id,
                     summary,
-                    detections: all.iter().map(stored).collect(),
+                    detections: all.iter().map(|d| stored(d, &fixes)).collect(),
                 },
             })))
         })

@@ -12,8 +12,9 @@ use std::time::Instant;
 
 use db::models::{self, TrainJob, Trained};
 use detect::candidates::ScreenParams;
-use detect::dataset::{DatasetDef, TrainingSet};
+use detect::dataset::{DatasetDef, SiteVerdict, TrainingSet};
 use detect::detector::Detector;
+use detect::sites::SiteParams;
 use detect::{Class, DetectError};
 use futures_util::future::BoxFuture;
 use serde_json::{Value, json};
@@ -27,6 +28,8 @@ const KIND: &str = models::TRAIN_KIND;
 pub struct TrainModel {
     /// Green's functions for the dataset's campaigns.
     pub green: Arc<dyn synth::GreenSource + Send + Sync>,
+    /// Verdicts apply within a site's tolerance.
+    pub sites: SiteParams,
 }
 
 impl std::fmt::Debug for TrainModel {
@@ -53,6 +56,37 @@ impl CommitResults for TrainRecord {
     }
 }
 
+/// The engineers' verdicts on the sites of the lines trip `trip_id` ran on.
+async fn verdicts_on(pool: &db::PgPool, trip_id: i64) -> Result<Vec<SiteVerdict>, JobFailure> {
+    let kind = "reading verdicts";
+    let lines = db::sites::lines_of(pool, trip_id, &[])
+        .await
+        .map_err(|e| retry(kind)(&e))?;
+    let mut out = Vec::new();
+    for line in lines {
+        for s in db::sites::with_verdicts(pool, &line)
+            .await
+            .map_err(|e| retry(kind)(&e))?
+        {
+            let (Ok(rail), Some(class)) = (
+                serde_json::from_value::<bundle::Rail>(json!(s.rail)),
+                Class::ALL.into_iter().find(|c| c.name() == s.kind),
+            ) else {
+                continue;
+            };
+            out.push(SiteVerdict {
+                site_id: s.id,
+                line: s.line,
+                rail,
+                chainage_m: s.chainage_m,
+                kind: class,
+                confirmed: s.verdict.as_deref() == Some("confirmed"),
+            });
+        }
+    }
+    Ok(out)
+}
+
 /// A refusal of the data themselves: retrying cannot help.
 fn refused(e: &DetectError) -> JobFailure {
     match e {
@@ -64,6 +98,7 @@ fn refused(e: &DetectError) -> JobFailure {
 impl JobHandler for TrainModel {
     fn run(&self, ctx: Arc<JobContext>) -> BoxFuture<'static, Result<Completion, JobFailure>> {
         let green = self.green.clone();
+        let site_params = self.sites;
         Box::pin(async move {
             let started = Instant::now();
             let args: TrainJob = db::bundles::job_args(KIND, &ctx.job.args)
@@ -112,7 +147,9 @@ impl JobHandler for TrainModel {
                     })?;
                     samples.push((ch, x));
                 }
-                let labelled = trip.labelled;
+                let mut labelled = trip.labelled;
+                let verdicts = verdicts_on(&ctx.pool, trip_id).await?;
+                let applied = labelled.apply_verdicts(&verdicts, site_params.tolerance_m);
                 let n_defects = labelled.defects.len();
                 set = tokio::task::spawn_blocking(move || {
                     let mut next = |ch: usize| {
@@ -138,6 +175,7 @@ impl JobHandler for TrainModel {
                     "trip_id": trip_id,
                     "digest": trip.record.digest,
                     "defects": n_defects,
+                    "verdicts": applied,
                 }));
             }
             // Campaigns, generated run by run.

@@ -7,7 +7,7 @@ use bundle::trajectory::SmoothingParams;
 use bundle::{parse_defects, parse_positions, parse_trip};
 use detect::Class;
 use detect::candidates::{Screen, ScreenParams};
-use detect::channel::{ChannelParams, LabelledPatch, labelled_patches};
+use detect::channel::{ChannelParams, LabelledPatch, PlainTrack, labelled_patches};
 use detect::evaluate::defect_free_km_by_band;
 use detect::features::PatchExtractor;
 use detect::layout::TripLayout;
@@ -83,6 +83,7 @@ pub fn labelled(
                 ch,
                 &trip.channels[ch],
                 &trip.defects,
+                &PlainTrack::AwayFromDefects,
                 &screen,
                 &ex,
                 params,
