@@ -31,7 +31,8 @@ CREATE TABLE defect_site (
     created_at          timestamptz NOT NULL DEFAULT now(),
     updated_at          timestamptz NOT NULL DEFAULT now()
 );
-CREATE INDEX defect_site_place_idx ON defect_site (line, chainage_m);
+-- The squat map reads a line's sites in this order, without a sort.
+CREATE INDEX defect_site_place_idx ON defect_site (line, chainage_m, id);
 
 -- Where a processed trip ran, per line: its passes over every site in the range.
 CREATE TABLE trip_extent (

@@ -258,6 +258,15 @@ pub async fn serve(
     state: AppState,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
+    use axum::serve::ListenerExt;
+    // TCP_NODELAY on every connection: `axum::serve` leaves Nagle's algorithm on, and a
+    // streamed answer's small last segment then waits for the client's delayed ACK
+    // (40 ms on Linux): the squat map's latency doubled on one request in ten.
+    let listener = listener.tap_io(|tcp| {
+        if let Err(e) = tcp.set_nodelay(true) {
+            tracing::warn!(error = %e, "cannot set TCP_NODELAY");
+        }
+    });
     axum::serve(listener, router(state).into_make_service())
         .with_graceful_shutdown(shutdown)
         .await

@@ -247,7 +247,81 @@ fn opt<T: std::fmt::Display>(v: Option<T>) -> String {
     v.map(|v| v.to_string()).unwrap_or_default()
 }
 
-/// The squat map of a line section: its defect sites by km (JSON, CSV or GeoJSON).
+/// A feature of the GeoJSON squat map (RFC 7946: longitude first).
+#[derive(Serialize)]
+struct Feature<'a> {
+    #[serde(rename = "type")]
+    kind: &'static str,
+    id: i64,
+    geometry: Point,
+    properties: &'a SiteView,
+}
+
+#[derive(Serialize)]
+struct Point {
+    #[serde(rename = "type")]
+    kind: &'static str,
+    coordinates: [f64; 2],
+}
+
+/// Appends one site in `format` (the separator before all but the first).
+fn write_site(out: &mut Vec<u8>, format: Format, s: &SiteView, first: bool) {
+    match format {
+        Format::Json => {
+            if !first {
+                out.push(b',');
+            }
+            let _ = serde_json::to_writer(&mut *out, s);
+        }
+        Format::GeoJson => {
+            let (Some(lat), Some(lon)) = (s.lat, s.lon) else {
+                return;
+            };
+            if !first {
+                out.push(b',');
+            }
+            let f = Feature {
+                kind: "Feature",
+                id: s.id,
+                geometry: Point {
+                    kind: "Point",
+                    coordinates: [lon, lat],
+                },
+                properties: s,
+            };
+            let _ = serde_json::to_writer(&mut *out, &f);
+        }
+        Format::Csv => {
+            let mut line = String::new();
+            let _ = writeln!(
+                line,
+                "{},{},{},{:.4},{},{},{},{},{},{},{},{},{},{},{}",
+                s.id,
+                csv_field(&s.line),
+                csv_field(s.track.as_deref().unwrap_or("")),
+                s.km,
+                s.rail,
+                s.kind,
+                opt(s.severity.as_deref()),
+                opt(s.depth_mm.map(|v| format!("{v:.2}"))),
+                opt(s.length_mm.map(|v| format!("{v:.1}"))),
+                opt(s.first_seen.map(|t| t.to_rfc3339())),
+                opt(s.last_seen.map(|t| t.to_rfc3339())),
+                s.passes_detected,
+                s.passes_over,
+                opt(s.peak_aba_max_m_per_s2.map(|v| format!("{v:.1}"))),
+                opt(s.verdict.as_deref()),
+            );
+            out.extend_from_slice(line.as_bytes());
+        }
+    }
+}
+
+/// Bytes sent per chunk of a streamed map.
+const CHUNK_BYTES: usize = 64 * 1024;
+
+/// The squat map of a line section: its defect sites by km (JSON, CSV or GeoJSON),
+/// written while the rows arrive.
 #[utoipa::path(get, path = "/api/v1/lines/{line}/sites",
     params(("line" = String, Path),
            ("from_km" = Option<f64>, Query), ("to_km" = Option<f64>, Query),
@@ -267,82 +341,112 @@ pub async fn line_sites(
     RawQuery(raw): RawQuery,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
+    use futures_util::StreamExt;
     let (mut q, format) = map_query(&line, raw.as_deref(), &headers)?;
     if !sites::line_known(&state.pool, &line).await? {
         return Err(ApiError::not_found(format!("line {line:?}")));
     }
-    let limit = q.limit;
-    q.limit = limit + 1;
-    let mut rows = sites::list(&state.pool, &q).await?;
-    let truncated = rows.len() as i64 > limit;
-    rows.truncate(usize::try_from(limit).unwrap_or(usize::MAX));
-    let views: Vec<SiteView> = rows.into_iter().map(SiteView::from).collect();
+    let limit = usize::try_from(q.limit).unwrap_or(usize::MAX);
+    q.limit += 1;
+    let mut head = Vec::new();
     match format {
-        Format::Json => Ok(Json(SiteMap {
-            line,
-            from_km: q.from_m.map(|m| m / 1000.0),
-            to_km: q.to_m.map(|m| m / 1000.0),
-            sites: views,
-            truncated,
-        })
-        .into_response()),
-        Format::Csv => {
-            let mut out = String::from(
-                "site_id,line,track,km,rail,kind,severity,depth_mm,length_mm,first_seen,last_seen,\
-                 passes_detected,passes_over,peak_aba_max_m_per_s2,verdict\n",
+        Format::Json => {
+            let km = |m: Option<f64>| m.map_or("null".to_owned(), |m| (m / 1000.0).to_string());
+            let _ = write!(
+                head_string(&mut head),
+                "{{\"line\":{},\"from_km\":{},\"to_km\":{},\"sites\":[",
+                serde_json::to_string(&line).unwrap_or_default(),
+                km(q.from_m),
+                km(q.to_m)
             );
-            for s in &views {
-                let _ = writeln!(
-                    out,
-                    "{},{},{},{:.4},{},{},{},{},{},{},{},{},{},{},{}",
-                    s.id,
-                    csv_field(&s.line),
-                    csv_field(s.track.as_deref().unwrap_or("")),
-                    s.km,
-                    s.rail,
-                    s.kind,
-                    opt(s.severity.as_deref()),
-                    opt(s.depth_mm.map(|v| format!("{v:.2}"))),
-                    opt(s.length_mm.map(|v| format!("{v:.1}"))),
-                    opt(s.first_seen.map(|t| t.to_rfc3339())),
-                    opt(s.last_seen.map(|t| t.to_rfc3339())),
-                    s.passes_detected,
-                    s.passes_over,
-                    opt(s.peak_aba_max_m_per_s2.map(|v| format!("{v:.1}"))),
-                    opt(s.verdict.as_deref()),
-                );
-            }
-            let mut r = out.into_response();
-            r.headers_mut().insert(
-                header::CONTENT_TYPE,
-                HeaderValue::from_static("text/csv; charset=utf-8"),
-            );
-            Ok(r)
         }
         Format::GeoJson => {
-            let features: Vec<serde_json::Value> = views
-                .iter()
-                .filter_map(|s| {
-                    let (lat, lon) = (s.lat?, s.lon?);
-                    let props = serde_json::to_value(s).ok()?;
-                    Some(serde_json::json!({
-                        "type": "Feature",
-                        "id": s.id,
-                        // RFC 7946: longitude first.
-                        "geometry": {"type": "Point", "coordinates": [lon, lat]},
-                        "properties": props,
-                    }))
-                })
-                .collect();
-            let body = serde_json::json!({"type": "FeatureCollection", "features": features});
-            let mut r = Json(body).into_response();
-            r.headers_mut().insert(
-                header::CONTENT_TYPE,
-                HeaderValue::from_static("application/geo+json"),
-            );
-            Ok(r)
+            head.extend_from_slice(b"{\"type\":\"FeatureCollection\",\"features\":[")
+        }
+        Format::Csv => head.extend_from_slice(
+            b"site_id,line,track,km,rail,kind,severity,depth_mm,length_mm,first_seen,last_seen,\
+              passes_detected,passes_over,peak_aba_max_m_per_s2,verdict\n",
+        ),
+    }
+    // The rows are read and written by a task of their own; the answer starts with the
+    // first chunk, so a database out of reach is still a 503.
+    let (tx, mut rx) = tokio::sync::mpsc::channel::<Result<bytes::Bytes, ApiError>>(4);
+    let pool = state.pool.clone();
+    tokio::spawn(async move {
+        let mut rows = sites::stream(&pool, q);
+        let mut buf = head;
+        let (mut n, mut written) = (0usize, 0usize);
+        let mut truncated = false;
+        while let Some(r) = rows.next().await {
+            match r {
+                Ok(site) => {
+                    if n == limit {
+                        truncated = true;
+                        break;
+                    }
+                    let before = buf.len();
+                    write_site(&mut buf, format, &SiteView::from(site), written == 0);
+                    written += usize::from(buf.len() > before);
+                    n += 1;
+                    if buf.len() >= CHUNK_BYTES
+                        && tx.send(Ok(std::mem::take(&mut buf).into())).await.is_err()
+                    {
+                        return;
+                    }
+                }
+                Err(e) => {
+                    let _ = tx.send(Err(e.into())).await;
+                    return;
+                }
+            }
+        }
+        match format {
+            Format::Json => {
+                let _ = write!(head_string(&mut buf), "],\"truncated\":{truncated}}}");
+            }
+            Format::GeoJson => buf.extend_from_slice(b"]}"),
+            Format::Csv => {}
+        }
+        let _ = tx.send(Ok(buf.into())).await;
+    });
+    let first = match rx.recv().await {
+        Some(Ok(b)) => b,
+        Some(Err(e)) => return Err(e),
+        None => {
+            return Err(ApiError::Unavailable(
+                "the squat map's query stopped".into(),
+            ));
+        }
+    };
+    let rest = futures_util::stream::unfold(rx, |mut rx| async move {
+        rx.recv()
+            .await
+            .map(|chunk| (chunk.map_err(|e| std::io::Error::other(e.to_string())), rx))
+    });
+    let body = axum::body::Body::from_stream(
+        futures_util::stream::once(async move { Ok::<_, std::io::Error>(first) }).chain(rest),
+    );
+    let content_type = match format {
+        Format::Json => "application/json",
+        Format::Csv => "text/csv; charset=utf-8",
+        Format::GeoJson => "application/geo+json",
+    };
+    let mut r = body.into_response();
+    r.headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
+    Ok(r)
+}
+
+/// A `fmt::Write` over a byte buffer.
+fn head_string(buf: &mut Vec<u8>) -> impl std::fmt::Write + '_ {
+    struct W<'a>(&'a mut Vec<u8>);
+    impl std::fmt::Write for W<'_> {
+        fn write_str(&mut self, s: &str) -> std::fmt::Result {
+            self.0.extend_from_slice(s.as_bytes());
+            Ok(())
         }
     }
+    W(buf)
 }
 
 /// A site and its passes.

@@ -334,7 +334,7 @@ impl Verdict {
 }
 
 /// A site as stored, SI.
-#[derive(Debug, Clone, PartialEq, sqlx::FromRow, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SiteRecord {
     pub id: i64,
     pub line: String,
@@ -360,6 +360,38 @@ pub struct SiteRecord {
     pub updated_at: DateTime<Utc>,
 }
 
+/// Decoded by position ([`COLUMNS`]' order): a map of 10 000 sites spent a fifth of its
+/// time looking columns up by name.
+impl<'r> sqlx::FromRow<'r, sqlx::postgres::PgRow> for SiteRecord {
+    fn from_row(row: &'r sqlx::postgres::PgRow) -> Result<Self, sqlx::Error> {
+        use sqlx::Row;
+        Ok(Self {
+            id: row.try_get(0)?,
+            line: row.try_get(1)?,
+            rail: row.try_get(2)?,
+            chainage_m: row.try_get(3)?,
+            track: row.try_get(4)?,
+            lat_deg: row.try_get(5)?,
+            lon_deg: row.try_get(6)?,
+            kind: row.try_get(7)?,
+            severity: row.try_get(8)?,
+            depth_m: row.try_get(9)?,
+            depth_ln_sd: row.try_get(10)?,
+            length_m: row.try_get(11)?,
+            length_ln_sd: row.try_get(12)?,
+            first_seen: row.try_get(13)?,
+            last_seen: row.try_get(14)?,
+            passes_detected: row.try_get(15)?,
+            passes_over: row.try_get(16)?,
+            peak_aba_max_m_per_s2: row.try_get(17)?,
+            verdict: row.try_get(18)?,
+            verdict_comment: row.try_get(19)?,
+            verdict_at: row.try_get(20)?,
+            updated_at: row.try_get(21)?,
+        })
+    }
+}
+
 const COLUMNS: &str = "id, line, rail, chainage_m, track, lat_deg, lon_deg, kind, severity, \
                        depth_m, depth_ln_sd, length_m, length_ln_sd, first_seen, last_seen, \
                        passes_detected, passes_over, peak_aba_max_m_per_s2, verdict, \
@@ -380,9 +412,9 @@ pub struct SiteQuery {
     pub limit: i64,
 }
 
-/// The sites of a line section, by chainage.
-pub async fn list(conn: impl PgExecutor<'_>, q: &SiteQuery) -> Result<Vec<SiteRecord>, DbError> {
-    let sql = format!(
+/// The squat map's statement: a line's sites by chainage, filtered.
+static LIST_SQL: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
+    format!(
         "SELECT {COLUMNS} FROM defect_site
           WHERE line = $1
             AND ($2::float8 IS NULL OR chainage_m >= $2)
@@ -393,18 +425,36 @@ pub async fn list(conn: impl PgExecutor<'_>, q: &SiteQuery) -> Result<Vec<SiteRe
             AND ($7::text IS NULL OR coalesce(verdict, 'none') = $7)
           ORDER BY chainage_m, id
           LIMIT $8"
-    );
-    Ok(sqlx::query_as::<_, SiteRecord>(sqlx::AssertSqlSafe(sql))
-        .bind(&q.line)
+    )
+});
+
+/// The sites of a line section, by chainage.
+pub async fn list<'c>(
+    conn: impl PgExecutor<'c> + 'c,
+    q: &SiteQuery,
+) -> Result<Vec<SiteRecord>, DbError> {
+    use futures_util::TryStreamExt;
+    stream(conn, q.clone()).try_collect().await
+}
+
+/// [`list`] as rows arrive, for an answer that is written while they do.
+pub fn stream<'c>(
+    conn: impl PgExecutor<'c> + 'c,
+    q: SiteQuery,
+) -> futures_util::stream::BoxStream<'c, Result<SiteRecord, DbError>> {
+    use futures_util::StreamExt;
+    sqlx::query_as::<_, SiteRecord>(sqlx::AssertSqlSafe(LIST_SQL.as_str()))
+        .bind(q.line)
         .bind(q.from_m)
         .bind(q.to_m)
-        .bind(&q.kind)
-        .bind(&q.severity)
+        .bind(q.kind)
+        .bind(q.severity)
         .bind(q.since)
-        .bind(&q.verdict)
+        .bind(q.verdict)
         .bind(q.limit)
-        .fetch_all(conn)
-        .await?)
+        .fetch(conn)
+        .map(|r| r.map_err(DbError::from))
+        .boxed()
 }
 
 /// Whether any trip ran on `line` (its squat map exists, possibly empty).

@@ -328,3 +328,150 @@ async fn detections_are_replaced_whole_and_only_by_the_current_request() {
     );
     assert_eq!(n_rows(&t).await, 1, "the previous detections stay");
 }
+
+async fn trip_on(t: &TestDb, digest: &str, from_m: f64, to_m: f64) -> i64 {
+    let id = a_trip(t, digest).await;
+    for (seq, (ts, m)) in [(0.0, from_m), (10.0, to_m)].into_iter().enumerate() {
+        // Positions of the fixture trip (a test writes its state directly).
+        sqlx::query(
+            "INSERT INTO trip_position (trip_id, seq, t_s, line, chainage_m, speed_m_s)
+             VALUES ($1, $2, $3, '5510', $4, 20)",
+        )
+        .bind(id)
+        .bind(seq as i32)
+        .bind(ts)
+        .bind(m)
+        .execute(&t.pool)
+        .await
+        .expect("fix");
+    }
+    id
+}
+
+/// Commits `n` detections at `chainage_m` for the trip, assigned to `site` (or to a new
+/// site there), as the processing commit does; returns the site id, if any.
+async fn process_at(t: &TestDb, trip: i64, model: i64, at: Option<f64>) -> Option<i64> {
+    let job = request(t, trip, model).await;
+    let mut tx = t.pool.begin().await.expect("tx");
+    assert!(
+        detections::is_current(&mut tx, trip, job)
+            .await
+            .expect("current")
+    );
+    let before = db::sites::touched_by(&mut *tx, trip)
+        .await
+        .expect("touched");
+    db::sites::lock_lines(&mut tx, &["5510".into()])
+        .await
+        .expect("lock");
+    let mut created = Vec::new();
+    let mut dets = Vec::new();
+    if let Some(c) = at {
+        let known = db::sites::near(&mut *tx, "5510", c - 1.0, c + 1.0)
+            .await
+            .expect("near");
+        let site = match known.first() {
+            Some(s) => s.id,
+            None => {
+                let new = db::sites::NewSite {
+                    line: "5510".into(),
+                    rail: "left".into(),
+                    chainage_m: c,
+                    kind: "squat".into(),
+                };
+                created = db::sites::create(&mut tx, &[new]).await.expect("create");
+                created[0]
+            }
+        };
+        dets = (0..2)
+            .map(|ch| Detection {
+                site_id: Some(site),
+                ..detection(ch, c)
+            })
+            .collect();
+    }
+    let p = Processed {
+        model_id: model,
+        summary: json!({}),
+        detections: dets,
+    };
+    detections::replace(&mut tx, trip, &p)
+        .await
+        .expect("replace");
+    db::sites::refresh(&mut tx, trip, &before, &created)
+        .await
+        .expect("refresh");
+    tx.commit().await.expect("commit");
+    p.detections.first().and_then(|d| d.site_id)
+}
+
+/// Truths from the definition of a pass: every processed trip whose extent covers a
+/// site passed it, detected or not, including trips processed before the site existed;
+/// a site without detections goes unless an engineer's verdict keeps it.
+#[tokio::test]
+async fn sites_count_passes_without_detections_and_go_when_nothing_sees_them() {
+    let t = fresh().await;
+    let m = a_model(&t, "m", false).await;
+    finish(&t, &m, m.job_id.expect("job")).await;
+    let early = trip_on(&t, "early", 0.0, 1000.0).await;
+    let a = trip_on(&t, "a", 0.0, 1000.0).await;
+    let b = trip_on(&t, "b", 1000.0, 0.0).await;
+    let elsewhere = trip_on(&t, "far", 5000.0, 6000.0).await;
+    assert_eq!(process_at(&t, early, m.id, None).await, None);
+    let site = process_at(&t, a, m.id, Some(200.0)).await.expect("a site");
+    assert_eq!(process_at(&t, b, m.id, None).await, None);
+    assert_eq!(process_at(&t, elsewhere, m.id, None).await, None);
+    let s = db::sites::get(&t.pool, site)
+        .await
+        .expect("get")
+        .expect("site");
+    assert_eq!(
+        (s.passes_detected, s.passes_over),
+        (1, 3),
+        "early, a and b passed it: {s:?}"
+    );
+    assert_eq!(s.peak_aba_max_m_per_s2, Some(80.0));
+    let passes = db::sites::passes(&t.pool, site).await.expect("passes");
+    let detected: Vec<(i64, i32)> = passes.iter().map(|p| (p.trip_id, p.detections)).collect();
+    assert_eq!(detected.len(), 3);
+    assert!(
+        detected.contains(&(a, 2)) && detected.contains(&(b, 0)) && detected.contains(&(early, 0))
+    );
+
+    // b now sees it too (the same site, within the tolerance).
+    assert_eq!(process_at(&t, b, m.id, Some(200.4)).await, Some(site));
+    let s = db::sites::get(&t.pool, site)
+        .await
+        .expect("get")
+        .expect("site");
+    assert_eq!((s.passes_detected, s.passes_over), (2, 3));
+    assert!(
+        (s.chainage_m - 200.2).abs() < 1e-9,
+        "mean of its detections: {}",
+        s.chainage_m
+    );
+
+    // Nobody sees it any more: gone, unless it has a verdict.
+    process_at(&t, a, m.id, None).await;
+    process_at(&t, b, m.id, None).await;
+    assert!(db::sites::get(&t.pool, site).await.expect("get").is_none());
+    let kept = process_at(&t, a, m.id, Some(700.0)).await.expect("a site");
+    db::sites::set_verdict(
+        &t.pool,
+        kept,
+        db::sites::Verdict::Confirmed,
+        Some("seen on site"),
+    )
+    .await
+    .expect("verdict")
+    .expect("site");
+    process_at(&t, a, m.id, None).await;
+    let s = db::sites::get(&t.pool, kept)
+        .await
+        .expect("get")
+        .expect("kept by its verdict");
+    assert_eq!(
+        (s.passes_detected, s.verdict.as_deref()),
+        (0, Some("confirmed"))
+    );
+}
