@@ -27,6 +27,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Synth(a) => crate::synth::synth(&a),
         Command::Train(a) => crate::detection::train(&a),
         Command::Detect(a) => crate::detection::detect(&a),
+        Command::Evaluate(a) => crate::detection::evaluate(&a),
     }
 }
 

@@ -58,6 +58,22 @@ pub enum Command {
     Train(TrainArgs),
     /// Detect defects in a trip bundle offline (folder or .tar): detections as CSV.
     Detect(DetectArgs),
+    /// The evaluation protocol of a detections CSV against a ground truth (defects.csv).
+    Evaluate(EvaluateArgs),
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct EvaluateArgs {
+    /// Detections CSV (`squatwatch detect`, or a trip's `.../detections?format=csv`).
+    #[arg(long)]
+    pub detections: PathBuf,
+    /// The ground truth, in the bundle's `defects.csv` format.
+    #[arg(long)]
+    pub truth: PathBuf,
+    /// Defect-free track for the false-alarm rate, `FROM:TO` in km (repeatable; default:
+    /// the whole span of the detections).
+    #[arg(long)]
+    pub free_km: Vec<String>,
 }
 
 /// The on-disk cache of Green's functions, shared by `simulate`, `synth` and `train`.

@@ -1,6 +1,7 @@
 //! The detector's offline path, no server needed: `squatwatch train DATASET.json`
-//! (campaigns generated here) and `squatwatch detect BUNDLE --model M.json` (the
-//! detections CSV of the API's columns).
+//! (campaigns generated here), `squatwatch detect BUNDLE --model M.json` (the
+//! detections CSV of the API's columns) and `squatwatch evaluate --detections D.csv
+//! --truth defects.csv` (the protocol, `detect::evaluate::evaluate_rows`).
 
 use std::io::{Read, Write};
 use std::path::Path;
@@ -13,7 +14,7 @@ use detect::detector::{ChunkWindow, Detector};
 use detect::layout::TripLayout;
 
 use crate::commands::write_file;
-use crate::config::{DetectArgs, TrainArgs, read_text};
+use crate::config::{DetectArgs, EvaluateArgs, TrainArgs, read_text};
 use crate::synth::DiskGreen;
 
 /// The columns of a detections CSV (`GET /api/v1/trips/{trip}/detections`).
@@ -206,5 +207,129 @@ pub fn detect(a: &DetectArgs) -> anyhow::Result<()> {
     if !uncovered.is_empty() {
         eprintln!("{shown}: no positions (not processed) in {uncovered:?} s");
     }
+    Ok(())
+}
+
+/// A detections CSV (the columns of [`DETECTIONS_CSV_HEADER`], any order, extra columns
+/// ignored) as rows; every bad row named.
+fn read_detections(path: &Path) -> anyhow::Result<Vec<detect::evaluate::DetectionRow>> {
+    let shown = path.display().to_string();
+    let text = read_text(path)?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines
+        .next()
+        .with_context(|| format!("{shown}: empty, expected the header {DETECTIONS_CSV_HEADER}"))?
+        .trim_start_matches('\u{feff}')
+        .split(',')
+        .map(str::trim)
+        .collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .with_context(|| format!("{shown}: no column `{name}` in the header"))
+    };
+    let (trip, channel, line, km, rail, kind, probability) = (
+        col("trip_id")?,
+        col("channel")?,
+        col("line")?,
+        col("km")?,
+        col("rail")?,
+        col("kind")?,
+        col("probability")?,
+    );
+    let mut out = Vec::new();
+    let mut errors = Vec::new();
+    for (i, raw) in lines.enumerate() {
+        let row = i + 2;
+        if raw.trim().is_empty() {
+            continue;
+        }
+        let f: Vec<&str> = raw.split(',').map(str::trim).collect();
+        let get = |k: usize| f.get(k).copied().unwrap_or("");
+        let parsed = (|| -> Result<detect::evaluate::DetectionRow, String> {
+            let num = |k: usize, what: &str| -> Result<f64, String> {
+                get(k)
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| format!("`{what}` {:?} is not a number", get(k)))
+            };
+            Ok(detect::evaluate::DetectionRow {
+                trip: get(trip).to_owned(),
+                channel: get(channel)
+                    .parse()
+                    .map_err(|_| format!("`channel` {:?} is not a channel index", get(channel)))?,
+                line: get(line).to_owned(),
+                chainage_m: num(km, "km")? * 1000.0,
+                rail: serde_json::from_value(serde_json::json!(get(rail)))
+                    .map_err(|_| format!("`rail` {:?} is not left or right", get(rail)))?,
+                class: detect::Class::ALL
+                    .into_iter()
+                    .find(|c| *c != detect::Class::None && c.name() == get(kind))
+                    .ok_or_else(|| {
+                        format!(
+                            "`kind` {:?} is not squat, insulated_joint or weld",
+                            get(kind)
+                        )
+                    })?,
+                probability: num(probability, "probability")?,
+            })
+        })();
+        match parsed {
+            Ok(r) => out.push(r),
+            Err(e) => errors.push(format!("{shown}:{row}: {e}")),
+        }
+    }
+    if !errors.is_empty() {
+        bail!("{}", errors.join("\n"));
+    }
+    Ok(out)
+}
+
+/// `A:B` km → metres.
+fn free_range(s: &str) -> anyhow::Result<(f64, f64)> {
+    let (a, b) = s
+        .split_once(':')
+        .with_context(|| format!("--free-km {s:?}: expected FROM:TO in km"))?;
+    let (a, b): (f64, f64) = (
+        a.trim()
+            .parse()
+            .with_context(|| format!("--free-km {s:?}: {a:?} is not a number"))?,
+        b.trim()
+            .parse()
+            .with_context(|| format!("--free-km {s:?}: {b:?} is not a number"))?,
+    );
+    anyhow::ensure!(
+        a.is_finite() && b.is_finite() && a < b,
+        "--free-km {s:?}: FROM must be below TO"
+    );
+    Ok((a * 1000.0, b * 1000.0))
+}
+
+pub fn evaluate(a: &EvaluateArgs) -> anyhow::Result<()> {
+    let rows = read_detections(&a.detections)?;
+    let shown = a.truth.display().to_string();
+    let text = read_text(&a.truth)?;
+    let mut warnings = Vec::new();
+    let truth = bundle::parse_defects(text.as_bytes(), &mut warnings).map_err(|issues| {
+        let list: Vec<String> = issues
+            .iter()
+            .map(|i| format!("{shown}: {}", i.message))
+            .collect();
+        anyhow::anyhow!("{}", list.join("\n"))
+    })?;
+    let free: Vec<(f64, f64)> = a
+        .free_km
+        .iter()
+        .map(|s| free_range(s))
+        .collect::<anyhow::Result<_>>()?;
+    let ev = detect::evaluate::evaluate_rows(
+        &rows,
+        &truth,
+        &free,
+        detect::evaluate::EvalParams::default(),
+    )?;
+    print!("{}", ev.table());
     Ok(())
 }

@@ -231,18 +231,43 @@ fn http_with(
     )?;
     let mut bytes = Vec::new();
     s.read_to_end(&mut bytes)?;
-    // Binary bodies (PNG tiles) are returned lossily; tests check their magic bytes.
-    let raw = String::from_utf8_lossy(&bytes).into_owned();
-    let status = raw
+    let split = bytes
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .unwrap_or(bytes.len());
+    let head = String::from_utf8_lossy(&bytes[..split]).into_owned();
+    let raw_body = bytes.get(split + 4..).unwrap_or(&[]);
+    let status = head
         .split_whitespace()
         .nth(1)
         .and_then(|c| c.parse().ok())
         .unwrap_or(0);
-    let (head, body) = raw.split_once("\r\n\r\n").unwrap_or((&raw, ""));
-    Ok((
-        status,
-        if method == "HEAD" { head } else { body }.to_owned(),
-    ))
+    let chunked = head
+        .to_ascii_lowercase()
+        .contains("transfer-encoding: chunked");
+    // Binary bodies (PNG tiles) are returned lossily; tests check their magic bytes.
+    let body = if chunked {
+        String::from_utf8_lossy(&dechunk(raw_body)).into_owned()
+    } else {
+        String::from_utf8_lossy(raw_body).into_owned()
+    };
+    Ok((status, if method == "HEAD" { head } else { body }))
+}
+
+/// The payload of a chunked HTTP/1.1 body (RFC 9112 §7.1: hex size, CRLF, data, CRLF).
+fn dechunk(mut body: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    while let Some(eol) = body.windows(2).position(|w| w == b"\r\n") {
+        let size = String::from_utf8_lossy(&body[..eol]);
+        let n = usize::from_str_radix(size.split(';').next().unwrap_or("").trim(), 16).unwrap_or(0);
+        let rest = &body[eol + 2..];
+        if n == 0 || rest.len() < n {
+            break;
+        }
+        out.extend_from_slice(&rest[..n]);
+        body = rest[n..].strip_prefix(b"\r\n").unwrap_or(&rest[n..]);
+    }
+    out
 }
 
 fn free_port() -> u16 {
@@ -1019,6 +1044,49 @@ async fn a_campaign_is_uploaded_trained_on_processed_and_its_detections_served()
             assert_eq!(v["errors"][0]["location"], field, "{v}");
         }
     }
+    // The offline protocol on the first trip's CSV against its bundle's ground truth:
+    // every deep squat was found above, so the severe ones' row counts all passages.
+    let first = *ids.iter().min().expect("a trip");
+    let (_, csv) = http_with(
+        &addr,
+        "GET",
+        &format!("/api/v1/trips/{first}/detections?format=csv"),
+        "",
+        "",
+    )
+    .expect("csv");
+    let csv_path = data.path().join("detections.csv");
+    std::fs::write(&csv_path, csv).expect("write");
+    let evaluate = |extra: &[&str]| {
+        Command::new(BIN)
+            .arg("evaluate")
+            .arg("--detections")
+            .arg(&csv_path)
+            .arg("--truth")
+            .arg(dirs[0].join("defects.csv"))
+            .args(extra)
+            .env("SQUATWATCH_LOG", "warn")
+            .output()
+            .expect("evaluate")
+    };
+    let out = evaluate(&[]);
+    let report = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{report} {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        report.contains("squat severe") && report.contains("false alarms"),
+        "{report}"
+    );
+    let out = evaluate(&["--free-km", "20.5:20.1"]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--free-km"),
+        "names the option"
+    );
+
     // Verdicts: bad ones refused; a rejection changes the next training set.
     let (s, v) = json_of(
         &addr,

@@ -337,3 +337,152 @@ impl Evaluation {
         s
     }
 }
+
+/// A detection as a detections CSV holds it (`squatwatch detect`, the API): no speed,
+/// no layout.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DetectionRow {
+    /// The trip (empty for one bundle's CSV).
+    pub trip: String,
+    /// The channel.
+    pub channel: usize,
+    /// Line.
+    pub line: String,
+    /// Chainage, m.
+    pub chainage_m: f64,
+    /// Rail.
+    pub rail: bundle::Rail,
+    /// The class called.
+    pub class: Class,
+    /// `P(class)`.
+    pub probability: f64,
+}
+
+/// The protocol from a detections CSV and a ground truth alone (`squatwatch
+/// evaluate`), without the trips' layouts:
+/// - the channels over a rail are those with at least one detection on it (per trip);
+///   each is taken to have passed every known defect of that rail and line once;
+/// - false alarms are counted on `free_m` (chainage ranges of defect-free track, or the
+///   whole span of the detections when empty), less ±`exclusion_radius_m` around each
+///   known defect there, times the channels over the rail; speed bands are `all`.
+pub fn evaluate_rows(
+    rows: &[DetectionRow],
+    truth: &[Defect],
+    free_m: &[(f64, f64)],
+    params: EvalParams,
+) -> Result<Evaluation, DetectError> {
+    let ok = params.hit_radius_m.is_finite()
+        && params.hit_radius_m > 0.0
+        && params.exclusion_radius_m.is_finite()
+        && params.exclusion_radius_m >= params.hit_radius_m;
+    if !ok {
+        return Err(DetectError::InvalidParam {
+            field: "exclusion_radius_m",
+            reason: "radii must be finite, hit_radius_m > 0, exclusion_radius_m >= hit_radius_m"
+                .to_owned(),
+        });
+    }
+    if let Some(&(a, b)) = free_m
+        .iter()
+        .find(|(a, b)| !(a.is_finite() && b.is_finite() && a < b))
+    {
+        return Err(DetectError::InvalidParam {
+            field: "free_m",
+            reason: format!("range {a}:{b} m is not increasing"),
+        });
+    }
+    // (trip, channel) → (line, rail) pairs it ran over, from its detections.
+    let mut channels: BTreeMap<(String, usize), Vec<(String, bundle::Rail)>> = BTreeMap::new();
+    for r in rows {
+        let v = channels.entry((r.trip.clone(), r.channel)).or_default();
+        if !v.iter().any(|(l, k)| *l == r.line && *k == r.rail) {
+            v.push((r.line.clone(), r.rail));
+        }
+    }
+    let band = "all".to_owned();
+    let mut ev = Evaluation::default();
+    for ((trip, ch), over) in &channels {
+        let own: Vec<&DetectionRow> = rows
+            .iter()
+            .filter(|r| &r.trip == trip && r.channel == *ch)
+            .collect();
+        for d in truth {
+            if !over.iter().any(|(l, k)| *l == d.line && *k == d.rail) {
+                continue;
+            }
+            let (Some(target), Some(class)) = (Target::of(d), class_of(d.kind)) else {
+                continue;
+            };
+            let near: Vec<&&DetectionRow> = own
+                .iter()
+                .filter(|r| {
+                    r.line == d.line
+                        && r.rail == d.rail
+                        && (r.chainage_m - d.chainage_m).abs() <= params.hit_radius_m
+                })
+                .collect();
+            let hit = near.iter().any(|r| r.class == class);
+            let called = near
+                .iter()
+                .max_by(|a, b| a.probability.total_cmp(&b.probability))
+                .map_or(Class::None, |r| r.class);
+            ev.confusion.add(class, called);
+            for tally in [
+                ev.by_target.entry(target).or_default(),
+                ev.by_target_and_band
+                    .entry(target)
+                    .or_default()
+                    .entry(band.clone())
+                    .or_default(),
+            ] {
+                tally.passages += 1;
+                tally.hits += usize::from(hit);
+            }
+        }
+        for (line, rail) in over {
+            let span = if free_m.is_empty() {
+                let cs = own
+                    .iter()
+                    .filter(|r| r.line == *line && r.rail == *rail)
+                    .map(|r| r.chainage_m);
+                let (lo, hi) = cs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), c| {
+                    (a.min(c), b.max(c))
+                });
+                vec![(lo, hi)]
+            } else {
+                free_m.to_vec()
+            };
+            for (a, b) in span {
+                let inside = |c: f64| c >= a && c <= b;
+                let excluded: f64 = truth
+                    .iter()
+                    .filter(|d| d.line == *line && d.rail == *rail && inside(d.chainage_m))
+                    .map(|_| 2.0 * params.exclusion_radius_m)
+                    .sum();
+                let km = ((b - a) - excluded).max(0.0) / 1000.0;
+                ev.false_alarms.channel_km += km;
+                ev.false_alarms_by_band
+                    .entry(band.clone())
+                    .or_default()
+                    .channel_km += km;
+                let count = own
+                    .iter()
+                    .filter(|r| r.line == *line && r.rail == *rail && inside(r.chainage_m))
+                    .filter(|r| {
+                        !truth.iter().any(|d| {
+                            d.line == r.line
+                                && d.rail == r.rail
+                                && (d.chainage_m - r.chainage_m).abs() <= params.exclusion_radius_m
+                        })
+                    })
+                    .count();
+                ev.false_alarms.count += count;
+                ev.false_alarms_by_band
+                    .entry(band.clone())
+                    .or_default()
+                    .count += count;
+            }
+        }
+    }
+    Ok(ev)
+}
