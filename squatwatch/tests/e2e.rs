@@ -281,24 +281,14 @@ fn free_port() -> u16 {
 async fn up_starts_the_whole_system_on_its_embedded_defaults_and_stops_cleanly() {
     let data = DataDir::new();
     let addr = format!("127.0.0.1:{}", free_port());
-    let child = Command::new(BIN)
-        .arg("up")
-        .arg("--data-dir")
-        .arg(data.path())
-        .args([
-            "--bind",
-            &addr,
-            "--workers",
-            "2",
-            "--no-demo",
-            "--no-default-model",
-        ])
-        .env_remove("DATABASE_URL")
-        .env("SQUATWATCH_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stdin(Stdio::null())
-        .spawn()
-        .expect("spawn up");
+    let child = up_command(
+        data.path(),
+        &addr,
+        &["--workers", "2", "--no-demo", "--no-default-model"],
+    )
+    .stdout(Stdio::piped())
+    .spawn()
+    .expect("spawn up");
     let mut up = Proc(child);
     let a = addr.clone();
     wait_until("readyz", Duration::from_secs(120), || {
@@ -382,19 +372,28 @@ async fn up_starts_the_whole_system_on_its_embedded_defaults_and_stops_cleanly()
     );
 }
 
-fn start_up(data: &Path, addr: &str) -> Proc {
-    let child = Command::new(BIN)
-        .arg("up")
+/// `squatwatch up` on `data` at `addr` with these arguments, on its embedded defaults,
+/// quiet.
+fn up_command(data: &Path, addr: &str, args: &[&str]) -> Command {
+    let mut c = Command::new(BIN);
+    c.arg("up")
         .arg("--data-dir")
         .arg(data)
-        .args(["--bind", addr, "--workers", "2"])
+        .args(["--bind", addr])
+        .args(args)
         .env_remove("DATABASE_URL")
         .env("SQUATWATCH_LOG", "warn")
         .stdout(Stdio::null())
-        .stdin(Stdio::null())
-        .spawn()
-        .expect("spawn up");
-    Proc(child)
+        .stdin(Stdio::null());
+    c
+}
+
+fn start_up(data: &Path, addr: &str) -> Proc {
+    Proc(
+        up_command(data, addr, &["--workers", "2"])
+            .spawn()
+            .expect("spawn up"),
+    )
 }
 
 async fn stop(up: Proc) {
@@ -582,18 +581,11 @@ fn upload_offset(addr: &str, url: &str) -> Option<u64> {
 async fn the_upload_cli_killed_mid_file_resumes_where_it_stopped() {
     let data = DataDir::new();
     let addr = format!("127.0.0.1:{}", free_port());
+    // The switches by environment, as docker-compose sets them.
     let up = Proc(
-        Command::new(BIN)
-            .arg("up")
-            .arg("--data-dir")
-            .arg(data.path().join("data"))
-            .args(["--bind", &addr, "--workers", "1"])
-            .env_remove("DATABASE_URL")
+        up_command(&data.path().join("data"), &addr, &["--workers", "1"])
             .env("SQUATWATCH_NO_DEMO", "true")
             .env("SQUATWATCH_NO_DEFAULT_MODEL", "true")
-            .env("SQUATWATCH_LOG", "warn")
-            .stdout(Stdio::null())
-            .stdin(Stdio::null())
             .spawn()
             .expect("spawn up"),
     );
@@ -756,24 +748,13 @@ async fn a_campaign_is_uploaded_trained_on_processed_and_its_detections_served()
     let data = DataDir::new();
     let addr = format!("127.0.0.1:{}", free_port());
     let up = Proc(
-        Command::new(BIN)
-            .arg("up")
-            .arg("--data-dir")
-            .arg(data.path().join("data"))
-            .args([
-                "--bind",
-                &addr,
-                "--workers",
-                "2",
-                "--no-demo",
-                "--no-default-model",
-            ])
-            .env_remove("DATABASE_URL")
-            .env("SQUATWATCH_LOG", "warn")
-            .stdout(Stdio::null())
-            .stdin(Stdio::null())
-            .spawn()
-            .expect("spawn up"),
+        up_command(
+            &data.path().join("data"),
+            &addr,
+            &["--workers", "2", "--no-demo", "--no-default-model"],
+        )
+        .spawn()
+        .expect("spawn up"),
     );
     let campaign = detection_campaign();
     let cfile = data.path().join("campaign.json");

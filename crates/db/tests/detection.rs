@@ -124,6 +124,33 @@ async fn request(t: &TestDb, trip: i64, model: i64) -> i64 {
     j
 }
 
+/// Claims every available job, as a worker would.
+async fn claim_all(t: &TestDb) -> Vec<queue::ClaimedJob> {
+    queue::claim(
+        &t.pool,
+        &["default".into()],
+        100,
+        Duration::from_secs(30),
+        "w",
+    )
+    .await
+    .expect("claim")
+}
+
+/// Fails a claimed job for good with `error`.
+async fn discard(t: &TestDb, c: &queue::ClaimedJob, error: &str) {
+    queue::fail(
+        &t.pool,
+        c.lease(),
+        1,
+        error,
+        true,
+        &queue::RetryPolicy::default(),
+    )
+    .await
+    .expect("fail");
+}
+
 /// Truth: the lifecycle's diagram (`db::models`). A training model has its job and
 /// cannot be activated; only its own job's result makes it ready; activating makes it
 /// the one active model (the previous one ready again) and queues every trip.
@@ -212,26 +239,9 @@ async fn a_model_trains_becomes_ready_and_one_model_at_a_time_is_active() {
 async fn a_discarded_training_job_fails_its_model_with_the_error() {
     let t = fresh().await;
     let m = a_model(&t, "doomed", false).await;
-    let claimed = queue::claim(
-        &t.pool,
-        &["default".into()],
-        1,
-        Duration::from_secs(30),
-        "w",
-    )
-    .await
-    .expect("claim");
+    let claimed = claim_all(&t).await;
     assert_eq!(claimed.len(), 1);
-    queue::fail(
-        &t.pool,
-        claimed[0].lease(),
-        1,
-        "training data: no squat patch",
-        true,
-        &queue::RetryPolicy::default(),
-    )
-    .await
-    .expect("fail");
+    discard(&t, &claimed[0], "training data: no squat patch").await;
     let after = models::get(&t.pool, m.id).await.expect("get").expect("m");
     assert_eq!(after.state, ModelState::Failed);
     let why = after.failure.expect("a reason");
@@ -271,51 +281,16 @@ async fn detections_are_replaced_whole_and_only_by_the_current_request() {
     assert_eq!(n_rows(&t).await, 1);
 
     // A request whose job is discarded: the old detections stay, the failure is told.
-    let claimed_before = queue::claim(
-        &t.pool,
-        &["default".into()],
-        10,
-        Duration::from_secs(30),
-        "w",
-    )
-    .await
-    .expect("claim");
-    for c in claimed_before {
-        queue::fail(
-            &t.pool,
-            c.lease(),
-            1,
-            "done",
-            true,
-            &queue::RetryPolicy::default(),
-        )
-        .await
-        .expect("clear");
+    for c in claim_all(&t).await {
+        discard(&t, &c, "done").await;
     }
     let job_c = request(&t, trip, m.id).await;
-    let claimed = queue::claim(
-        &t.pool,
-        &["default".into()],
-        10,
-        Duration::from_secs(30),
-        "w",
-    )
-    .await
-    .expect("claim");
+    let claimed = claim_all(&t).await;
     let c = claimed
         .iter()
         .find(|c| c.id == job_c)
         .expect("the processing job");
-    queue::fail(
-        &t.pool,
-        c.lease(),
-        1,
-        "recording store: gone",
-        true,
-        &queue::RetryPolicy::default(),
-    )
-    .await
-    .expect("fail");
+    discard(&t, c, "recording store: gone").await;
     let p = detections::processing(&t.pool, trip)
         .await
         .expect("p")

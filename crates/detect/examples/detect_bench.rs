@@ -10,8 +10,9 @@ mod support;
 use std::time::Instant;
 
 use detect::candidates::{Screen, ScreenParams};
-use detect::channel::{ChannelParams, chunk_margin, detect_chunk};
-use detect::features::{FeatureDef, PatchExtractor};
+use detect::channel::ChannelParams;
+use detect::detector::{Detector, chunk_windows};
+use detect::features::FeatureDef;
 use detect::lbfgs::LbfgsParams;
 use detect::train::{Dataset, fit_penalty};
 use rayon::prelude::*;
@@ -39,64 +40,46 @@ fn main() {
         ..LbfgsParams::default()
     };
     let (model, _) = fit_penalty(&data, 1.0, opt, &|_| true).expect("fits");
+    let detector = Detector {
+        model,
+        screen: screen_params,
+        channel: params,
+        size: None,
+    };
+    let prepared = detector.prepare(trip.fs).expect("prepared");
     let screen = Screen::new(trip.fs, screen_params).expect("screen");
-    let ex = PatchExtractor::new(trip.fs).expect("extractor");
-    let margin = chunk_margin(&screen, &ex);
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-    let chunk = 10 * trip.fs as usize;
+    let chunk = 10 * trip.fs as u64;
     let channels = trip.layout.vertical_channels();
+    // Every channel in windows, as `process_trip` reads them: the detections found.
+    let run = || -> Vec<usize> {
+        channels
+            .par_iter()
+            .map(|&ch| {
+                let x = &trip.channels[ch];
+                chunk_windows(x.len() as u64, chunk, prepared.margin())
+                    .map(|w| {
+                        #[allow(clippy::cast_possible_truncation)]
+                        let samples = &x[w.read.start as usize..w.read.end as usize];
+                        prepared
+                            .detect(&trip.layout, ch, &w, samples)
+                            .expect("detects")
+                            .len()
+                    })
+                    .sum()
+            })
+            .collect()
+    };
     // PROFILE_REPEAT=k runs the detection k times before the timed run (for a profiler).
     let repeat: usize = std::env::var("PROFILE_REPEAT")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(0);
     for _ in 0..repeat {
-        for &ch in &channels {
-            let x = &trip.channels[ch];
-            detect_chunk(
-                &trip.layout,
-                ch,
-                x,
-                0,
-                0..x.len() as u64,
-                &screen,
-                &ex,
-                &model,
-                None,
-                &params,
-            )
-            .expect("detects");
-        }
+        run();
     }
     let t = Instant::now();
-    let found: Vec<usize> = channels
-        .par_iter()
-        .map(|&ch| {
-            let x = &trip.channels[ch];
-            let mut n = 0;
-            let mut start = 0;
-            while start < x.len() {
-                let end = (start + chunk).min(x.len());
-                let (a, b) = (start.saturating_sub(margin), (end + margin).min(x.len()));
-                n += detect_chunk(
-                    &trip.layout,
-                    ch,
-                    &x[a..b],
-                    a as u64,
-                    start as u64..end as u64,
-                    &screen,
-                    &ex,
-                    &model,
-                    None,
-                    &params,
-                )
-                .expect("detects")
-                .len();
-                start = end;
-            }
-            n
-        })
-        .collect();
+    let found = run();
     let wall = t.elapsed().as_secs_f64();
     let duration = trip.layout.duration_s();
     // Candidates that reach the floor: the ones classified.

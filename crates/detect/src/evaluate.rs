@@ -238,23 +238,8 @@ pub fn evaluate(trips: &[TripResult<'_>], params: EvalParams) -> Result<Evaluati
                             && (d.place.chainage_m - defect.chainage_m).abs() <= params.hit_radius_m
                     })
                     .collect();
-                let hit = near.iter().any(|d| d.class == truth);
-                let called = near
-                    .iter()
-                    .max_by(|a, b| a.probability.total_cmp(&b.probability))
-                    .map_or(Class::None, |d| d.class);
-                ev.confusion.add(truth, called);
-                for tally in [
-                    ev.by_target.entry(target).or_default(),
-                    ev.by_target_and_band
-                        .entry(target)
-                        .or_default()
-                        .entry(band_of(p.speed_m_per_s))
-                        .or_default(),
-                ] {
-                    tally.passages += 1;
-                    tally.hits += usize::from(hit);
-                }
+                let calls = near.iter().map(|d| (d.class, d.probability));
+                ev.add_passage(target, truth, calls, band_of(p.speed_m_per_s));
             }
             for d in &own {
                 if !near_known_defect(trip.defects, d, params.exclusion_radius_m) {
@@ -277,6 +262,34 @@ pub fn evaluate(trips: &[TripResult<'_>], params: EvalParams) -> Result<Evaluati
 }
 
 impl Evaluation {
+    /// Counts one passage of a known defect of class `truth` whose channel made `calls`
+    /// (class, probability) within the hit radius: a hit when one is of its class; the
+    /// most probable one is its confusion entry (`none` without calls).
+    fn add_passage(
+        &mut self,
+        target: Target,
+        truth: Class,
+        calls: impl Iterator<Item = (Class, f64)> + Clone,
+        band: String,
+    ) {
+        let hit = calls.clone().any(|(c, _)| c == truth);
+        let called = calls
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .map_or(Class::None, |(c, _)| c);
+        self.confusion.add(truth, called);
+        for tally in [
+            self.by_target.entry(target).or_default(),
+            self.by_target_and_band
+                .entry(target)
+                .or_default()
+                .entry(band)
+                .or_default(),
+        ] {
+            tally.passages += 1;
+            tally.hits += usize::from(hit);
+        }
+    }
+
     /// The report as plain-text tables (the CLI's `evaluate`).
     pub fn table(&self) -> String {
         let mut s = String::new();
@@ -421,23 +434,8 @@ pub fn evaluate_rows(
                         && (r.chainage_m - d.chainage_m).abs() <= params.hit_radius_m
                 })
                 .collect();
-            let hit = near.iter().any(|r| r.class == class);
-            let called = near
-                .iter()
-                .max_by(|a, b| a.probability.total_cmp(&b.probability))
-                .map_or(Class::None, |r| r.class);
-            ev.confusion.add(class, called);
-            for tally in [
-                ev.by_target.entry(target).or_default(),
-                ev.by_target_and_band
-                    .entry(target)
-                    .or_default()
-                    .entry(band.clone())
-                    .or_default(),
-            ] {
-                tally.passages += 1;
-                tally.hits += usize::from(hit);
-            }
+            let calls = near.iter().map(|r| (r.class, r.probability));
+            ev.add_passage(target, class, calls, band.clone());
         }
         for (line, rail) in over {
             let span = if free_m.is_empty() {

@@ -3,6 +3,8 @@
 
 #[path = "detect/candidates.rs"]
 mod candidates;
+#[path = "detect/coverage.rs"]
+mod coverage;
 #[path = "detect/evaluate.rs"]
 mod evaluate;
 #[path = "detect/features.rs"]
