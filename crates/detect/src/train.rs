@@ -6,8 +6,9 @@
 //!    class, in an order mixed from the group id: a group never straddles folds, and
 //!    each fold gets about `1/folds` of each class's groups.
 //! 2. **Penalty.** For each fold, the model is fitted on the other folds (with their
-//!    own standardisation) for every `λ` of the grid, from the largest down, each fit
-//!    warm-started from the previous one. The score is the held-out class-balanced
+//!    own standardisation; of their `none` rows at most `max_search_none_patches`,
+//!    chosen as below) for every `λ` of the grid, from the largest down, each fit
+//!    warm-started from the previous one. Every held-out row is scored. The score is the held-out class-balanced
 //!    log-loss, `−Σ_c (1/K) mean_{i∈c} log P(c | x_i)`; the `λ` with the lowest mean
 //!    over the folds is chosen.
 //! 3. **Threshold.** On the out-of-fold probabilities at that `λ`, the defect score
@@ -61,6 +62,9 @@ pub struct TrainParams {
     pub optimiser: LbfgsParams,
     /// At most this many `none` rows are used (a reproducible choice), `>= 1`.
     pub max_none_patches: usize,
+    /// Of a fold's training rows, the penalty search's fits use at most this many
+    /// `none` rows (the same choice), `>= 1`: the search's cost is its rows.
+    pub max_search_none_patches: usize,
     /// The detector's post-filter: a patch below its class's floor is never reported.
     pub floors: PeakFloors,
     /// Target false alarms per channel-km of defect-free track, `>= 0`.
@@ -87,6 +91,7 @@ impl Default for TrainParams {
                 ..LbfgsParams::default()
             },
             max_none_patches: 15_000,
+            max_search_none_patches: 4_000,
             floors: PeakFloors::default(),
             max_false_alarms_per_channel_km: 0.1,
         }
@@ -101,6 +106,7 @@ pub struct ValidTrainParams {
     search_optimiser: ValidLbfgsParams,
     optimiser: ValidLbfgsParams,
     max_none_patches: usize,
+    max_search_none_patches: usize,
     floors: PeakFloors,
     max_false_alarms_per_channel_km: f64,
 }
@@ -121,6 +127,9 @@ impl TrainParams {
         if self.max_none_patches == 0 {
             return bad("max_none_patches", "must be >= 1".to_owned());
         }
+        if self.max_search_none_patches == 0 {
+            return bad("max_search_none_patches", "must be >= 1".to_owned());
+        }
         let v = self.max_false_alarms_per_channel_km;
         if !(v.is_finite() && v >= 0.0) {
             return bad(
@@ -137,6 +146,7 @@ impl TrainParams {
             search_optimiser: self.search_optimiser.validate()?,
             optimiser: self.optimiser.validate()?,
             max_none_patches: self.max_none_patches,
+            max_search_none_patches: self.max_search_none_patches,
             floors: self.floors.validate()?,
             max_false_alarms_per_channel_km: self.max_false_alarms_per_channel_km,
         })
@@ -497,17 +507,13 @@ pub fn fit_penalty(
 /// in an order mixed from (group, row) so the choice is reproducible and spread over
 /// the groups. Returns the rows and the fraction of `none` rows kept.
 fn selected_rows(data: &Dataset<'_>, max_none: usize) -> (Vec<usize>, f64) {
-    let n = data.labels.len();
-    let mut none: Vec<usize> = (0..n).filter(|&r| data.labels[r] == Class::None).collect();
-    let n_none = none.len();
-    if n_none > max_none {
-        none.sort_by_key(|&r| (mix(data.groups[r] ^ mix(r as u64)), r));
-        none.truncate(max_none);
-    }
-    let kept = none.len();
-    let mut rows: Vec<usize> = (0..n).filter(|&r| data.labels[r] != Class::None).collect();
-    rows.extend(none);
-    rows.sort_unstable();
+    let all: Vec<usize> = (0..data.labels.len()).collect();
+    let rows = thinned(data, &all, max_none);
+    let n_none = data.labels.iter().filter(|c| **c == Class::None).count();
+    let kept = rows
+        .iter()
+        .filter(|&&r| data.labels[r] == Class::None)
+        .count();
     #[allow(clippy::cast_precision_loss)]
     let fraction = if n_none == 0 {
         1.0
@@ -515,6 +521,28 @@ fn selected_rows(data: &Dataset<'_>, max_none: usize) -> (Vec<usize>, f64) {
         kept as f64 / n_none as f64
     };
     (rows, fraction)
+}
+
+/// `rows` with at most `max_none` of their `none` rows (in the mixed order of
+/// [`selected_rows`]), sorted.
+fn thinned(data: &Dataset<'_>, rows: &[usize], max_none: usize) -> Vec<usize> {
+    let mut none: Vec<usize> = rows
+        .iter()
+        .copied()
+        .filter(|&r| data.labels[r] == Class::None)
+        .collect();
+    if none.len() > max_none {
+        none.sort_by_key(|&r| (mix(data.groups[r] ^ mix(r as u64)), r));
+        none.truncate(max_none);
+    }
+    let mut out: Vec<usize> = rows
+        .iter()
+        .copied()
+        .filter(|&r| data.labels[r] != Class::None)
+        .collect();
+    out.extend(none);
+    out.sort_unstable();
+    out
 }
 
 /// Trains a model on `data` (see the module docs). `keep_going` is called after
@@ -551,6 +579,7 @@ pub fn train(
             (train_rows, test_at)
         };
         let test_rows: Vec<usize> = test_at.iter().map(|&i| rows[i]).collect();
+        let train_rows = thinned(data, &train_rows, params.max_search_none_patches);
         let prepared = Prepared::new(data, &train_rows);
         let mut previous_lambda: Option<Fit> = None;
         for li in 0..n_lambdas {
