@@ -450,3 +450,44 @@ async fn sites_count_passes_without_detections_and_go_when_nothing_sees_them() {
         (0, Some("confirmed"))
     );
 }
+
+/// Truth: a crash mid-commit is a transaction never committed. A replacement abandoned
+/// after its delete and inserts (its connection dropped, as when the worker dies) leaves
+/// the previous detections and their processing row as they were.
+#[tokio::test]
+async fn a_replacement_abandoned_mid_way_leaves_the_old_detections() {
+    let t = fresh().await;
+    let trip = a_trip(&t, "crash").await;
+    let m = a_model(&t, "m", false).await;
+    finish(&t, &m, m.job_id.expect("job")).await;
+    let job = request(&t, trip, m.id).await;
+    commit(&t, trip, job, m.id, 3).await;
+    let before = detections::list(&t.pool, trip).await.expect("list");
+    let processed_before = detections::processing(&t.pool, trip)
+        .await
+        .expect("p")
+        .expect("row");
+    {
+        let mut tx = t.pool.begin().await.expect("tx");
+        assert!(
+            detections::is_current(&mut tx, trip, job)
+                .await
+                .expect("current")
+        );
+        let p = Processed {
+            model_id: m.id,
+            summary: json!({"detections": 9}),
+            detections: (0..9).map(|i| detection(1, 300.0 + f64::from(i))).collect(),
+        };
+        detections::replace(&mut tx, trip, &p)
+            .await
+            .expect("replace");
+        // Dropped here without a commit.
+    }
+    assert_eq!(detections::list(&t.pool, trip).await.expect("list"), before);
+    let after = detections::processing(&t.pool, trip)
+        .await
+        .expect("p")
+        .expect("row");
+    assert_eq!(after, processed_before);
+}
