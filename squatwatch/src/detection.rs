@@ -179,7 +179,7 @@ pub fn detect(a: &DetectArgs) -> anyhow::Result<()> {
             })
             .collect::<anyhow::Result<_>>()
     })?;
-    let all = prepared.finish(&layout, found.into_iter().flatten().collect());
+    let all = detector.finish(&layout, found.into_iter().flatten().collect());
     let mut out: Box<dyn Write> = match &a.out {
         Some(p) => Box::new(std::io::BufWriter::new(
             std::fs::File::create(p).with_context(|| format!("cannot write {}", p.display()))?,

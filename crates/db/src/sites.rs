@@ -260,59 +260,96 @@ async fn update_aggregates(tx: &mut PgConnection, ids: &[i64]) -> Result<(), DbE
     .bind(ids)
     .fetch_all(&mut *tx)
     .await?;
-    for r in rows {
-        let Some(kind) = r.kind else {
-            // No detections left: only the passes are kept (the site has a verdict, or
-            // is deleted).
-            sqlx::query(
-                "UPDATE defect_site SET passes_detected = 0, passes_over = $2,
-                        updated_at = now() WHERE id = $1",
-            )
-            .bind(r.id)
-            .bind(i32::try_from(r.passes_over).unwrap_or(i32::MAX))
-            .execute(&mut *tx)
-            .await?;
-            continue;
-        };
-        let severity = match (kind.as_str(), r.depth_m, r.length_m) {
-            ("squat", Some(d), Some(l)) => Some(Severity::of_squat(d, l).name()),
+    // One statement for every site. A site without detections has only its passes
+    // updated (it has a verdict, or is deleted after this).
+    let severity: Vec<Option<&str>> = rows
+        .iter()
+        .map(|r| match (r.kind.as_deref(), r.depth_m, r.length_m) {
+            (Some("squat"), Some(d), Some(l)) => Some(Severity::of_squat(d, l).name()),
             _ => None,
-        };
-        sqlx::query(
-            "UPDATE defect_site SET chainage_m = $2, track = $3, lat_deg = $4, lon_deg = $5,
-                    kind = $6, first_seen = $7, last_seen = $8, passes_detected = $9,
-                    passes_over = $10, peak_aba_max_m_per_s2 = $11, severity = $12,
-                    depth_m = $13, depth_ln_sd = $14, length_m = $15, length_ln_sd = $16,
-                    updated_at = now()
-              WHERE id = $1",
-        )
-        .bind(r.id)
-        .bind(r.chainage_m)
-        .bind(r.track)
-        .bind(r.lat_deg)
-        .bind(r.lon_deg)
-        .bind(&kind)
-        .bind(r.first_seen)
-        .bind(r.last_seen)
-        .bind(i32::try_from(r.passes_detected).unwrap_or(i32::MAX))
-        .bind(i32::try_from(r.passes_over).unwrap_or(i32::MAX))
-        .bind(r.peak)
-        .bind(severity)
-        .bind(if severity.is_some() { r.depth_m } else { None })
-        .bind(if severity.is_some() {
-            r.depth_ln_sd
-        } else {
-            None
         })
-        .bind(if severity.is_some() { r.length_m } else { None })
-        .bind(if severity.is_some() {
-            r.length_ln_sd
-        } else {
-            None
-        })
-        .execute(&mut *tx)
-        .await?;
-    }
+        .collect();
+    // The size stands only with the severity it gives.
+    let sized = |i: usize, v: Option<f64>| severity[i].and(v);
+    let count = |n: i64| i32::try_from(n).unwrap_or(i32::MAX);
+    sqlx::query(
+        "UPDATE defect_site s SET
+                chainage_m = coalesce(a.chainage_m, s.chainage_m),
+                track = CASE WHEN a.kind IS NULL THEN s.track ELSE a.track END,
+                lat_deg = CASE WHEN a.kind IS NULL THEN s.lat_deg ELSE a.lat_deg END,
+                lon_deg = CASE WHEN a.kind IS NULL THEN s.lon_deg ELSE a.lon_deg END,
+                kind = coalesce(a.kind, s.kind),
+                passes_detected = a.passes_detected, passes_over = a.passes_over,
+                first_seen = CASE WHEN a.kind IS NULL THEN s.first_seen ELSE a.first_seen END,
+                last_seen = CASE WHEN a.kind IS NULL THEN s.last_seen ELSE a.last_seen END,
+                peak_aba_max_m_per_s2 = CASE WHEN a.kind IS NULL THEN s.peak_aba_max_m_per_s2 ELSE a.peak END,
+                severity = CASE WHEN a.kind IS NULL THEN s.severity ELSE a.severity END,
+                depth_m = CASE WHEN a.kind IS NULL THEN s.depth_m ELSE a.depth_m END,
+                depth_ln_sd = CASE WHEN a.kind IS NULL THEN s.depth_ln_sd ELSE a.depth_ln_sd END,
+                length_m = CASE WHEN a.kind IS NULL THEN s.length_m ELSE a.length_m END,
+                length_ln_sd = CASE WHEN a.kind IS NULL THEN s.length_ln_sd ELSE a.length_ln_sd END,
+                updated_at = now()
+           FROM unnest($1::int8[], $2::float8[], $3::text[], $4::float8[], $5::float8[],
+                       $6::text[], $7::timestamptz[], $8::timestamptz[], $9::int4[],
+                       $10::int4[], $11::float8[], $12::text[], $13::float8[], $14::float8[],
+                       $15::float8[], $16::float8[])
+                AS a(id, chainage_m, track, lat_deg, lon_deg, kind, first_seen, last_seen,
+                     passes_detected, passes_over, peak, severity, depth_m, depth_ln_sd,
+                     length_m, length_ln_sd)
+          WHERE s.id = a.id",
+    )
+    .bind(rows.iter().map(|r| r.id).collect::<Vec<_>>())
+    .bind(rows.iter().map(|r| r.chainage_m).collect::<Vec<_>>())
+    .bind(rows.iter().map(|r| r.track.clone()).collect::<Vec<_>>())
+    .bind(rows.iter().map(|r| r.lat_deg).collect::<Vec<_>>())
+    .bind(rows.iter().map(|r| r.lon_deg).collect::<Vec<_>>())
+    .bind(rows.iter().map(|r| r.kind.clone()).collect::<Vec<_>>())
+    .bind(rows.iter().map(|r| r.first_seen).collect::<Vec<_>>())
+    .bind(rows.iter().map(|r| r.last_seen).collect::<Vec<_>>())
+    .bind(
+        rows.iter()
+            .map(|r| {
+                if r.kind.is_some() {
+                    count(r.passes_detected)
+                } else {
+                    0
+                }
+            })
+            .collect::<Vec<_>>(),
+    )
+    .bind(
+        rows.iter()
+            .map(|r| count(r.passes_over))
+            .collect::<Vec<_>>(),
+    )
+    .bind(rows.iter().map(|r| r.peak).collect::<Vec<_>>())
+    .bind(severity.clone())
+    .bind(
+        rows.iter()
+            .enumerate()
+            .map(|(i, r)| sized(i, r.depth_m))
+            .collect::<Vec<_>>(),
+    )
+    .bind(
+        rows.iter()
+            .enumerate()
+            .map(|(i, r)| sized(i, r.depth_ln_sd))
+            .collect::<Vec<_>>(),
+    )
+    .bind(
+        rows.iter()
+            .enumerate()
+            .map(|(i, r)| sized(i, r.length_m))
+            .collect::<Vec<_>>(),
+    )
+    .bind(
+        rows.iter()
+            .enumerate()
+            .map(|(i, r)| sized(i, r.length_ln_sd))
+            .collect::<Vec<_>>(),
+    )
+    .execute(&mut *tx)
+    .await?;
     Ok(())
 }
 

@@ -117,6 +117,19 @@ impl Detector {
         Ok(())
     }
 
+    /// Fuses the detections of every channel of a trip across the axles of a rail and
+    /// orders them by time, then channel.
+    pub fn finish(&self, layout: &TripLayout, mut detections: Vec<Detection>) -> Vec<Detection> {
+        let axles: Vec<u32> = layout.channels().iter().map(|c| c.axle).collect();
+        fuse(
+            &mut detections,
+            &|c| axles.get(c).copied().unwrap_or(u32::MAX),
+            self.channel.fusion_radius_m,
+        );
+        detections.sort_by(|a, b| a.t_s.total_cmp(&b.t_s).then(a.channel.cmp(&b.channel)));
+        detections
+    }
+
     /// The detector at `sample_rate_hz`.
     pub fn prepare(&self, sample_rate_hz: f64) -> Result<Prepared<'_>, DetectError> {
         Ok(Prepared {
@@ -162,19 +175,6 @@ impl Prepared<'_> {
             self.detector.size.as_ref(),
             &self.detector.channel,
         )
-    }
-
-    /// Fuses the detections of every channel of a trip across the axles of a rail and
-    /// orders them by time, then channel.
-    pub fn finish(&self, layout: &TripLayout, mut detections: Vec<Detection>) -> Vec<Detection> {
-        let axles: Vec<u32> = layout.channels().iter().map(|c| c.axle).collect();
-        fuse(
-            &mut detections,
-            &|c| axles.get(c).copied().unwrap_or(u32::MAX),
-            self.detector.channel.fusion_radius_m,
-        );
-        detections.sort_by(|a, b| a.t_s.total_cmp(&b.t_s).then(a.channel.cmp(&b.channel)));
-        detections
     }
 }
 

@@ -275,10 +275,7 @@ impl JobHandler for ProcessTrip {
             for t in tasks {
                 all.extend(t.await.map_err(|e| retry(KIND)(&e))??);
             }
-            let prepared = detector
-                .prepare(fs)
-                .map_err(|e| JobFailure::Permanent(format!("{KIND}: {e}")))?;
-            let all = prepared.finish(&layout, all);
+            let all = detector.finish(&layout, all);
             let mut by_kind = std::collections::BTreeMap::<&str, usize>::new();
             for d in &all {
                 *by_kind.entry(d.class.name()).or_default() += 1;
