@@ -114,9 +114,12 @@ async fn load_demo(addr: std::net::SocketAddr, data_dir: std::path::PathBuf) {
 /// The default model's dataset (`docs/examples/default-model.json`).
 pub const DEFAULT_MODEL_DATASET: &str = include_str!("../../docs/examples/default-model.json");
 
-/// Queues the default model's training when no model exists (a first start).
+/// Queues the default model's training when no model reads this build's features (a
+/// first start, or the first after the feature definition changed: older models
+/// cannot be applied, and the new one replaces them when trained).
 async fn queue_default_model(pool: &db::PgPool) -> anyhow::Result<()> {
-    if db::models::any(pool).await? {
+    let version = i32::try_from(detect::features::FEATURE_VERSION).unwrap_or(i32::MAX);
+    if db::models::any_of_feature_version(pool, version).await? {
         return Ok(());
     }
     let def: detect::dataset::DatasetDef =
@@ -130,7 +133,7 @@ async fn queue_default_model(pool: &db::PgPool) -> anyhow::Result<()> {
     }
     let new = db::models::NewModel {
         name: def.name.clone(),
-        feature_version: i32::try_from(detect::features::FEATURE_VERSION).unwrap_or(i32::MAX),
+        feature_version: version,
         dataset: serde_json::to_value(&def)?,
         activate_when_ready: true,
     };

@@ -126,11 +126,17 @@ pub async fn list(conn: impl PgExecutor<'_>) -> Result<Vec<ModelRecord>, DbError
         .await?)
 }
 
-/// Whether any model exists (the first start trains the default one).
-pub async fn any(conn: impl PgExecutor<'_>) -> Result<bool, DbError> {
-    let (b,): (bool,) = sqlx::query_as("SELECT EXISTS (SELECT 1 FROM detector_model)")
-        .fetch_one(conn)
-        .await?;
+/// Whether any model reads feature version `feature_version` (a first start, or the
+/// first after the features changed, trains the default one).
+pub async fn any_of_feature_version(
+    conn: impl PgExecutor<'_>,
+    feature_version: i32,
+) -> Result<bool, DbError> {
+    let (b,): (bool,) =
+        sqlx::query_as("SELECT EXISTS (SELECT 1 FROM detector_model WHERE feature_version = $1)")
+            .bind(feature_version)
+            .fetch_one(conn)
+            .await?;
     Ok(b)
 }
 

@@ -1,4 +1,4 @@
-//! `cargo run --release -p detect --example synth_eval -- TRAIN.json [TEST.json ...]`:
+//! `cargo run --release -p detect --example synth_eval -- TRAIN.json[,MORE.json] [TEST.json ...]`:
 //! generates the runs of the training campaign with `synth`, trains a model on their
 //! labelled patches (penalty by grouped CV), then detects in every run of each test
 //! campaign and prints the evaluation protocol's tables. A development tool for the
@@ -9,7 +9,7 @@ mod support;
 use std::time::Instant;
 
 use detect::candidates::{Screen, ScreenParams};
-use detect::channel::{ChannelParams, Detection, detect_chunk, fuse};
+use detect::channel::{ChannelParams, Detection, detect_chunk, drop_unpaired_joints, fuse};
 use detect::evaluate::{EvalParams, TripResult, evaluate};
 use detect::features::{FeatureDef, PatchExtractor};
 use detect::train::{Dataset, TrainParams, train};
@@ -18,7 +18,8 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let screen_params = ScreenParams::default();
     let params = ChannelParams::default();
-    let train_trips = support::runs(&args[0]);
+    // TRAIN may name several campaign files, comma-separated.
+    let train_trips: Vec<support::Trip> = args[0].split(',').flat_map(support::runs).collect();
     let (patches, groups, none_channel_km) =
         support::labelled(&train_trips, screen_params, &params);
     let (features, labels, peaks) = support::columns(&patches);
@@ -89,6 +90,13 @@ fn main() {
                 );
             }
             let axles: Vec<u32> = trip.layout.channels().iter().map(|c| c.axle).collect();
+            if std::env::var_os("NO_PAIRING").is_none() {
+                drop_unpaired_joints(
+                    &mut dets,
+                    params.joint_pair_radius_m,
+                    params.unpaired_joint_min_score,
+                );
+            }
             fuse(&mut dets, &|c| axles[c], params.fusion_radius_m);
             all.push(dets);
         }
@@ -120,6 +128,37 @@ fn main() {
                     );
                 }
             }
+        }
+        if std::env::var_os("WELDS").is_some() {
+            // Weld passages by the sign of the weld's height: what they were called.
+            let campaign: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(test).expect("campaign"))
+                    .expect("json");
+            let mut calls = std::collections::BTreeMap::<(bool, String), usize>::new();
+            for r in &results {
+                for ch in r.layout.vertical_channels() {
+                    for p in r.layout.passages(ch, r.defects) {
+                        let d = &r.defects[p.defect];
+                        if d.kind != bundle::DefectKind::Weld {
+                            continue;
+                        }
+                        let i: usize = d.id[1..].parse().expect("W<n>");
+                        let crown =
+                            campaign["welds"][i - 1]["height_mm"].as_f64().expect("h") > 0.0;
+                        let call = r
+                            .detections
+                            .iter()
+                            .filter(|x| {
+                                x.channel == ch && (x.t_s - p.t_s).abs() < 0.5 / p.speed_m_per_s
+                            })
+                            .map(|x| format!("{:?}", x.class))
+                            .next()
+                            .unwrap_or_else(|| "None".into());
+                        *calls.entry((crown, call)).or_default() += 1;
+                    }
+                }
+            }
+            eprintln!("weld passages (crown?, called): {calls:?}");
         }
         let ev = evaluate(&results, EvalParams::default()).expect("evaluates");
         println!("== {test}\n{}", ev.table());

@@ -102,16 +102,33 @@ pub struct ChannelParams {
     pub floors: PeakFloors,
     /// The two axles of a rail confirm each other within ± this, m.
     pub fusion_radius_m: f64,
+    /// An insulated joint's partner in the other rail is looked for within ± this, m.
+    #[serde(default = "default_joint_pair_radius_m")]
+    pub joint_pair_radius_m: f64,
+    /// An insulated joint seen in one rail only needs this defect score (`1 − P(none)`).
+    #[serde(default = "default_unpaired_joint_min_score")]
+    pub unpaired_joint_min_score: f64,
+}
+
+fn default_joint_pair_radius_m() -> f64 {
+    1.0
+}
+
+fn default_unpaired_joint_min_score() -> f64 {
+    0.9
 }
 
 impl Default for ChannelParams {
-    /// ±0.5 m (the hit tolerance), 2 m, the default floors, ±0.5 m.
+    /// ±0.5 m (the hit tolerance), 2 m, the default floors, ±0.5 m; joints paired
+    /// within ±1 m, 0.9 for one seen in one rail.
     fn default() -> Self {
         Self {
             passage_radius_m: 0.5,
             exclusion_radius_m: 2.0,
             floors: PeakFloors::default(),
             fusion_radius_m: 0.5,
+            joint_pair_radius_m: default_joint_pair_radius_m(),
+            unpaired_joint_min_score: default_unpaired_joint_min_score(),
         }
     }
 }
@@ -123,6 +140,7 @@ impl ChannelParams {
             ("passage_radius_m", self.passage_radius_m),
             ("exclusion_radius_m", self.exclusion_radius_m),
             ("fusion_radius_m", self.fusion_radius_m),
+            ("joint_pair_radius_m", self.joint_pair_radius_m),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(DetectError::InvalidParam {
@@ -130,6 +148,12 @@ impl ChannelParams {
                     reason: format!("must be finite and >= 0, got {v}"),
                 });
             }
+        }
+        if !(0.0..=1.0).contains(&self.unpaired_joint_min_score) {
+            return Err(DetectError::InvalidParam {
+                field: "unpaired_joint_min_score",
+                reason: format!("must be in [0, 1], got {}", self.unpaired_joint_min_score),
+            });
         }
         self.floors.validate()?;
         Ok(self)
@@ -155,7 +179,7 @@ pub struct LabelledPatch {
     pub background_rms_m_per_s2: f32,
     /// Where it is.
     pub place: Place,
-    /// The 2 697 feature values.
+    /// The feature values (`features::N_FEATURES`).
     pub features: Vec<f32>,
 }
 
@@ -412,4 +436,40 @@ pub fn fuse(detections: &mut [Detection], axle_of: &dyn Fn(usize) -> u32, radius
     for (d, c) in detections.iter_mut().zip(confirmed) {
         d.confirmed = c;
     }
+}
+
+/// Drops the insulated-joint detections seen in one rail only whose defect score is
+/// below `min_score`. An insulated joint cuts both rails of a track circuit at one
+/// place, so a true one is heard by the channels of both rails; a lone weak "joint"
+/// is most often a roughness peak near the floor. The partner is a joint detection
+/// on the other rail of the same line within ±`radius_m`.
+pub fn drop_unpaired_joints(detections: &mut Vec<Detection>, radius_m: f64, min_score: f64) {
+    let mut joints: Vec<usize> = (0..detections.len())
+        .filter(|&i| detections[i].class == Class::InsulatedJoint)
+        .collect();
+    joints.sort_by(|&a, &b| {
+        let (x, y) = (&detections[a].place, &detections[b].place);
+        x.line
+            .cmp(&y.line)
+            .then(x.chainage_m.total_cmp(&y.chainage_m))
+    });
+    let mut paired = vec![false; detections.len()];
+    for (k, &i) in joints.iter().enumerate() {
+        for &j in &joints[k + 1..] {
+            let (a, b) = (&detections[i].place, &detections[j].place);
+            if a.line != b.line || b.chainage_m - a.chainage_m > radius_m {
+                break;
+            }
+            if a.rail != b.rail {
+                paired[i] = true;
+                paired[j] = true;
+            }
+        }
+    }
+    let mut i = 0;
+    detections.retain(|d| {
+        let keep = d.class != Class::InsulatedJoint || paired[i] || d.defect_score >= min_score;
+        i += 1;
+        keep
+    });
 }

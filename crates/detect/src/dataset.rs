@@ -4,8 +4,10 @@
 //! **Groups.** The passages of one physical defect stay in one fold, whichever trip
 //! they come from: a defect's group is its line, rail and chainage rounded to the
 //! metre, so two runs over the same squat (or two campaigns on one line) share it.
-//! `none` rows are grouped by trip and 100 m of chainage: neighbouring candidates on
-//! plain track are alike (the same roughness passed by both axles).
+//! `none` rows are grouped by line and 200 m of chainage, across trips: every run
+//! over a stretch passes the same rail roughness (by both axles, at every speed), and
+//! the roughness level wanders over 150 m, so a fold must hold out the stretch itself
+//! to estimate the false alarms on track it has not seen.
 //!
 //! [`train::train`]: crate::train::train
 
@@ -22,7 +24,7 @@ use crate::train::{Dataset, TrainParams, mix};
 use crate::{Class, DetectError};
 
 /// Stretch of plain track whose `none` rows form one group, m.
-const NONE_GROUP_M: f64 = 100.0;
+const NONE_GROUP_M: f64 = 200.0;
 
 /// Row-major labelled patches of any number of trips.
 #[derive(Debug, Clone, Default)]
@@ -64,16 +66,11 @@ pub fn defect_group(d: &Defect) -> u64 {
     ])
 }
 
-/// The group of a `none` row of trip `trip` at `chainage_m` on `line`.
-pub fn plain_track_group(trip: u64, line: &str, chainage_m: f64) -> u64 {
+/// The group of a `none` row at `chainage_m` on `line`, whichever trip it is from.
+pub fn plain_track_group(line: &str, chainage_m: f64) -> u64 {
     #[allow(clippy::cast_possible_truncation)]
     let stretch = (chainage_m / NONE_GROUP_M).floor() as i64;
-    stable_hash(&[
-        b"none",
-        &trip.to_le_bytes(),
-        line.as_bytes(),
-        &stretch.to_le_bytes(),
-    ])
+    stable_hash(&[b"none", line.as_bytes(), &stretch.to_le_bytes()])
 }
 
 impl TrainingSet {
@@ -82,12 +79,11 @@ impl TrainingSet {
         Self::default()
     }
 
-    /// Adds the labelled patches of channel `channel` of trip `trip` (any number
-    /// unique to the trip within this set), whose samples are all of `x`.
+    /// Adds the labelled patches of channel `channel` of a trip, whose samples are
+    /// all of `x`.
     #[allow(clippy::too_many_arguments)]
     pub fn add_channel(
         &mut self,
-        trip: u64,
         layout: &TripLayout,
         channel: usize,
         x: &[f32],
@@ -106,7 +102,7 @@ impl TrainingSet {
         )? {
             let group = match p.defect {
                 Some(d) => defect_group(&defects[d]),
-                None => plain_track_group(trip, &p.place.line, p.place.chainage_m),
+                None => plain_track_group(&p.place.line, p.place.chainage_m),
             };
             let size = p.defect.and_then(|d| {
                 let k = &defects[d];
@@ -357,11 +353,10 @@ pub fn parse_run(run: synth::RunBundle) -> Result<(LabelledTrip, Vec<Vec<f32>>),
 }
 
 impl TrainingSet {
-    /// Adds every vertical channel of `trip` (numbered `trip_no` in this set), whose
-    /// samples `channel(i)` gives for channel `i`.
+    /// Adds every vertical channel of `trip`, whose samples `channel(i)` gives for
+    /// channel `i`.
     pub fn add_trip<'x>(
         &mut self,
-        trip_no: u64,
         trip: &LabelledTrip,
         screen: ScreenParams,
         params: &ChannelParams,
@@ -372,7 +367,6 @@ impl TrainingSet {
         for ch in trip.layout.vertical_channels() {
             let x = channel(ch)?;
             self.add_channel(
-                trip_no,
                 &trip.layout,
                 ch,
                 &x,
@@ -406,8 +400,6 @@ impl TrainingSet {
             e => DetectError::Dataset(format!("campaigns[{campaign}] run {run}: {e}")),
         })?;
         let (trip, channels) = parse_run(bundle)?;
-        // Trip numbers of campaign runs stay clear of uploaded trips' ids.
-        let trip_no = (1 << 40) + ((campaign as u64) << 20) + run as u64;
         let mut next = |ch: usize| {
             channels
                 .get(ch)
@@ -416,7 +408,7 @@ impl TrainingSet {
                     "campaigns[{campaign}] run {run}: channel {ch} missing"
                 )))
         };
-        self.add_trip(trip_no, &trip, screen, params, &mut next)
+        self.add_trip(&trip, screen, params, &mut next)
     }
 }
 

@@ -14,7 +14,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::DetectError;
 use crate::candidates::{Screen, ScreenParams};
-use crate::channel::{ChannelParams, Detection, chunk_margin, detect_chunk, fuse};
+use crate::channel::{
+    ChannelParams, Detection, chunk_margin, detect_chunk, drop_unpaired_joints, fuse,
+};
 use crate::dataset::TrainingSet;
 use crate::features::PatchExtractor;
 use crate::layout::TripLayout;
@@ -117,9 +119,15 @@ impl Detector {
         Ok(())
     }
 
-    /// Fuses the detections of every channel of a trip across the axles of a rail and
-    /// orders them by time, then channel.
+    /// Fuses the detections of every channel of a trip across the axles of a rail,
+    /// drops the weak insulated joints heard in one rail only, and orders them by
+    /// time, then channel.
     pub fn finish(&self, layout: &TripLayout, mut detections: Vec<Detection>) -> Vec<Detection> {
+        drop_unpaired_joints(
+            &mut detections,
+            self.channel.joint_pair_radius_m,
+            self.channel.unpaired_joint_min_score,
+        );
         let axles: Vec<u32> = layout.channels().iter().map(|c| c.axle).collect();
         fuse(
             &mut detections,

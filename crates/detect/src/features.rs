@@ -25,6 +25,12 @@
 //!    `k·f_p/256 = k·21.70 Hz` (0 – 1 996 Hz), the seed's bins.
 //! 4. Value: `10·log10(PSD / 1 (m/s²)²/Hz)`, floored at [`FLOOR_DB`].
 //! 5. Order: frame-major, `patch[j·93 + k]`.
+//! 6. **Signed shape** (version 2): a PSD cannot tell a dip from a crown (`x` and
+//!    `−x` have the same spectrogram), yet a squat is a depression and a weld is often
+//!    a hump. [`N_SHAPE`] block means of [`SHAPE_BLOCK`] resampled samples (1.44 ms,
+//!    ≈ 0–350 Hz, where the wheel's drop and rise show) centred on `t_c`, minus
+//!    their mean and divided by their rms: the waveform's sign and shape, free of its
+//!    scale (the level is in the dB values). They follow the 2 697 dB values.
 //!
 //! The same code computes the patches of recordings, of `synth` bundles and of
 //! WERAN outputs, so simulated and measured patches are comparable by
@@ -36,7 +42,7 @@ use signal::{DbScale, Detrend, Scaling, Stft, StftParams, StftScratch, Window};
 use crate::DetectError;
 
 /// Version of the definition above; a model records the one it was trained on.
-pub const FEATURE_VERSION: u32 = 1;
+pub const FEATURE_VERSION: u32 = 2;
 /// Patch rate `f_p`, Hz: a quarter of the seed's 1 mm grid at 80 km/h.
 pub const PATCH_RATE_HZ: f64 = (80.0 / 3.6) / 4e-3;
 /// Samples per frame (46.08 ms).
@@ -47,8 +53,12 @@ pub const HOP: usize = 13;
 pub const N_FRAMES: usize = 29;
 /// Frequency bins per frame.
 pub const N_BINS: usize = 93;
-/// Values per patch, `N_FRAMES · N_BINS`.
-pub const N_FEATURES: usize = N_FRAMES * N_BINS;
+/// Values of the signed shape (step 6), ±23.8 ms around the centre.
+pub const N_SHAPE: usize = 33;
+/// Resampled samples per shape value (1.44 ms).
+pub const SHAPE_BLOCK: usize = 8;
+/// Values per patch, `N_FRAMES · N_BINS + N_SHAPE`.
+pub const N_FEATURES: usize = N_FRAMES * N_BINS + N_SHAPE;
 /// Floor of the dB values, dB re 1 (m/s²)²/Hz: far below any sensor's noise.
 pub const FLOOR_DB: f64 = -120.0;
 /// Resampled span of one patch, samples of the patch rate.
@@ -71,6 +81,9 @@ pub struct FeatureDef {
     pub n_frames: usize,
     /// Bins per frame.
     pub n_bins: usize,
+    /// Signed-shape values after the dB values (0 before version 2).
+    #[serde(default)]
+    pub n_shape: usize,
 }
 
 impl FeatureDef {
@@ -79,11 +92,12 @@ impl FeatureDef {
         version: FEATURE_VERSION,
         n_frames: N_FRAMES,
         n_bins: N_BINS,
+        n_shape: N_SHAPE,
     };
 
     /// Values per patch.
     pub fn len(&self) -> usize {
-        self.n_frames * self.n_bins
+        self.n_frames * self.n_bins + self.n_shape
     }
 
     /// Whether a patch is empty (never, for the current definition).
@@ -349,7 +363,34 @@ impl PatchExtractor {
                 }
             }
         }
+        signed_shape(resampled, &mut out[N_FRAMES * N_BINS..]);
         Ok(())
+    }
+}
+
+/// Step 6: block means of the resampled span around its centre, minus their mean,
+/// over their rms (all zeros for a constant signal).
+fn signed_shape(resampled: &[f32], out: &mut [f32]) {
+    let centre = resampled.len() / 2;
+    let first = centre - (N_SHAPE / 2) * SHAPE_BLOCK - SHAPE_BLOCK / 2;
+    let mut means = [0.0f64; N_SHAPE];
+    for (i, m) in means.iter_mut().enumerate() {
+        let block = &resampled[first + i * SHAPE_BLOCK..first + (i + 1) * SHAPE_BLOCK];
+        #[allow(clippy::cast_precision_loss)]
+        let n = SHAPE_BLOCK as f64;
+        *m = block.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
+    }
+    #[allow(clippy::cast_precision_loss)]
+    let n = N_SHAPE as f64;
+    let mean = means.iter().sum::<f64>() / n;
+    let rms = (means.iter().map(|m| (m - mean).powi(2)).sum::<f64>() / n).sqrt();
+    // Below f32's resolution of the signal's own level the shape is noise: zeros.
+    let scale = if rms > 1e-12 { 1.0 / rms } else { 0.0 };
+    for (o, m) in out.iter_mut().zip(means) {
+        #[allow(clippy::cast_possible_truncation)]
+        {
+            *o = ((m - mean) * scale) as f32;
+        }
     }
 }
 

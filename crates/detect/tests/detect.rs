@@ -9,6 +9,8 @@ mod coverage;
 mod evaluate;
 #[path = "detect/features.rs"]
 mod features;
+#[path = "detect/fusion.rs"]
+mod fusion;
 #[path = "detect/lbfgs.rs"]
 mod lbfgs;
 #[path = "detect/logistic.rs"]

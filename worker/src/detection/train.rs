@@ -159,14 +159,8 @@ impl JobHandler for TrainModel {
                             .map(|(_, x)| Cow::Borrowed(x.as_slice()))
                             .ok_or(DetectError::Dataset(format!("channel {ch} not read")))
                     };
-                    set.add_trip(
-                        trip_id as u64,
-                        &labelled,
-                        screen,
-                        &channel_params,
-                        &mut next,
-                    )
-                    .map(|()| set)
+                    set.add_trip(&labelled, screen, &channel_params, &mut next)
+                        .map(|()| set)
                 })
                 .await
                 .map_err(|e| retry(KIND)(&e))?

@@ -3,8 +3,8 @@
 
 use detect::DetectError;
 use detect::features::{
-    FRAME_LEN, N_BINS, N_FEATURES, N_FRAMES, PATCH_RATE_HZ, PatchExtractor, bin_hz, frame_offset_s,
-    half_span_s,
+    FRAME_LEN, N_BINS, N_FEATURES, N_FRAMES, N_SHAPE, PATCH_RATE_HZ, PatchExtractor, SHAPE_BLOCK,
+    bin_hz, frame_offset_s, half_span_s,
 };
 
 /// `x(t)` sampled at `fs` for `len_s` seconds.
@@ -156,9 +156,67 @@ fn what_would_fold_into_the_patch_band_is_suppressed() {
         amplitude * (2.0 * std::f64::consts::PI * 4500.0 * t).sin()
     });
     let p = patch_of(&x, fs, 0.2);
-    let loudest = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let loudest = p[..N_FRAMES * N_BINS]
+        .iter()
+        .copied()
+        .fold(f32::NEG_INFINITY, f32::max);
     assert!(
         f64::from(loudest) < level - 60.0,
         "aliased tone at {loudest} dB, the tone itself {level} dB"
     );
+}
+
+#[test]
+fn the_signed_shape_is_the_normalised_block_means_and_flips_with_the_sign() {
+    // A slow cosine plus a decaying 900 Hz burst: the shape values must be the block
+    // means of the signal itself at the resampling instants (the resampler is flat to
+    // 0.01 dB there), minus their mean, over their rms.
+    let (fs, centre_s) = (20_000.0, 0.2);
+    let signal = |t: f64| {
+        let s = t - centre_s;
+        30.0 * (2.0 * std::f64::consts::PI * 45.0 * s + 0.7).cos()
+            + 80.0
+                * (-(s.max(0.0)) / 4e-3).exp()
+                * (2.0 * std::f64::consts::PI * 180.0 * s).sin()
+                * f64::from(u8::from(s >= 0.0))
+    };
+    let x = sampled(fs, 0.4, signal);
+    let p = patch_of(&x, fs, centre_s);
+    let shape = &p[N_FRAMES * N_BINS..];
+    assert_eq!(shape.len(), N_SHAPE);
+    // Resampled sample m is at centre + (m − SPAN/2)/f_p; block i starts SPAN/2 −
+    // (N_SHAPE/2)·B − B/2 + i·B.
+    let span = (N_FRAMES - 1) * 13 + FRAME_LEN;
+    let first = span / 2 - (N_SHAPE / 2) * SHAPE_BLOCK - SHAPE_BLOCK / 2;
+    #[allow(clippy::cast_precision_loss)]
+    let means: Vec<f64> = (0..N_SHAPE)
+        .map(|i| {
+            (0..SHAPE_BLOCK)
+                .map(|k| {
+                    let m = (first + i * SHAPE_BLOCK + k) as f64 - (span / 2) as f64;
+                    signal(centre_s + m / PATCH_RATE_HZ)
+                })
+                .sum::<f64>()
+                / SHAPE_BLOCK as f64
+        })
+        .collect();
+    #[allow(clippy::cast_precision_loss)]
+    let n = N_SHAPE as f64;
+    let mean = means.iter().sum::<f64>() / n;
+    let rms = (means.iter().map(|m| (m - mean).powi(2)).sum::<f64>() / n).sqrt();
+    for (i, (&got, m)) in shape.iter().zip(&means).enumerate() {
+        let want = (m - mean) / rms;
+        assert!(
+            (f64::from(got) - want).abs() < 0.02,
+            "shape[{i}] = {got}, the block mean gives {want}"
+        );
+    }
+    // −x: the same spectrogram, the shape negated; 4x: the same shape (scale-free).
+    let neg: Vec<f32> = x.iter().map(|v| -v).collect();
+    let q = patch_of(&neg, fs, centre_s);
+    assert_eq!(q[..N_FRAMES * N_BINS], p[..N_FRAMES * N_BINS]);
+    let negated: Vec<f32> = shape.iter().map(|v| -v).collect();
+    assert_eq!(q[N_FRAMES * N_BINS..], negated);
+    let big: Vec<f32> = x.iter().map(|v| 4.0 * v).collect();
+    assert_eq!(patch_of(&big, fs, centre_s)[N_FRAMES * N_BINS..], *shape);
 }

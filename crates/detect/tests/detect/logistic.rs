@@ -132,6 +132,7 @@ fn lbfgs_fit_matches_an_independent_newton_solution() {
         version: 0,
         n_frames: 1,
         n_bins: d,
+        n_shape: 0,
     };
     let data = Dataset {
         feature,
@@ -210,6 +211,7 @@ fn a_model_reports_the_feature_version_it_reads() {
         version: 0,
         n_frames: 1,
         n_bins: 3,
+        n_shape: 0,
     };
     let data = Dataset {
         feature,

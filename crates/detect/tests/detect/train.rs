@@ -14,6 +14,7 @@ fn feature(d: usize) -> FeatureDef {
         version: 0,
         n_frames: 1,
         n_bins: d,
+        n_shape: 0,
     }
 }
 
