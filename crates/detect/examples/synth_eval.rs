@@ -9,7 +9,8 @@ mod support;
 use std::time::Instant;
 
 use detect::candidates::{Screen, ScreenParams};
-use detect::channel::{ChannelParams, Detection, detect_chunk, drop_unpaired_joints, fuse};
+use detect::channel::{ChannelParams, Detection, detect_chunk};
+use detect::detector::Detector;
 use detect::evaluate::{EvalParams, TripResult, evaluate};
 use detect::features::{FeatureDef, PatchExtractor};
 use detect::train::{Dataset, TrainParams, train};
@@ -17,7 +18,11 @@ use detect::train::{Dataset, TrainParams, train};
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let screen_params = ScreenParams::default();
-    let params = ChannelParams::default();
+    let mut params = ChannelParams::default();
+    if std::env::var_os("NO_PAIRING").is_some() {
+        // Every lone joint kept: the post-filter off, for comparison.
+        params.unpaired_joint_min_score = 0.0;
+    }
     // TRAIN may name several campaign files, comma-separated.
     let train_trips: Vec<support::Trip> = args[0].split(',').flat_map(support::runs).collect();
     let (patches, groups, none_channel_km) =
@@ -53,6 +58,12 @@ fn main() {
         "out-of-fold confusion {:?}, false alarms {:.2} per channel-km; final fit {:?}",
         report.out_of_fold.counts, report.out_of_fold_false_alarms_per_channel_km, report.fit
     );
+    let detector = Detector {
+        model,
+        screen: screen_params,
+        channel: params,
+        size: None,
+    };
     for test in &args[1..] {
         let trips = support::runs(test);
         if std::env::var_os("PEAKS").is_some() {
@@ -82,23 +93,15 @@ fn main() {
                         0..x.len() as u64,
                         &screen,
                         &ex,
-                        &model,
+                        &detector.model,
                         None,
                         &params,
                     )
                     .expect("detects"),
                 );
             }
-            let axles: Vec<u32> = trip.layout.channels().iter().map(|c| c.axle).collect();
-            if std::env::var_os("NO_PAIRING").is_none() {
-                drop_unpaired_joints(
-                    &mut dets,
-                    params.joint_pair_radius_m,
-                    params.unpaired_joint_min_score,
-                );
-            }
-            fuse(&mut dets, &|c| axles[c], params.fusion_radius_m);
-            all.push(dets);
+            // The service's post-filters and fusion.
+            all.push(detector.finish(&trip.layout, dets));
         }
         let results: Vec<TripResult<'_>> = trips
             .iter()

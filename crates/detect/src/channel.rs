@@ -407,32 +407,49 @@ pub fn chunk_margin(screen: &Screen, extractor: &PatchExtractor) -> usize {
     screen.margin().max(patch)
 }
 
-/// Marks detections confirmed by another axle of the same rail (module docs).
-/// `axle_of(channel)` gives the channel's axle number.
-pub fn fuse(detections: &mut [Detection], axle_of: &dyn Fn(usize) -> u32, radius_m: f64) {
-    let mut order: Vec<usize> = (0..detections.len()).collect();
-    order.sort_by(|&a, &b| {
+/// For each of `detections`, whether another one among `among` lies on the same line
+/// within ±`radius_m` of it and `partners` holds for the two (in chainage order).
+fn has_partner(
+    detections: &[Detection],
+    mut among: Vec<usize>,
+    radius_m: f64,
+    partners: impl Fn(&Detection, &Detection) -> bool,
+) -> Vec<bool> {
+    among.sort_by(|&a, &b| {
         let (x, y) = (&detections[a].place, &detections[b].place);
-        (&x.line, x.rail as u8, x.chainage_m)
-            .partial_cmp(&(&y.line, y.rail as u8, y.chainage_m))
-            .unwrap_or(std::cmp::Ordering::Equal)
+        x.line
+            .cmp(&y.line)
+            .then(x.chainage_m.total_cmp(&y.chainage_m))
     });
-    let mut confirmed = vec![false; detections.len()];
-    for (k, &i) in order.iter().enumerate() {
-        for &j in &order[k + 1..] {
+    let mut found = vec![false; detections.len()];
+    for (k, &i) in among.iter().enumerate() {
+        for &j in &among[k + 1..] {
             let (a, b) = (&detections[i], &detections[j]);
-            if a.place.line != b.place.line
-                || a.place.rail != b.place.rail
-                || b.place.chainage_m - a.place.chainage_m > radius_m
-            {
+            if a.place.line != b.place.line || b.place.chainage_m - a.place.chainage_m > radius_m {
                 break;
             }
-            if a.class == b.class && axle_of(a.channel) != axle_of(b.channel) {
-                confirmed[i] = true;
-                confirmed[j] = true;
+            if partners(a, b) {
+                found[i] = true;
+                found[j] = true;
             }
         }
     }
+    found
+}
+
+/// Marks detections confirmed by another axle of the same rail (module docs).
+/// `axle_of(channel)` gives the channel's axle number.
+pub fn fuse(detections: &mut [Detection], axle_of: &dyn Fn(usize) -> u32, radius_m: f64) {
+    let confirmed = has_partner(
+        detections,
+        (0..detections.len()).collect(),
+        radius_m,
+        |a, b| {
+            a.place.rail == b.place.rail
+                && a.class == b.class
+                && axle_of(a.channel) != axle_of(b.channel)
+        },
+    );
     for (d, c) in detections.iter_mut().zip(confirmed) {
         d.confirmed = c;
     }
@@ -444,28 +461,12 @@ pub fn fuse(detections: &mut [Detection], axle_of: &dyn Fn(usize) -> u32, radius
 /// is most often a roughness peak near the floor. The partner is a joint detection
 /// on the other rail of the same line within ±`radius_m`.
 pub fn drop_unpaired_joints(detections: &mut Vec<Detection>, radius_m: f64, min_score: f64) {
-    let mut joints: Vec<usize> = (0..detections.len())
+    let joints: Vec<usize> = (0..detections.len())
         .filter(|&i| detections[i].class == Class::InsulatedJoint)
         .collect();
-    joints.sort_by(|&a, &b| {
-        let (x, y) = (&detections[a].place, &detections[b].place);
-        x.line
-            .cmp(&y.line)
-            .then(x.chainage_m.total_cmp(&y.chainage_m))
+    let paired = has_partner(detections, joints, radius_m, |a, b| {
+        a.place.rail != b.place.rail
     });
-    let mut paired = vec![false; detections.len()];
-    for (k, &i) in joints.iter().enumerate() {
-        for &j in &joints[k + 1..] {
-            let (a, b) = (&detections[i].place, &detections[j].place);
-            if a.line != b.line || b.chainage_m - a.chainage_m > radius_m {
-                break;
-            }
-            if a.rail != b.rail {
-                paired[i] = true;
-                paired[j] = true;
-            }
-        }
-    }
     let mut i = 0;
     detections.retain(|d| {
         let keep = d.class != Class::InsulatedJoint || paired[i] || d.defect_score >= min_score;

@@ -384,7 +384,7 @@ fn signed_shape(resampled: &[f32], out: &mut [f32]) {
     let n = N_SHAPE as f64;
     let mean = means.iter().sum::<f64>() / n;
     let rms = (means.iter().map(|m| (m - mean).powi(2)).sum::<f64>() / n).sqrt();
-    // Below f32's resolution of the signal's own level the shape is noise: zeros.
+    // A constant span has no shape: zeros.
     let scale = if rms > 1e-12 { 1.0 / rms } else { 0.0 };
     for (o, m) in out.iter_mut().zip(means) {
         #[allow(clippy::cast_possible_truncation)]

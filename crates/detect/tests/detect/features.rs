@@ -168,7 +168,7 @@ fn what_would_fold_into_the_patch_band_is_suppressed() {
 
 #[test]
 fn the_signed_shape_is_the_normalised_block_means_and_flips_with_the_sign() {
-    // A slow cosine plus a decaying 900 Hz burst: the shape values must be the block
+    // A slow 45 Hz cosine plus a decaying 180 Hz burst from the centre: the shape values must be the block
     // means of the signal itself at the resampling instants (the resampler is flat to
     // 0.01 dB there), minus their mean, over their rms.
     let (fs, centre_s) = (20_000.0, 0.2);

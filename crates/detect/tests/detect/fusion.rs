@@ -2,7 +2,7 @@
 
 use bundle::Rail;
 use detect::Class;
-use detect::channel::{Detection, drop_unpaired_joints};
+use detect::channel::{Detection, drop_unpaired_joints, fuse};
 use detect::layout::Place;
 
 fn det(channel: usize, line: &str, m: f64, rail: Rail, class: Class, score: f64) -> Detection {
@@ -55,4 +55,35 @@ fn a_weak_joint_heard_in_one_rail_only_is_dropped() {
         .map(|&m| ("5510".to_owned(), m))
         .collect();
     assert_eq!(kept, want);
+}
+
+#[test]
+fn two_axles_of_one_rail_confirm_a_detection_of_the_same_class() {
+    use Class::{Squat as S, Weld as W};
+    // Channels 0, 2 are axles 1, 2 on the left rail; 1, 3 the same on the right.
+    let axle = |c: usize| u32::try_from(c / 2 + 1).expect("small");
+    let mut d = vec![
+        // 0, 1: both axles, left, 0.4 m apart: confirmed.
+        det(0, "5510", 100.0, Rail::Left, S, 0.8),
+        det(2, "5510", 100.4, Rail::Left, S, 0.8),
+        // 2: the right rail between them is no partner, and has none: unconfirmed.
+        det(1, "5510", 100.2, Rail::Right, S, 0.8),
+        // 3, 4: one axle twice: unconfirmed.
+        det(0, "5510", 200.0, Rail::Left, S, 0.8),
+        det(0, "5510", 200.1, Rail::Left, S, 0.8),
+        // 5, 6: other classes: unconfirmed. 7, 8: 0.6 m apart: unconfirmed.
+        det(1, "5510", 300.0, Rail::Right, S, 0.8),
+        det(3, "5510", 300.1, Rail::Right, W, 0.8),
+        det(1, "5510", 400.0, Rail::Right, W, 0.8),
+        det(3, "5510", 400.6, Rail::Right, W, 0.8),
+        // 9, 10: the same place on two lines: unconfirmed.
+        det(0, "5510", 500.0, Rail::Left, W, 0.8),
+        det(2, "5511", 500.0, Rail::Left, W, 0.8),
+    ];
+    fuse(&mut d, &|c| axle(c), 0.5);
+    let confirmed: Vec<bool> = d.iter().map(|x| x.confirmed).collect();
+    let mut want = vec![false; 11];
+    want[0] = true;
+    want[1] = true;
+    assert_eq!(confirmed, want);
 }
