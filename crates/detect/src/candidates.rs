@@ -14,7 +14,12 @@
 //!    of ±`background_radius_m` at the local speed; a candidate also needs
 //!    `e[n] >= min_peak_to_background·b[n]`: an impact stands out of the roughness
 //!    that surrounds it, whatever the speed and the track.
-//! 4. Where the speed is unknown or below `min_speed_m_per_s`, nothing is a candidate.
+//! 4. **Quiet track.** A peak below the threshold but at least
+//!    `quiet.threshold_m_per_s2` is still a candidate where it stands
+//!    `quiet.min_peak_to_background` times out of its background: at 40–60 km/h the
+//!    rolling background is a few m/s² and an insulated joint's impact peaks near
+//!    10 m/s², below any fixed threshold that is safe at 160 km/h.
+//! 5. Where the speed is unknown or below `min_speed_m_per_s`, nothing is a candidate.
 //!
 //! Cost: the high-pass and the maxima of 32-sample blocks touch every sample once;
 //! only blocks that reach the threshold are looked at further (a candidate is the
@@ -44,11 +49,25 @@ pub struct ScreenParams {
     pub background_radius_m: f64,
     /// A candidate's peak is at least this many times the background rms (0: off).
     pub min_peak_to_background: f64,
+    /// Candidates below the threshold on quiet track (`None`: none, as in artefacts
+    /// saved before it existed).
+    #[serde(default)]
+    pub quiet: Option<QuietTrack>,
+}
+
+/// Step 4: peaks below the threshold that stand out of a quiet background.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct QuietTrack {
+    /// Peaks from this up to the screen's threshold may be candidates, m/s².
+    pub threshold_m_per_s2: f64,
+    /// Such a peak is at least this many times its background rms.
+    pub min_peak_to_background: f64,
 }
 
 impl Default for ScreenParams {
     /// 20 m/s² (half the reporting floor, so borderline cases reach the classifier),
-    /// ±0.5 m, a 5 ms moving mean, 2 m/s (7.2 km/h).
+    /// ±0.5 m, a 5 ms moving mean, 2 m/s (7.2 km/h); on quiet track 8 m/s² at 4 times
+    /// the background rms over ±5 m.
     fn default() -> Self {
         Self {
             threshold_m_per_s2: 20.0,
@@ -57,6 +76,10 @@ impl Default for ScreenParams {
             min_speed_m_per_s: 2.0,
             background_radius_m: 5.0,
             min_peak_to_background: 0.0,
+            quiet: Some(QuietTrack {
+                threshold_m_per_s2: 8.0,
+                min_peak_to_background: 4.0,
+            }),
         }
     }
 }
@@ -88,7 +111,33 @@ impl ScreenParams {
                 ),
             });
         }
+        if let Some(q) = self.quiet {
+            if !(q.threshold_m_per_s2.is_finite()
+                && q.threshold_m_per_s2 > 0.0
+                && q.threshold_m_per_s2 <= self.threshold_m_per_s2)
+            {
+                return Err(DetectError::InvalidParam {
+                    field: "quiet.threshold_m_per_s2",
+                    reason: format!(
+                        "must be finite, > 0 and <= threshold_m_per_s2 ({}), got {}",
+                        self.threshold_m_per_s2, q.threshold_m_per_s2
+                    ),
+                });
+            }
+            if !(q.min_peak_to_background.is_finite() && q.min_peak_to_background >= 1.0) {
+                return Err(DetectError::InvalidParam {
+                    field: "quiet.min_peak_to_background",
+                    reason: format!("must be finite and >= 1, got {}", q.min_peak_to_background),
+                });
+            }
+        }
         Ok(self)
+    }
+
+    /// The lowest peak that can be a candidate, m/s².
+    fn lowest_peak_m_per_s2(&self) -> f64 {
+        self.quiet
+            .map_or(self.threshold_m_per_s2, |q| q.threshold_m_per_s2)
     }
 }
 
@@ -190,18 +239,19 @@ impl Screen {
                 block_arg[b] = i;
             }
         }
+        let squares = SquareSums::new(&e, offset);
         let block_range = |b: usize| {
             let start = (b * BLOCK).saturating_sub(offset);
             let end = ((b + 1) * BLOCK - offset).min(len);
             (start, end)
         };
         #[allow(clippy::cast_possible_truncation)]
-        let threshold = self.params.threshold_m_per_s2 as f32;
+        let lowest = self.params.lowest_peak_m_per_s2() as f32;
         let mut out = Vec::new();
         for b in (lo + offset) / BLOCK..(hi + offset).div_ceil(BLOCK) {
             let n = block_arg[b];
             let peak = block_max[b];
-            if peak < threshold || n < lo || n >= hi {
+            if peak < lowest || n < lo || n >= hi {
                 continue;
             }
             let abs = x_start + n as u64;
@@ -214,8 +264,17 @@ impl Screen {
             if !self.dominates(&e, n, r, &block_max, offset, &block_range) {
                 continue;
             }
-            let background = background_rms(&e, n, self.radius(self.params.background_radius_m, v));
-            if f64::from(peak) < self.params.min_peak_to_background * background {
+            let background = squares.rms(&e, n, self.radius(self.params.background_radius_m, v));
+            let ratio = f64::from(peak) / background;
+            if ratio < self.params.min_peak_to_background {
+                continue;
+            }
+            if f64::from(peak) < self.params.threshold_m_per_s2
+                && self
+                    .params
+                    .quiet
+                    .is_none_or(|q| ratio < q.min_peak_to_background)
+            {
                 continue;
             }
             #[allow(clippy::cast_possible_truncation)]
@@ -306,8 +365,12 @@ impl Screen {
         #[allow(clippy::cast_precision_loss)]
         let t_s = abs as f64 / self.sample_rate_hz;
         let v = self.params.min_speed_m_per_s.max(speed_m_per_s);
-        let background =
-            background_rms(&e, lo + n, self.radius(self.params.background_radius_m, v));
+        let offset = usize::try_from(x_start % BLOCK as u64).unwrap_or(0);
+        let background = SquareSums::new(&e, offset).rms(
+            &e,
+            lo + n,
+            self.radius(self.params.background_radius_m, v),
+        );
         #[allow(clippy::cast_possible_truncation)]
         Some(Candidate {
             sample: abs,
@@ -383,23 +446,42 @@ impl Screen {
 /// Interleaved chains of the high-pass's sliding sum.
 const LANES: usize = 4;
 
-/// rms of `e` over `[n − r, n + r]` clipped to `e`, summed in f64 (four lanes).
-fn background_rms(e: &[f32], n: usize, r: usize) -> f64 {
-    let (a, b) = (n.saturating_sub(r), (n + r + 1).min(e.len()));
-    let w = &e[a..b];
-    let mut lanes = [0.0f64; 4];
-    let mut chunks = w.chunks_exact(4);
-    for c in &mut chunks {
-        for (l, &v) in lanes.iter_mut().zip(c) {
-            *l += f64::from(v) * f64::from(v);
+/// Sums of `e²` (f64) over the blocks of [`BLOCK`] samples aligned to absolute
+/// multiples of it, like the block maxima: a window's sum is then the same whichever
+/// chunk it is taken from, and costs a block sum per 32 samples.
+struct SquareSums {
+    sums: Vec<f64>,
+    /// `x_start mod BLOCK`: sample `i` of `e` is in block `(i + offset) / BLOCK`.
+    offset: usize,
+}
+
+impl SquareSums {
+    fn new(e: &[f32], offset: usize) -> Self {
+        let mut sums = vec![0.0f64; (offset + e.len()).div_ceil(BLOCK)];
+        for (i, &v) in e.iter().enumerate() {
+            sums[(i + offset) / BLOCK] += f64::from(v) * f64::from(v);
         }
+        Self { sums, offset }
     }
-    let tail: f64 = chunks
-        .remainder()
-        .iter()
-        .map(|&v| f64::from(v) * f64::from(v))
-        .sum();
-    #[allow(clippy::cast_precision_loss)]
-    let mean = (lanes.iter().sum::<f64>() + tail) / w.len().max(1) as f64;
-    mean.max(0.0).sqrt()
+
+    /// rms of `e` over `[n − r, n + r]` clipped to `e`, in index order: the blocks that
+    /// lie whole inside the window by their sums, the samples at its ends one by one.
+    fn rms(&self, e: &[f32], n: usize, r: usize) -> f64 {
+        let (a, b) = (n.saturating_sub(r), (n + r + 1).min(e.len()));
+        let mut sum = 0.0f64;
+        let mut i = a;
+        while i < b {
+            let aligned = i + self.offset;
+            if aligned.is_multiple_of(BLOCK) && i + BLOCK <= b {
+                sum += self.sums[aligned / BLOCK];
+                i += BLOCK;
+            } else {
+                sum += f64::from(e[i]) * f64::from(e[i]);
+                i += 1;
+            }
+        }
+        #[allow(clippy::cast_precision_loss)]
+        let mean = sum / (b - a).max(1) as f64;
+        mean.max(0.0).sqrt()
+    }
 }

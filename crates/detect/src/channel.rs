@@ -50,11 +50,12 @@ pub struct PeakFloors {
 }
 
 impl Default for PeakFloors {
-    /// 40 m/s² for squats; 20 m/s² (the screen's threshold) for joints and welds.
+    /// 40 m/s² for squats; 8 m/s² (the screen's quiet-track threshold) for joints and
+    /// welds.
     fn default() -> Self {
         Self {
             squat_m_per_s2: 40.0,
-            track_feature_m_per_s2: 20.0,
+            track_feature_m_per_s2: 8.0,
         }
     }
 }

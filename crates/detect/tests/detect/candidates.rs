@@ -1,6 +1,6 @@
 //! The screen against its definition written out by brute force, in chunks and whole.
 
-use detect::candidates::{Candidate, Screen, ScreenParams};
+use detect::candidates::{Candidate, QuietTrack, Screen, ScreenParams};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -23,12 +23,15 @@ fn brute_force(
             d.abs()
         })
         .collect();
+    let lowest = p
+        .quiet
+        .map_or(p.threshold_m_per_s2, |q| q.threshold_m_per_s2);
     let mut out = Vec::new();
     for n in 0..x.len() {
         #[allow(clippy::cast_precision_loss)]
         let t = n as f64 / fs;
         #[allow(clippy::cast_possible_truncation)]
-        if e[n] < p.threshold_m_per_s2 as f32 {
+        if e[n] < lowest as f32 {
             continue;
         }
         let Some(v) = speed_at(t).filter(|v| *v >= p.min_speed_m_per_s) else {
@@ -38,7 +41,21 @@ fn brute_force(
         let r = ((p.suppression_radius_m * fs / v).round() as usize).max(32);
         let before = (n.saturating_sub(r)..n).all(|m| e[m] < e[n]);
         let after = (n + 1..=(n + r).min(x.len() - 1)).all(|m| e[m] <= e[n]);
-        if before && after {
+        if !(before && after) {
+            continue;
+        }
+        // Background: rms of e over ±background_radius_m of rail, clipped to the signal.
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let rb = ((p.background_radius_m * fs / v).round() as usize).max(32);
+        let w = &e[n.saturating_sub(rb)..(n + rb + 1).min(x.len())];
+        #[allow(clippy::cast_precision_loss)]
+        let b = (w.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>() / w.len() as f64).sqrt();
+        let peak = f64::from(e[n]);
+        let loud = peak >= p.threshold_m_per_s2;
+        let quiet = p
+            .quiet
+            .is_some_and(|q| peak >= q.min_peak_to_background * b);
+        if peak >= p.min_peak_to_background * b && (loud || quiet) {
             out.push(n as u64);
         }
     }
@@ -72,14 +89,35 @@ fn speed_profile(t: f64) -> Option<f64> {
 fn the_screen_finds_exactly_the_peaks_of_its_definition() {
     let mut rng = ChaCha8Rng::seed_from_u64(21);
     let fs = 10_000.0;
-    let p = ScreenParams {
-        threshold_m_per_s2: 25.0,
-        ..ScreenParams::default()
-    };
+    // The quiet tier at the noise's own level, and off; a global ratio on and off.
+    for p in [
+        ScreenParams {
+            threshold_m_per_s2: 40.0,
+            quiet: Some(QuietTrack {
+                threshold_m_per_s2: 12.0,
+                min_peak_to_background: 2.2,
+            }),
+            ..ScreenParams::default()
+        },
+        ScreenParams {
+            threshold_m_per_s2: 25.0,
+            quiet: None,
+            min_peak_to_background: 1.5,
+            ..ScreenParams::default()
+        },
+    ] {
+        screen_matches_brute_force(&mut rng, fs, p);
+    }
+}
+
+fn screen_matches_brute_force(rng: &mut ChaCha8Rng, fs: f64, p: ScreenParams) {
     let screen = Screen::new(fs, p).expect("valid");
+    let mut quiet_ones = 0;
     for _ in 0..5 {
-        let x = signal(&mut rng, 12_000);
+        let x = signal(rng, 12_000);
         let want = brute_force(&x, fs, &p, &speed_profile);
+        let loud = brute_force(&x, fs, &ScreenParams { quiet: None, ..p }, &speed_profile);
+        quiet_ones += want.len() - loud.len();
         let got: Vec<u64> = screen
             .scan(&x, 0, 0..x.len() as u64, &speed_profile)
             .iter()
@@ -88,6 +126,8 @@ fn the_screen_finds_exactly_the_peaks_of_its_definition() {
         assert!(!want.is_empty());
         assert_eq!(got, want);
     }
+    // The quiet tier, where on, found peaks below the threshold.
+    assert_eq!(quiet_ones > 0, p.quiet.is_some(), "{p:?}");
 }
 
 #[test]
@@ -133,13 +173,59 @@ fn impulses_on_a_quasi_static_swing_are_found_where_they_are() {
     for &i in &impulses {
         x[i] += 80.0;
     }
-    let screen = Screen::new(fs, ScreenParams::default()).expect("valid");
+    // The threshold's tier alone (white noise has 4σ peaks that the quiet tier takes).
+    let p = ScreenParams {
+        quiet: None,
+        ..ScreenParams::default()
+    };
+    let screen = Screen::new(fs, p).expect("valid");
     let found = screen.scan(&x, 0, 0..n as u64, &|_| Some(30.0));
     let at: Vec<u64> = found.iter().map(|c| c.sample).collect();
     assert_eq!(at, impulses.map(|i| i as u64).to_vec());
     for c in &found {
         assert!((c.peak_m_per_s2 - 80.0).abs() < 10.0, "{c:?}");
     }
+}
+
+#[test]
+fn a_weak_impact_is_a_candidate_on_quiet_track_and_not_among_loud_roughness() {
+    // An impulse of 12 m/s², below the 20 m/s² threshold, on white noise of rms σ
+    // (rms of its high-passed magnitude ≈ σ): a candidate at σ = 1 (ratio ≈ 12 ≥ 4),
+    // not at σ = 4 (ratio ≈ 3 < 4), and never with the quiet tier off.
+    let fs = 20_000.0;
+    let at = 20_000usize;
+    for (sigma, quiet_on, want) in [(1.0, true, true), (4.0, true, false), (1.0, false, false)] {
+        let mut rng = ChaCha8Rng::seed_from_u64(24);
+        #[allow(clippy::cast_possible_truncation)]
+        let mut x: Vec<f32> = (0..40_000)
+            .map(|_| {
+                (sigma * super::logistic::normal(&mut rng)).clamp(-2.5 * sigma, 2.5 * sigma) as f32
+            })
+            .collect();
+        x[at] += 12.0;
+        let mut p = ScreenParams::default();
+        if !quiet_on {
+            p.quiet = None;
+        }
+        let found = Screen::new(fs, p)
+            .expect("valid")
+            .scan(&x, 0, 0..x.len() as u64, &|_| Some(15.0));
+        let hit = found.iter().any(|c| c.sample == at as u64);
+        assert_eq!(hit, want, "σ = {sigma}, quiet tier {quiet_on}: {found:?}");
+        // Nothing else stands out: the noise is clipped at 2.5σ, below 8 m/s² or 4 b.
+        assert!(found.iter().all(|c| c.sample == at as u64), "{found:?}");
+    }
+}
+
+#[test]
+fn artefacts_saved_without_the_quiet_tier_screen_as_before() {
+    let old = serde_json::json!({
+        "threshold_m_per_s2": 20.0, "suppression_radius_m": 0.5,
+        "high_pass_half_window_s": 0.0025, "min_speed_m_per_s": 2.0,
+        "background_radius_m": 5.0, "min_peak_to_background": 0.0
+    });
+    let p: ScreenParams = serde_json::from_value(old).expect("old artefact");
+    assert_eq!(p.quiet, None);
 }
 
 #[test]
@@ -155,4 +241,22 @@ fn screen_settings_are_checked() {
             ..
         })
     ));
+    for (q, field) in [
+        ((25.0, 4.0), "quiet.threshold_m_per_s2"),
+        ((0.0, 4.0), "quiet.threshold_m_per_s2"),
+        ((8.0, 0.5), "quiet.min_peak_to_background"),
+        ((8.0, f64::NAN), "quiet.min_peak_to_background"),
+    ] {
+        let bad = ScreenParams {
+            quiet: Some(QuietTrack {
+                threshold_m_per_s2: q.0,
+                min_peak_to_background: q.1,
+            }),
+            ..ScreenParams::default()
+        };
+        assert!(
+            matches!(Screen::new(20_000.0, bad), Err(detect::DetectError::InvalidParam { field: f, .. }) if f == field),
+            "{q:?}"
+        );
+    }
 }
