@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 
 use axum::Router;
 use axum::extract::{MatchedPath, Request, State};
-use axum::http::{HeaderName, StatusCode};
+use axum::http::{HeaderName, Method, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::Response;
 use axum::routing::get;
@@ -35,12 +35,14 @@ use utoipa::OpenApi;
 use utoipa_swagger_ui::SwaggerUi;
 
 pub use error::{ApiError, Problem, ProblemItem};
+pub use tus::MAX_UPLOAD_BYTES;
 
 /// What every handler can reach.
 #[derive(Debug, Clone)]
 pub struct AppState {
     pub pool: db::PgPool,
     pub blobs: blob::BlobStore,
+    pub limits: UploadLimits,
     metrics: Arc<metrics::HttpMetrics>,
     tiles: Arc<tiles::TileCaches>,
 }
@@ -50,8 +52,34 @@ impl AppState {
         AppState {
             pool,
             blobs,
+            limits: UploadLimits::default(),
             metrics: Arc::new(metrics::HttpMetrics::default()),
             tiles: Arc::default(),
+        }
+    }
+}
+
+/// Bounds on what uploads may cost the server.
+#[derive(Debug, Clone, Copy)]
+pub struct UploadLimits {
+    /// Parts (PATCH bodies, each a blob and a row) an upload may have; past it only a
+    /// PATCH that completes the upload is taken.
+    pub max_parts_per_upload: i64,
+    /// Bytes all uploads not yet cleaned up may declare together (`None`: no quota).
+    pub quota_bytes: Option<u64>,
+    /// A local blob folder keeps at least this much free beside what the uploads are
+    /// owed, bytes.
+    pub min_free_bytes: u64,
+}
+
+impl Default for UploadLimits {
+    /// 100 000 parts: a 64 GiB tar in 1 MiB PATCHes with room for 30 000 interruptions;
+    /// no quota; 1 GiB free.
+    fn default() -> Self {
+        Self {
+            max_parts_per_upload: 100_000,
+            quota_bytes: None,
+            min_free_bytes: 1 << 30,
         }
     }
 }
@@ -209,7 +237,19 @@ async fn record_metrics(State(state): State<AppState>, req: Request, next: Next)
         .get::<MatchedPath>()
         .map(|p| p.as_str().to_string())
         .unwrap_or_else(|| "unmatched".into());
-    let method = req.method().to_string();
+    // The method string is the client's: only the standard ones become series, so no
+    // request can add one (a series lives as long as the server).
+    let method = match *req.method() {
+        Method::GET
+        | Method::HEAD
+        | Method::POST
+        | Method::PUT
+        | Method::PATCH
+        | Method::DELETE
+        | Method::OPTIONS => req.method().as_str(),
+        _ => "other",
+    }
+    .to_owned();
     let start = Instant::now();
     let resp = next.run(req).await;
     state

@@ -174,6 +174,17 @@ async fn metrics_are_prometheus_text_with_jobs_and_requests() {
         ),
         "{text}"
     );
+    // A made-up method string is counted as `other`, never as a series of its own.
+    for k in 0..20 {
+        call(&f.state, &format!("BREW{k}"), "/livez").await;
+    }
+    let (_, _, b) = call(&f.state, "GET", "/metrics").await;
+    let text = String::from_utf8(b).expect("utf8");
+    assert!(!text.contains("BREW"), "{text}");
+    assert!(
+        text.contains("squatwatch_http_requests_total{method=\"other\","),
+        "{text}"
+    );
     // Every sample line is `name{labels} number` (a property of the text format).
     for line in text.lines().filter(|l| !l.starts_with('#')) {
         let value = line.rsplit(' ').next().unwrap_or("");
@@ -288,4 +299,156 @@ async fn trips_are_listed_newest_first_in_pages_and_bad_parameters_are_problems(
         .filter_map(|e| e["location"].as_str())
         .collect();
     assert_eq!(locations, ["query.limit", "query.colour"]);
+}
+
+/// Past the part limit only a PATCH declared to complete the upload is taken, so tiny
+/// PATCHes cannot make a blob and a row per byte without end.
+#[tokio::test]
+async fn past_the_part_limit_only_a_completing_patch_is_taken() {
+    let mut f = fixture().await;
+    f.state.limits.max_parts_per_upload = 2;
+    let app = router(f.state.clone());
+    let send = |req: Request<Body>| {
+        let app = app.clone();
+        async move { app.oneshot(req).await.expect("response") }
+    };
+    let created = send(
+        Request::post("/api/v1/uploads")
+            .header("tus-resumable", "1.0.0")
+            .header("upload-length", "10")
+            .header("upload-metadata", "filename dHJpcC5qc29u")
+            .body(Body::empty())
+            .expect("request"),
+    )
+    .await;
+    assert_eq!(created.status(), StatusCode::CREATED);
+    let at = created.headers()["location"]
+        .to_str()
+        .expect("ascii")
+        .to_owned();
+    let patch = |offset: usize, bytes: &'static [u8]| {
+        Request::patch(at.as_str())
+            .header("tus-resumable", "1.0.0")
+            .header("content-type", "application/offset+octet-stream")
+            .header("upload-offset", offset.to_string())
+            .header("content-length", bytes.len().to_string())
+            .body(Body::from(bytes))
+            .expect("request")
+    };
+    assert_eq!(send(patch(0, b"{")).await.status(), StatusCode::NO_CONTENT);
+    assert_eq!(send(patch(1, b"}")).await.status(), StatusCode::NO_CONTENT);
+    let refused = send(patch(2, b" ")).await;
+    assert_eq!(refused.status(), StatusCode::PAYLOAD_TOO_LARGE);
+    let body = refused
+        .into_body()
+        .collect()
+        .await
+        .expect("body")
+        .to_bytes();
+    assert!(
+        json_of(&body)["detail"]
+            .as_str()
+            .is_some_and(|d| d.contains("2 parts") && d.contains("8 bytes"))
+    );
+    // Nothing of the refused PATCH was stored; the completing one is taken.
+    assert_eq!(
+        send(patch(2, b"        ")).await.status(),
+        StatusCode::NO_CONTENT
+    );
+    let parts: i64 = sqlx::query_scalar("SELECT count(*) FROM upload_part")
+        .fetch_one(&f.db.pool)
+        .await
+        .expect("count");
+    assert_eq!(parts, 3);
+}
+
+async fn create_upload(state: &AppState, length: u64) -> (StatusCode, Value) {
+    create_upload_named(state, "aba.wav", length).await
+}
+
+async fn create_upload_named(state: &AppState, name: &str, length: u64) -> (StatusCode, Value) {
+    use base64::Engine;
+    let meta = format!(
+        "filename {}",
+        base64::engine::general_purpose::STANDARD.encode(name)
+    );
+    let resp = router(state.clone())
+        .oneshot(
+            Request::post("/api/v1/uploads")
+                .header("tus-resumable", "1.0.0")
+                .header("upload-length", length.to_string())
+                .header("upload-metadata", meta)
+                .body(Body::empty())
+                .expect("request"),
+        )
+        .await
+        .expect("response");
+    let status = resp.status();
+    let body = resp.into_body().collect().await.expect("body").to_bytes();
+    (status, serde_json::from_slice(&body).unwrap_or(Value::Null))
+}
+
+async fn upload_rows(f: &Fixture) -> i64 {
+    sqlx::query_scalar("SELECT count(*) FROM upload")
+        .fetch_one(&f.db.pool)
+        .await
+        .expect("count")
+}
+
+/// An upload past the quota, or one that would leave the blob folder below its
+/// free-space floor, is refused with 507 before a row or byte is stored.
+#[tokio::test]
+async fn uploads_past_the_quota_or_the_free_space_floor_are_refused_with_507() {
+    let mut f = fixture().await;
+    f.state.limits.quota_bytes = Some(1000);
+    f.state.limits.min_free_bytes = 0;
+    assert_eq!(create_upload(&f.state, 600).await.0, StatusCode::CREATED);
+    assert_eq!(create_upload(&f.state, 400).await.0, StatusCode::CREATED);
+    let (s, p) = create_upload(&f.state, 1).await;
+    assert_eq!(s, StatusCode::INSUFFICIENT_STORAGE, "{p}");
+    assert!(
+        p["detail"].as_str().is_some_and(|d| d.contains("1000")),
+        "{p}"
+    );
+    assert_eq!(upload_rows(&f).await, 2);
+
+    // The floor: uploads are taken while what they are owed fits in the folder's free
+    // space (statvfs) above the floor. Owed bytes are declared, not written, so the
+    // free space stays put but for other processes' writes (the slack).
+    f.state.limits.quota_bytes = None;
+    f.state.limits.min_free_bytes = 0;
+    let owed_before: u64 = 1000;
+    let free = f
+        .state
+        .blobs
+        .available_bytes()
+        .expect("statvfs")
+        .expect("local");
+    let chunk = (free / 4).min(crate::MAX_UPLOAD_BYTES);
+    let slack = 1u64 << 30;
+    let mut taken = 0u64;
+    let refused = loop {
+        let (s, p) = create_upload_named(&f.state, "run.tar", chunk).await;
+        if s != StatusCode::CREATED {
+            break (s, p);
+        }
+        taken += 1;
+        assert!(taken < 10_000, "never refused");
+    };
+    assert_eq!(refused.0, StatusCode::INSUFFICIENT_STORAGE, "{}", refused.1);
+    assert_eq!(
+        refused.1["type"], "https://squatwatch.invalid/problems/insufficient-storage",
+        "{}",
+        refused.1
+    );
+    let owed = owed_before + taken * chunk;
+    assert!(owed <= free + slack, "{owed} owed, {free} free");
+    assert!(
+        owed + chunk > free.saturating_sub(slack),
+        "{owed} owed, {free} free"
+    );
+    assert_eq!(
+        upload_rows(&f).await,
+        2 + i64::try_from(taken).expect("small")
+    );
 }

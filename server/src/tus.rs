@@ -49,6 +49,17 @@ pub const TUS_VERSION: &str = "1.0.0";
 /// Largest upload accepted, bytes (a bundle's segments are at most 4 GiB each; a tar
 /// of a long run can be larger).
 pub const MAX_UPLOAD_BYTES: u64 = 64 << 30;
+/// The largest file of a role, bytes: the bundle format's limits, so that a file
+/// validation would refuse for its size is refused before any byte is stored.
+fn max_bytes(role: FileRole) -> u64 {
+    match role {
+        FileRole::Trip => bundle::MAX_TRIP_JSON_BYTES,
+        FileRole::Position => bundle::MAX_POSITION_CSV_BYTES,
+        FileRole::Defects => bundle::MAX_DEFECTS_CSV_BYTES,
+        FileRole::Wav => bundle::MAX_WAV_SEGMENT_BYTES,
+        FileRole::Tar => MAX_UPLOAD_BYTES,
+    }
+}
 /// An incomplete upload expires this long after its creation.
 pub const UPLOAD_LIFETIME_H: i64 = 72;
 /// Longest file name, bytes.
@@ -79,6 +90,8 @@ pub enum UploadError {
     Checksum(String),
     #[error("{0}")]
     Locked(String),
+    #[error("{0}")]
+    Storage(String),
 }
 
 impl From<db::DbError> for UploadError {
@@ -111,6 +124,7 @@ impl IntoResponse for UploadError {
                 "checksum-mismatch",
             ),
             UploadError::Locked(_) => (StatusCode::LOCKED, "upload-locked"),
+            UploadError::Storage(_) => (StatusCode::INSUFFICIENT_STORAGE, "insufficient-storage"),
         };
         let mut r = problem_response(status, slug, Some(this.to_string()), vec![]);
         if status == StatusCode::PRECONDITION_FAILED {
@@ -288,12 +302,46 @@ pub async fn options() -> Response {
     with_tus(r)
 }
 
+/// 507 unless the store can take `new_bytes` more: within the quota (at creation,
+/// `quota`), and with the free-space floor left on a local folder after every byte the
+/// uploads are owed. Checked before a row or byte is stored.
+async fn check_storage(state: &AppState, new_bytes: u64, quota: bool) -> Result<(), UploadError> {
+    let staged = uploads::staged_bytes(&state.pool).await?;
+    let (declared, outstanding) = (
+        u64::try_from(staged.declared).unwrap_or(0),
+        u64::try_from(staged.outstanding).unwrap_or(0),
+    );
+    if quota
+        && let Some(q) = state.limits.quota_bytes
+        && declared.saturating_add(new_bytes) > q
+    {
+        return Err(UploadError::Storage(format!(
+            "the upload quota is {q} bytes; uploads not yet ingested hold or are owed \
+             {declared}, so {new_bytes} more do not fit"
+        )));
+    }
+    if let Some(free) = state.blobs.available_bytes()? {
+        let needed = outstanding
+            .saturating_add(new_bytes)
+            .saturating_add(state.limits.min_free_bytes);
+        if free < needed {
+            return Err(UploadError::Storage(format!(
+                "the blob store has {free} bytes free; the uploads are owed {outstanding}, \
+                 this one {new_bytes}, and {} must stay free",
+                state.limits.min_free_bytes
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Creates an upload (tus creation).
 #[utoipa::path(post, path = "/api/v1/uploads", responses(
     (status = 201, description = "created; Location names the upload"),
     (status = 412, body = Problem, content_type = "application/problem+json"),
     (status = 413, body = Problem, content_type = "application/problem+json"),
     (status = 422, body = Problem, content_type = "application/problem+json"),
+    (status = 507, body = Problem, content_type = "application/problem+json", description = "past the upload quota, or the blob store would keep less than its free-space floor"),
 ))]
 pub async fn create(
     State(state): State<AppState>,
@@ -369,6 +417,15 @@ pub async fn create(
         }
         Ok(_) => {}
     }
+    if let (Ok(role), Some(n)) = (&role, length)
+        && n > max_bytes(*role)
+    {
+        return Err(UploadError::TooLarge(format!(
+            "Upload-Length {n} exceeds the {} bytes a {} file may have",
+            max_bytes(*role),
+            role.as_str()
+        )));
+    }
     let mut sha256 = meta.get("sha256").map(|s| s.to_ascii_lowercase());
     if let Some(s) = &sha256
         && (s.len() != 64 || !s.bytes().all(|b| b.is_ascii_hexdigit()))
@@ -399,6 +456,7 @@ pub async fn create(
         }));
     }
     let length = length.unwrap_or(0);
+    check_storage(&state, length, true).await?;
     let id = Uuid::new_v4();
     let metadata = serde_json::to_value(&meta).unwrap_or(Value::Null);
     let rec = uploads::create_upload(
@@ -461,8 +519,10 @@ pub async fn head(
 #[utoipa::path(patch, path = "/api/v1/uploads/{id}", params(("id" = String, Path)), request_body(content = Vec<u8>, content_type = "application/offset+octet-stream"), responses(
     (status = 204, description = "appended; new Upload-Offset in headers"),
     (status = 409, body = Problem, content_type = "application/problem+json", description = "Upload-Offset is not the upload's, or another PATCH of it is in flight: ask HEAD and resume"),
+    (status = 413, body = Problem, content_type = "application/problem+json", description = "the body exceeds the bytes left, or the upload has the most parts an upload may have and this PATCH does not complete it"),
     (status = 423, body = Problem, content_type = "application/problem+json", description = "its bundle was sealed or decided"),
     (status = 460, body = Problem, content_type = "application/problem+json"),
+    (status = 507, body = Problem, content_type = "application/problem+json", description = "the blob store would keep less than its free-space floor"),
 ))]
 pub async fn patch(
     State(state): State<AppState>,
@@ -505,6 +565,24 @@ pub async fn patch(
             u.offset
         )));
     }
+    // Every PATCH body is a blob and a row: past the part limit, only a PATCH declared
+    // to complete the upload is taken (tiny PATCHes would otherwise cost a file and a
+    // row per byte).
+    let completes = header_str(&headers, "content-length")
+        .and_then(|v| v.parse::<i64>().ok())
+        .is_some_and(|n| offset.checked_add(n) == Some(u.length));
+    if !completes {
+        let parts = uploads::part_count(&state.pool, id).await?;
+        if parts >= state.limits.max_parts_per_upload {
+            return Err(UploadError::TooLarge(format!(
+                "upload {id} has {parts} parts, the most an upload may have: only a PATCH \
+                 whose Content-Length completes it ({} bytes) is taken",
+                u.length - offset
+            )));
+        }
+    }
+    // The bytes this upload is owed are counted among the outstanding ones already.
+    check_storage(&state, 0, false).await?;
     let attempt = Uuid::new_v4();
     if uploads::claim_patch(&state.pool, id, offset, attempt, PATCH_LEASE).await?
         == PatchClaim::Refused

@@ -447,6 +447,16 @@ mod support {
         (status_of(&resp), resp)
     }
 
+    /// The `location` of every entry of a problem's `errors`.
+    pub fn error_locations(problem: &Value) -> Vec<&str> {
+        problem["errors"]
+            .as_array()
+            .expect("errors")
+            .iter()
+            .filter_map(|e| e["location"].as_str())
+            .collect()
+    }
+
     /// The status code of a raw HTTP/1.1 response (0 if there is none).
     fn status_of(resp: &str) -> u16 {
         resp.split_whitespace()
@@ -659,6 +669,8 @@ mod bundles;
 mod crash;
 #[path = "ingest/endings.rs"]
 mod endings;
+#[path = "ingest/limits.rs"]
+mod limits;
 #[path = "ingest/open.rs"]
 mod open;
 #[path = "ingest/outages.rs"]

@@ -108,18 +108,16 @@ async fn stop_cluster(pg: Option<EmbeddedPostgres>) -> anyhow::Result<()> {
 }
 
 async fn serve(a: ServeArgs) -> anyhow::Result<()> {
+    let limits = a.upload_limits()?;
     let (url, pg) = resolve_database(&a.store).await?;
     let (pool, blobs) = open_stores(&url, &a.store, 20).await?;
     let listener = tokio::net::TcpListener::bind(&a.bind)
         .await
         .with_context(|| format!("cannot listen on {}", a.bind))?;
     tracing::info!(url = %format!("http://{}", listener.local_addr()?), "serving");
-    server::serve(
-        listener,
-        server::AppState::new(pool, blobs),
-        shutdown_signal(),
-    )
-    .await?;
+    let mut state = server::AppState::new(pool, blobs);
+    state.limits = limits;
+    server::serve(listener, state, shutdown_signal()).await?;
     stop_cluster(pg).await
 }
 

@@ -244,6 +244,36 @@ pub struct ServeArgs {
     pub store: StoreArgs,
     #[arg(long, env = "SQUATWATCH_BIND", default_value = "127.0.0.1:8080")]
     pub bind: String,
+    /// Bytes all uploads not yet ingested may declare together, GiB (default: no quota);
+    /// past it, creation answers 507.
+    #[arg(long, env = "SQUATWATCH_UPLOAD_QUOTA_GIB")]
+    pub upload_quota_gib: Option<f64>,
+    /// A local blob folder keeps this much free beside what the uploads are owed, GiB;
+    /// an upload that would leave less is refused with 507.
+    #[arg(long, env = "SQUATWATCH_MIN_FREE_GIB", default_value_t = 1.0)]
+    pub min_free_gib: f64,
+}
+
+impl ServeArgs {
+    /// The upload limits these settings give; an error names a bad one.
+    pub fn upload_limits(&self) -> anyhow::Result<server::UploadLimits> {
+        let bytes = |name: &str, gib: f64| -> anyhow::Result<u64> {
+            anyhow::ensure!(
+                (0.0..1e9).contains(&gib),
+                "--{name} must be a finite number of GiB from 0 to 1e9, got {gib}"
+            );
+            #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+            Ok((gib * f64::from(1u32 << 30)) as u64)
+        };
+        Ok(server::UploadLimits {
+            quota_bytes: self
+                .upload_quota_gib
+                .map(|g| bytes("upload-quota-gib", g))
+                .transpose()?,
+            min_free_bytes: bytes("min-free-gib", self.min_free_gib)?,
+            ..server::UploadLimits::default()
+        })
+    }
 }
 
 #[derive(Debug, Clone, Args)]

@@ -107,9 +107,12 @@ enum Files {
 /// The sample rate trip.json declares, to set up the conversion before validation has
 /// finished (validation itself reports a bad one).
 fn declared_rate(src: &mut dyn BundleSource) -> Option<f64> {
-    let mut r = src.open(bundle::TRIP_FILE).ok()?;
+    let r = src.open(bundle::TRIP_FILE).ok()?;
     let mut s = String::new();
-    r.read_to_string(&mut s).ok()?;
+    // Bounded: validation reports a larger one.
+    r.take(bundle::MAX_TRIP_JSON_BYTES)
+        .read_to_string(&mut s)
+        .ok()?;
     let v: Value = serde_json::from_str(s.trim_start_matches('\u{feff}')).ok()?;
     v.get("sample_rate_hz")?.as_f64().filter(|f| *f > 0.0)
 }
@@ -148,7 +151,7 @@ fn validate_and_convert(
     };
     let result = match files {
         Files::Tar(parts) => {
-            let reader = PartsReader::new(rt.clone(), blobs.clone(), parts);
+            let reader = PartsReader::new(rt.clone(), blobs.clone(), parts, cancel.clone());
             bundle::TarSource::new(reader).and_then(|mut src| {
                 sample_rate.set(declared_rate(&mut src));
                 bundle::validate_bundle(&mut src, &mut sink)
@@ -160,6 +163,7 @@ fn validate_and_convert(
                 blobs: blobs.clone(),
                 files,
                 follow: follow.as_ref().map(|(f, _)| f.clone()),
+                cancel: cancel.clone(),
             };
             sample_rate.set(declared_rate(&mut src));
             bundle::validate_bundle(&mut src, &mut sink)

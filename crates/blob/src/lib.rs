@@ -153,6 +153,19 @@ impl BlobStore {
         &self.description
     }
 
+    /// Bytes an unprivileged writer can still store in a local folder (`statvfs`:
+    /// available blocks × fragment size); `None` for a bucket, which does not say.
+    pub fn available_bytes(&self) -> Result<Option<u64>, BlobError> {
+        let Some(local) = &self.local else {
+            return Ok(None);
+        };
+        let s = rustix::fs::statvfs(&local.root).map_err(|e| BlobError::Io {
+            key: String::new(),
+            source: std::io::Error::from(e),
+        })?;
+        Ok(Some(s.f_bavail.saturating_mul(s.f_frsize)))
+    }
+
     pub async fn put(&self, key: &str, bytes: Bytes) -> Result<(), BlobError> {
         self.inner.put(&path(key)?, PutPayload::from(bytes)).await?;
         Ok(())

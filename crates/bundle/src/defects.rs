@@ -139,7 +139,8 @@ pub fn parse_defects(
     let cols = resolve_header(f, &header, &REQUIRED, &OPTIONAL, warnings)?;
     let mut issues = Vec::new();
     let mut out: Vec<Defect> = Vec::new();
-    let mut ids: Vec<(String, u64)> = Vec::new();
+    // Each id's first line: a hash map, so the check stays linear in the rows.
+    let mut ids: std::collections::HashMap<String, u64> = std::collections::HashMap::new();
     for rec in rdr.records() {
         let Some((ln, rec)) = well_formed_record(f, &header, rec, &mut issues) else {
             continue;
@@ -163,14 +164,14 @@ pub fn parse_defects(
             },
             &mut issues,
         );
-        if let Some((_, first)) = ids.iter().find(|(x, _)| *x == id) {
+        if let Some(first) = ids.get(&id) {
             let r = Reason::Duplicate {
                 what: format!("defect id (first on line {first})"),
-                name: id.clone(),
+                name: crate::text::excerpt(&id),
             };
             check(0, Err(r), &mut issues);
         } else if !id.is_empty() {
-            ids.push((id.clone(), ln));
+            ids.insert(id.clone(), ln);
         }
         let line = field(1).to_owned();
         check(

@@ -155,7 +155,9 @@ pub enum Reason {
         actual: u64,
     },
     /// NaN or infinite samples; the location names the first, `count` all.
-    #[error("{count} non-finite sample(s) (NaN or infinite) in this channel")]
+    #[error(
+        "{count} non-finite sample(s) (NaN or infinite, in m/s² after the scale) in this channel"
+    )]
     NonFiniteSample {
         /// Number of non-finite samples in this channel of this segment.
         count: u64,

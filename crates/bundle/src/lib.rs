@@ -62,8 +62,28 @@ pub use source::{BundleSource, MemorySource, SourceFault, TAR_FILE, TarSource, s
 pub use trip::{Axis, Channel, FORMAT, Orientation, Side, TRIP_FILE, TripJson, parse_trip};
 pub use wav::{SampleFormat, WavFormat, read_wav_format};
 
-/// Largest `trip.json`, `position.csv` or `defects.csv` read into memory.
-pub const MAX_TEXT_FILE_BYTES: u64 = 256 * 1024 * 1024;
+/// Largest `trip.json`: a few channels' descriptions need a few kB.
+pub const MAX_TRIP_JSON_BYTES: u64 = 1 << 20;
+/// Largest `position.csv`: about a million fixes, 10 Hz for over a day.
+pub const MAX_POSITION_CSV_BYTES: u64 = 64 << 20;
+/// Largest `defects.csv`: about 200 000 known defects.
+pub const MAX_DEFECTS_CSV_BYTES: u64 = 16 << 20;
+/// Largest WAV segment: RIFF's 32-bit size field plus its 8-byte header.
+pub const MAX_WAV_SEGMENT_BYTES: u64 = u32::MAX as u64 + 8;
+/// Most channels a bundle may have (trip.json and every WAV segment): the SMW records
+/// a handful; each channel costs the ingest a writer and a thread.
+pub const MAX_CHANNELS: usize = 64;
+
+/// The largest size of the text file `name` (trip.json, position.csv, defects.csv),
+/// bytes; `None` for other files.
+pub fn max_text_file_bytes(name: &str) -> Option<u64> {
+    match name {
+        TRIP_FILE => Some(MAX_TRIP_JSON_BYTES),
+        POSITION_FILE => Some(MAX_POSITION_CSV_BYTES),
+        DEFECTS_FILE => Some(MAX_DEFECTS_CSV_BYTES),
+        _ => None,
+    }
+}
 
 /// Why [`validate_bundle`] failed.
 #[derive(Debug, thiserror::Error)]
@@ -259,7 +279,7 @@ fn segment_names(names: &[String]) -> Result<Vec<String>, Vec<Issue>> {
     }
 }
 
-/// Read a text file whole (bounded by [`MAX_TEXT_FILE_BYTES`]) and hash it.
+/// Read a text file whole (bounded by [`max_text_file_bytes`]) and hash it.
 fn read_text<S: BundleSource + ?Sized>(
     src: &mut S,
     name: &str,
@@ -274,21 +294,22 @@ fn read_text<S: BundleSource + ?Sized>(
         )
     };
     let vouched = src.vouches_sha256(name);
+    let limit = max_text_file_bytes(name).unwrap_or(MAX_TRIP_JSON_BYTES);
     let mut buf = Vec::new();
     {
         let mut r = src.open(name).map_err(unreadable)?;
         (&mut r)
-            .take(MAX_TEXT_FILE_BYTES + 1)
+            .take(limit + 1)
             .read_to_end(&mut buf)
             .map_err(unreadable)?;
     }
-    if buf.len() as u64 > MAX_TEXT_FILE_BYTES {
+    if buf.len() as u64 > limit {
         return Err(Issue::new(
             name,
             Location::File,
             Reason::Invalid {
                 found: "more bytes".to_owned(),
-                expected: format!("at most {MAX_TEXT_FILE_BYTES} bytes"),
+                expected: format!("at most {limit} bytes"),
             },
         ));
     }

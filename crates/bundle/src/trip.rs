@@ -94,6 +94,8 @@ const TOP_FIELDS: [&str; 7] = [
     "notes",
 ];
 const CHANNEL_FIELDS: [&str; 7] = ["name", "axle", "side", "axis", "offset_m", "unit", "scale"];
+/// Unknown fields of one object warned about by name; the rest are counted.
+const MAX_IGNORED_FIELDS: usize = 20;
 
 struct Ctx<'a> {
     issues: &'a mut Vec<Issue>,
@@ -198,6 +200,8 @@ impl Ctx<'_> {
         }
     }
 
+    /// A warning per unknown field, the first [`MAX_IGNORED_FIELDS`] of an object by
+    /// name and one that counts the rest: the warnings are stored with the trip.
     fn unknown_fields(
         &self,
         obj: &Map<String, Value>,
@@ -205,13 +209,35 @@ impl Ctx<'_> {
         known: &[&str],
         w: &mut Vec<Warning>,
     ) {
-        for k in obj.keys().filter(|k| !known.contains(&k.as_str())) {
-            let path = format!("{prefix}{k}");
+        let mut unknown = obj.keys().filter(|k| !known.contains(&k.as_str()));
+        for k in unknown.by_ref().take(MAX_IGNORED_FIELDS) {
+            let path = format!("{prefix}{}", crate::text::excerpt(k));
             w.push(Warning {
                 file: TRIP_FILE.to_owned(),
                 message: format!("{TRIP_FILE} field `{path}`: not part of {FORMAT}, ignored"),
                 at: Location::Field { path },
-                kind: WarningKind::IgnoredField { name: k.clone() },
+                kind: WarningKind::IgnoredField {
+                    name: crate::text::excerpt(k),
+                },
+            });
+        }
+        let more = unknown.count();
+        if more > 0 {
+            let path = prefix.trim_end_matches('.').to_owned();
+            w.push(Warning {
+                file: TRIP_FILE.to_owned(),
+                message: format!(
+                    "{TRIP_FILE}: and {more} more fields{} not part of {FORMAT}, ignored",
+                    if path.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" in `{path}`")
+                    }
+                ),
+                at: Location::Field { path },
+                kind: WarningKind::IgnoredField {
+                    name: format!("and {more} more"),
+                },
             });
         }
     }
@@ -356,7 +382,16 @@ pub fn parse_trip(text: &str, warnings: &mut Vec<Warning>) -> Result<TripJson, V
             );
             channels_ok = false;
         }
+        Some(Value::Array(list)) if list.len() > crate::MAX_CHANNELS => {
+            c.invalid(
+                "channels",
+                &Value::String(format!("{} channels", list.len())),
+                &format!("at most {} channels", crate::MAX_CHANNELS),
+            );
+            channels_ok = false;
+        }
         Some(Value::Array(list)) => {
+            let mut names = std::collections::HashSet::new();
             for (i, ch) in list.iter().enumerate() {
                 let p = |k: &str| format!("channels[{i}].{k}");
                 let Some(o) = ch.as_object() else {
@@ -366,10 +401,7 @@ pub fn parse_trip(text: &str, warnings: &mut Vec<Warning>) -> Result<TripJson, V
                 };
                 let name = c.string(o, &p("name"), "name");
                 if let Some(n) = &name {
-                    if list[..i]
-                        .iter()
-                        .any(|x| x.get("name").and_then(Value::as_str) == Some(n))
-                    {
+                    if !names.insert(n.clone()) {
                         c.push(
                             &p("name"),
                             Reason::Duplicate {
@@ -400,15 +432,20 @@ pub fn parse_trip(text: &str, warnings: &mut Vec<Warning>) -> Result<TripJson, V
                     }
                 }
                 let scale = c.number(o, &p("scale"), "scale");
-                if let Some(s) = scale {
-                    if s == 0.0 {
+                // The samples are scaled in f32: a scale that f32 rounds to 0 or ∞ is
+                // as unusable as 0.
+                #[allow(clippy::cast_possible_truncation)]
+                let scale = scale.filter(|&s| {
+                    let ok = (s as f32).is_normal();
+                    if !ok {
                         c.invalid(
                             &p("scale"),
                             &serde_json::json!(s),
-                            "a non-zero finite number",
+                            "a non-zero number within f32 range (1.2e-38 to 3.4e38 in magnitude)",
                         );
                     }
-                }
+                    ok
+                });
                 c.unknown_fields(o, &format!("channels[{i}]."), &CHANNEL_FIELDS, warnings);
                 match (name, axle, side, axis, offset_m, unit, scale) {
                     (

@@ -176,6 +176,14 @@ fn parse_fmt(b: &[u8]) -> Result<WavFormat, Reason> {
     if channels == 0 {
         return Err(malformed("0 channels".to_owned()));
     }
+    if usize::from(channels) > crate::MAX_CHANNELS {
+        return Err(Reason::WavUnsupported {
+            detail: format!(
+                "{channels} channels (at most {} are accepted)",
+                crate::MAX_CHANNELS
+            ),
+        });
+    }
     if rate == 0 {
         return Err(malformed("sample rate 0".to_owned()));
     }
@@ -396,7 +404,12 @@ pub(crate) fn read_segment<R: Read>(
         let whole = got / (nch * bps);
         deinterleave(format.sample_format, &raw[..whole * nch * bps], &mut bufs);
         for (c, b) in bufs.iter_mut().enumerate() {
-            // Non-finite values are checked on the WAV value, before scaling.
+            let k = scales[c];
+            for v in b.iter_mut() {
+                *v *= k;
+            }
+            // Checked in m/s², after scaling: a finite WAV value times a finite scale
+            // can still overflow f32.
             let bad = b.iter().filter(|v| !v.is_finite()).count() as u64;
             if bad > 0 {
                 let nf = &mut nonfinite[c];
@@ -405,10 +418,6 @@ pub(crate) fn read_segment<R: Read>(
                     nf.0 = frame0 + p as u64;
                 }
                 nf.1 += bad;
-            }
-            let k = scales[c];
-            for v in b.iter_mut() {
-                *v *= k;
             }
         }
         if sink_ok && nonfinite.iter().all(|n| n.1 == 0) {

@@ -2,6 +2,8 @@
 //! generator wrote, and every validation rule rejects with its own error
 //! (file + row/field/frame + reason).
 
+#[path = "bundle/limits.rs"]
+mod limits;
 #[path = "bundle/sources.rs"]
 mod sources;
 #[path = "bundle/store.rs"]

@@ -103,6 +103,39 @@ pub async fn get_upload(
         .await?)
 }
 
+/// The bytes the uploads not yet cleaned up hold or are owed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StagedBytes {
+    /// Sum of the uploads' declared lengths.
+    pub declared: i64,
+    /// Of those, the bytes not yet received.
+    pub outstanding: i64,
+}
+
+/// What the uploads hold and are owed ([`StagedBytes`]).
+pub async fn staged_bytes(conn: impl PgExecutor<'_>) -> Result<StagedBytes, DbError> {
+    let (declared, outstanding): (i64, i64) = sqlx::query_as(
+        r#"SELECT coalesce(sum(length), 0)::bigint, coalesce(sum(length - "offset"), 0)::bigint
+             FROM upload"#,
+    )
+    .fetch_one(conn)
+    .await?;
+    Ok(StagedBytes {
+        declared,
+        outstanding,
+    })
+}
+
+/// How many parts the upload has.
+pub async fn part_count(conn: impl PgExecutor<'_>, id: Uuid) -> Result<i64, DbError> {
+    Ok(
+        sqlx::query_scalar("SELECT count(*) FROM upload_part WHERE upload_id = $1")
+            .bind(id)
+            .fetch_one(conn)
+            .await?,
+    )
+}
+
 /// The upload's parts in offset order.
 pub async fn upload_parts(conn: impl PgExecutor<'_>, id: Uuid) -> Result<Vec<UploadPart>, DbError> {
     Ok(sqlx::query_as::<_, UploadPart>(

@@ -363,12 +363,7 @@ async fn bundle_creation_lists_every_bad_upload() {
         )
         .await;
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
-    let locs: Vec<&str> = v["errors"]
-        .as_array()
-        .expect("errors")
-        .iter()
-        .filter_map(|e| e["location"].as_str())
-        .collect();
+    let locs = crate::support::error_locations(&v);
     assert_eq!(locs, ["uploads[0]", "uploads[1]", "uploads[2]"], "{v}");
     app.stop().await;
 }

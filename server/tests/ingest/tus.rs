@@ -203,12 +203,7 @@ async fn creation_lists_every_bad_parameter() {
         )
         .await;
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
-    let locs: Vec<&str> = v["errors"]
-        .as_array()
-        .expect("errors")
-        .iter()
-        .filter_map(|e| e["location"].as_str())
-        .collect();
+    let locs = crate::support::error_locations(&v);
     for l in [
         "header.Upload-Length",
         "metadata.filename",

@@ -56,6 +56,9 @@ pub(super) struct PartsReader {
     len: u64,
     /// The upload followed, and how.
     follow: Option<(Uuid, Follow)>,
+    /// The job's: every ranged read checks it, so a validation that reads through a
+    /// long file (a tar's ignored entry, a WAV's unknown chunk) stops when cancelled.
+    cancel: crate::CancelFlag,
     pos: u64,
     /// The range read last, at `buf[buf_range]`, file offset `buf_start`. Two buffers
     /// alternate (this one, and the one the fetch ahead fills), so the reads touch no
@@ -73,9 +76,14 @@ pub(super) struct PartsReader {
 type Fetch = tokio::task::JoinHandle<Result<(Vec<u8>, std::ops::Range<usize>), blob::BlobError>>;
 
 impl PartsReader {
-    pub(super) fn new(rt: Handle, blobs: BlobStore, parts: Vec<UploadPart>) -> Self {
+    pub(super) fn new(
+        rt: Handle,
+        blobs: BlobStore,
+        parts: Vec<UploadPart>,
+        cancel: crate::CancelFlag,
+    ) -> Self {
         let len = stored_bytes(&parts);
-        Self::following(rt, blobs, parts, len, None)
+        Self::following(rt, blobs, parts, len, None, cancel)
     }
 
     fn following(
@@ -84,6 +92,7 @@ impl PartsReader {
         parts: Vec<UploadPart>,
         len: u64,
         follow: Option<(Uuid, Follow)>,
+        cancel: crate::CancelFlag,
     ) -> Self {
         Self {
             rt,
@@ -92,6 +101,7 @@ impl PartsReader {
             parts,
             len,
             follow,
+            cancel,
             pos: 0,
             buf: Vec::new(),
             buf_range: 0..0,
@@ -102,14 +112,15 @@ impl PartsReader {
     }
 
     /// The ranged read that starts at file offset `at`: (blob key, byte range in it).
+    /// The parts are contiguous in offset order, so a binary search finds it.
     fn range_at(&self, at: u64) -> io::Result<(String, std::ops::Range<u64>)> {
+        let i = self
+            .parts
+            .partition_point(|p| p.offset as u64 + p.length as u64 <= at);
         let part = self
             .parts
-            .iter()
-            .find(|p| {
-                let a = p.offset as u64;
-                at >= a && at < a + p.length as u64
-            })
+            .get(i)
+            .filter(|p| at >= p.offset as u64)
             .ok_or_else(|| SourceFault::io(format!("no stored part holds offset {at}")))?;
         let within = at - part.offset as u64;
         let end = (within + READ_CHUNK).min(part.length as u64);
@@ -126,6 +137,9 @@ impl PartsReader {
     }
 
     fn fill(&mut self) -> io::Result<()> {
+        if self.cancel.is_set() {
+            return Err(io::Error::other("cancelled"));
+        }
         // The current buffer is done with: it takes this read, or the next one.
         let done = std::mem::take(&mut self.buf);
         let pending = match self.ahead.take() {
@@ -256,6 +270,7 @@ pub(super) struct UploadSource {
     pub blobs: BlobStore,
     pub files: BTreeMap<String, UploadedFile>,
     pub follow: Option<Follow>,
+    pub cancel: crate::CancelFlag,
 }
 
 /// The server's verified digest of a complete upload.
@@ -275,13 +290,13 @@ impl BundleSource for UploadSource {
             .ok_or_else(|| io::Error::new(io::ErrorKind::NotFound, format!("{name}: no upload")))?;
         let (rt, blobs) = (self.rt.clone(), self.blobs.clone());
         Ok(Box::new(match &self.follow {
-            None => PartsReader::new(rt, blobs, f.parts.clone()),
+            None => PartsReader::new(rt, blobs, f.parts.clone(), self.cancel.clone()),
             Some(follow) => {
                 let parts = rt
                     .block_on(uploads::upload_parts(&follow.pool, f.upload_id))
                     .map_err(SourceFault::io)?;
                 let follow = Some((f.upload_id, follow.clone()));
-                PartsReader::following(rt, blobs, parts, f.length, follow)
+                PartsReader::following(rt, blobs, parts, f.length, follow, self.cancel.clone())
             }
         }))
     }
