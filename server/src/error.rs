@@ -91,14 +91,12 @@ impl IntoResponse for ApiError {
                 errors,
             ),
             ApiError::Conflict(d) => (StatusCode::CONFLICT, "conflict", Some(d), vec![]),
+            // `component: cause`: the cause (a driver's message, a path, a host) goes to
+            // the log; the answer names the component only.
             ApiError::Unavailable(d) => {
                 tracing::warn!(detail = %d, "service unavailable");
-                (
-                    StatusCode::SERVICE_UNAVAILABLE,
-                    "unavailable",
-                    Some(d),
-                    vec![],
-                )
+                let component = d.split_once(": ").map_or(d.as_str(), |(c, _)| c);
+                return unavailable(&format!("{component} unavailable"));
             }
             ApiError::Db(e) if e.is_transient() => {
                 tracing::warn!(error = %e, "database out of reach");
@@ -169,4 +167,51 @@ pub fn problem_response(
         HeaderValue::from_static("application/problem+json"),
     );
     resp
+}
+
+/// Longest bare error body carried over as a problem's detail, bytes.
+const BARE_DETAIL_BYTES: usize = 1024;
+
+/// Middleware: an error response that is not problem+json already (axum's extractor
+/// rejections are text/plain, a 405 has no body) becomes one. A client error keeps its
+/// text, bounded, as the detail (it is about the request: a query string that does not
+/// parse, a method the route lacks); a server error gets none.
+pub async fn problem_for_bare_errors(
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let resp = next.run(req).await;
+    let status = resp.status();
+    let is_problem = resp
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(b"application/problem+json"));
+    if !(status.is_client_error() || status.is_server_error()) || is_problem {
+        return resp;
+    }
+    let (parts, body) = resp.into_parts();
+    let text = axum::body::to_bytes(body, 64 * 1024)
+        .await
+        .unwrap_or_default();
+    let detail = status.is_client_error().then(|| {
+        let t = String::from_utf8_lossy(&text);
+        let mut end = t.len().min(BARE_DETAIL_BYTES);
+        while !t.is_char_boundary(end) {
+            end -= 1;
+        }
+        t[..end].trim().to_owned()
+    });
+    let slug = status
+        .canonical_reason()
+        .unwrap_or("error")
+        .to_ascii_lowercase()
+        .replace(' ', "-");
+    let mut out = problem_response(status, &slug, detail.filter(|d| !d.is_empty()), vec![]);
+    // Keep what the route said beside its body (Allow, Retry-After, tus headers).
+    for (name, value) in &parts.headers {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
+            out.headers_mut().insert(name.clone(), value.clone());
+        }
+    }
+    out
 }

@@ -214,6 +214,7 @@ pub fn router(state: AppState) -> Router {
         .merge(web::routes())
         .merge(SwaggerUi::new("/api/docs").url("/api/openapi.json", openapi()))
         .fallback(not_found)
+        .layer(middleware::from_fn(error::problem_for_bare_errors))
         .layer(middleware::from_fn_with_state(state.clone(), record_metrics))
         .layer(CatchPanicLayer::custom(panic_response))
         .layer(PropagateRequestIdLayer::new(REQUEST_ID.clone()))

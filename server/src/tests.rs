@@ -452,3 +452,24 @@ async fn uploads_past_the_quota_or_the_free_space_floor_are_refused_with_507() {
         2 + i64::try_from(taken).expect("small")
     );
 }
+
+/// axum's own refusals (a query string that does not parse: text/plain; a method the
+/// route lacks: no body) reach the client as problem+json like every other error.
+#[tokio::test]
+async fn extractor_rejections_and_wrong_methods_are_problems() {
+    let f = fixture().await;
+    let (s, h, b) = call(
+        &f.state,
+        "GET",
+        "/api/v1/trips/1/channels/0/tiles/0/0?cmap=plaid",
+    )
+    .await;
+    let p = assert_problem(s, &h, &b, StatusCode::BAD_REQUEST);
+    assert!(
+        p["detail"].as_str().is_some_and(|d| d.contains("cmap")),
+        "{p}"
+    );
+    let (s, h, b) = call(&f.state, "DELETE", "/livez").await;
+    assert_problem(s, &h, &b, StatusCode::METHOD_NOT_ALLOWED);
+    assert!(h.get("allow").is_some(), "{h:?}");
+}
