@@ -473,3 +473,18 @@ async fn extractor_rejections_and_wrong_methods_are_problems() {
     assert_problem(s, &h, &b, StatusCode::METHOD_NOT_ALLOWED);
     assert!(h.get("allow").is_some(), "{h:?}");
 }
+
+/// The whole-file hashers kept between PATCHes are bounded: none for an upload without
+/// bytes, and at most `MAX_HASHERS` (an evicted one costs a re-read at completion).
+#[tokio::test]
+async fn the_running_hashers_kept_in_memory_are_bounded() {
+    let f = fixture().await;
+    for _ in 0..3 {
+        assert_eq!(create_upload(&f.state, 100).await.0, StatusCode::CREATED);
+    }
+    assert_eq!(crate::tus::hashers_kept(), 0);
+    for _ in 0..5000 {
+        crate::tus::put_hasher(uuid::Uuid::new_v4(), 1, sha2::Sha256::default());
+    }
+    assert_eq!(crate::tus::hashers_kept(), 4096);
+}

@@ -218,22 +218,42 @@ pub fn role_of(filename: &str) -> Option<FileRole> {
     }
 }
 
-/// Running whole-file hashers: upload → (offset hashed up to, state).
+/// Running whole-file hashers of uploads between PATCHes: upload → (offset hashed up
+/// to, state). At most [`MAX_HASHERS`]; a hasher evicted (or lost with the process)
+/// costs a re-read of the stored parts when the upload completes, nothing else.
 static HASHERS: LazyLock<Mutex<HashMap<Uuid, (i64, Sha256)>>> =
     LazyLock::new(|| Mutex::new(HashMap::new()));
 
+/// Hashers kept in memory at most (about 200 bytes each).
+const MAX_HASHERS: usize = 4096;
+
+/// The hasher of `id` at `offset`; a fresh one at offset 0 (none is kept for an upload
+/// that has no byte yet).
 fn take_hasher(id: Uuid, offset: i64) -> Option<Sha256> {
     let mut m = HASHERS.lock().ok()?;
     match m.remove(&id) {
         Some((o, h)) if o == offset => Some(h),
+        _ if offset == 0 => Some(Sha256::new()),
         _ => None,
     }
 }
 
-fn put_hasher(id: Uuid, offset: i64, h: Sha256) {
+pub(crate) fn put_hasher(id: Uuid, offset: i64, h: Sha256) {
     if let Ok(mut m) = HASHERS.lock() {
+        if m.len() >= MAX_HASHERS && !m.contains_key(&id) {
+            // Any one: its upload re-reads its parts at completion.
+            if let Some(k) = m.keys().next().copied() {
+                m.remove(&k);
+            }
+        }
         m.insert(id, (offset, h));
     }
+}
+
+/// How many hashers are kept (for tests).
+#[cfg(test)]
+pub(crate) fn hashers_kept() -> usize {
+    HASHERS.lock().map_or(0, |m| m.len())
 }
 
 fn drop_hasher(id: Uuid) {
@@ -472,7 +492,6 @@ pub async fn create(
         },
     )
     .await?;
-    put_hasher(id, 0, Sha256::new());
     let mut r = StatusCode::CREATED.into_response();
     let h = r.headers_mut();
     if let Ok(v) = HeaderValue::from_str(&format!("/api/v1/uploads/{id}")) {
@@ -861,7 +880,7 @@ async fn whole_digest(
     for k in uploads::reset_upload(&state.pool, u.id, c.attempt).await? {
         state.blobs.delete(&k).await?;
     }
-    put_hasher(u.id, 0, Sha256::new());
+    drop_hasher(u.id);
     Err(UploadError::Checksum(format!(
         "file SHA-256 {got} does not match metadata sha256 {expected}; the upload was reset to offset 0"
     )))

@@ -11,7 +11,8 @@
 //! they are sent, and sealed with the digests, which the server compares with its own
 //! (a `.tar` is created as a bundle once it is complete). With `--chunk-checksum`
 //! every PATCH carries `Upload-Checksum: sha256` as well. Failures are retried with
-//! exponential backoff (1 s doubling to 60 s, 10 tries), re-reading the server's
+//! exponential backoff (1 s doubling to 60 s, 10 tries; each wait drawn from 50–100 %
+//! of that, so clients that lost the server together do not return in step), re-reading the server's
 //! offset before each retry. At the end the bundle is polled until its verdict: the
 //! trip id, or the server's list of errors, or why the server could not process it.
 //! The whole run has a deadline (`--deadline-min`).
@@ -253,21 +254,43 @@ struct Client {
     token: Option<String>,
 }
 
+/// Scheme, host and port of `url` (the port made explicit).
+fn origin(url: &str) -> Option<(String, String, u16)> {
+    let u = reqwest::Url::parse(url).ok()?;
+    Some((
+        u.scheme().to_owned(),
+        u.host_str()?.to_owned(),
+        u.port_or_known_default()?,
+    ))
+}
+
 impl Client {
+    /// A request to `url`; the token goes only to the server's own origin.
     fn req(&self, m: reqwest::Method, url: &str) -> reqwest::RequestBuilder {
         let r = self.http.request(m, url).header("tus-resumable", TUS);
         match &self.token {
-            Some(t) => r.bearer_auth(t),
-            None => r,
+            Some(t) if origin(url).is_some_and(|o| origin(&self.base) == Some(o)) => {
+                r.bearer_auth(t)
+            }
+            _ => r,
         }
     }
 
-    fn abs(&self, location: &str) -> String {
-        if location.starts_with("http") {
-            location.to_owned()
-        } else {
-            format!("{}{location}", self.base)
+    /// A `Location` the server answered, resolved against its URL; one at another
+    /// origin is refused, so a hostile or misconfigured server cannot send the client's
+    /// token and data elsewhere.
+    fn abs(&self, location: &str) -> anyhow::Result<String> {
+        let base = reqwest::Url::parse(&self.base).context("the server URL")?;
+        let url = base
+            .join(location)
+            .with_context(|| format!("Location {location:?} is not a URL"))?;
+        if origin(url.as_str()) != origin(base.as_str()) {
+            bail!(
+                "the server named an upload at another origin ({url}); refusing to send the \
+                 bundle there"
+            );
         }
+        Ok(url.into())
     }
 
     async fn create(&self, name: &str, len: u64) -> anyhow::Result<String> {
@@ -289,7 +312,7 @@ impl Client {
             .get("location")
             .and_then(|v| v.to_str().ok())
             .context("no Location in the creation response")?;
-        Ok(self.abs(loc))
+        self.abs(loc)
     }
 
     /// The server's offset, or `None` when the upload is gone (expired, deleted).
@@ -362,8 +385,12 @@ async fn problem_text(r: reqwest::Response) -> String {
     s
 }
 
+/// The wait before retry `attempt`: 2^attempt s up to 60 s, times a random factor in
+/// [0.5, 1) (jitter: depot clients cut off together do not retry in step).
 fn backoff(attempt: u32) -> Duration {
-    Duration::from_secs((1u64 << attempt.min(6)).min(60))
+    #[allow(clippy::cast_precision_loss)]
+    let cap_s = (1u64 << attempt.min(6)).min(60) as f64;
+    Duration::from_secs_f64(cap_s * rand::random_range(0.5..1.0))
 }
 
 /// Sends the file from the server's offset to its end; returns the file's SHA-256.
@@ -737,6 +764,82 @@ async fn poll_verdict(
                 return Err(Verdict::Failed(format!("bundle {bundle_id} failed: {why}")).into());
             }
             _ => tokio::time::sleep(poll_interval(asked.elapsed())).await,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn client(token: Option<&str>) -> Client {
+        blob::install_tls_provider();
+        Client {
+            http: reqwest::Client::new(),
+            base: "http://depot.example:8080".into(),
+            token: token.map(str::to_owned),
+        }
+    }
+
+    #[test]
+    fn locations_resolve_against_the_server_and_other_origins_are_refused() {
+        let c = client(Some("secret"));
+        assert_eq!(
+            c.abs("/api/v1/uploads/7").expect("relative"),
+            "http://depot.example:8080/api/v1/uploads/7"
+        );
+        assert_eq!(
+            c.abs("http://depot.example:8080/api/v1/uploads/7")
+                .expect("same origin"),
+            "http://depot.example:8080/api/v1/uploads/7"
+        );
+        for foreign in [
+            "http://evil.example:8080/api/v1/uploads/7",
+            "https://depot.example:8080/api/v1/uploads/7",
+            "http://depot.example:9090/api/v1/uploads/7",
+            "//evil.example/x",
+        ] {
+            let e = c.abs(foreign).expect_err(foreign);
+            assert!(
+                format!("{e:#}").contains("another origin"),
+                "{foreign}: {e:#}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_token_goes_to_the_servers_origin_only() {
+        let c = client(Some("secret"));
+        let auth = |url: &str| {
+            c.req(reqwest::Method::HEAD, url)
+                .build()
+                .expect("request")
+                .headers()
+                .get("authorization")
+                .map(|v| v.to_str().expect("ascii").to_owned())
+        };
+        assert_eq!(
+            auth("http://depot.example:8080/api/v1/uploads/7").as_deref(),
+            Some("Bearer secret")
+        );
+        assert_eq!(auth("http://evil.example:8080/api/v1/uploads/7"), None);
+        assert_eq!(auth("http://depot.example/api/v1/uploads/7"), None);
+    }
+
+    #[test]
+    fn retry_waits_double_to_a_minute_with_jitter() {
+        for attempt in 0..12u32 {
+            let cap = ((1u64 << attempt.min(6)).min(60)) as f64;
+            let waits: Vec<f64> = (0..64).map(|_| backoff(attempt).as_secs_f64()).collect();
+            assert!(
+                waits.iter().all(|w| *w >= 0.5 * cap && *w < cap),
+                "attempt {attempt}: {waits:?}"
+            );
+            // 64 draws from a continuous interval are not all equal.
+            assert!(
+                waits.iter().any(|w| (w - waits[0]).abs() > 1e-9),
+                "{waits:?}"
+            );
         }
     }
 }
