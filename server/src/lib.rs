@@ -13,10 +13,13 @@ pub mod error;
 mod jobs;
 mod metrics;
 mod models;
+mod request_deadline;
 mod sites;
 mod tiles;
 mod trips;
 mod tus;
+mod upload_admission;
+mod upload_hash;
 mod web;
 
 use std::sync::Arc;
@@ -30,6 +33,7 @@ use axum::response::Response;
 use axum::routing::get;
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
 use utoipa::OpenApi;
 use utoipa_swagger_ui::SwaggerUi;
@@ -42,9 +46,10 @@ pub use tus::MAX_UPLOAD_BYTES;
 pub struct AppState {
     pub pool: db::PgPool,
     pub blobs: blob::BlobStore,
-    pub limits: UploadLimits,
+    pub limits: Limits,
     metrics: Arc<metrics::HttpMetrics>,
     tiles: Arc<tiles::TileCaches>,
+    patches: Arc<upload_admission::PatchAdmission>,
 }
 
 impl AppState {
@@ -52,16 +57,17 @@ impl AppState {
         AppState {
             pool,
             blobs,
-            limits: UploadLimits::default(),
+            limits: Limits::default(),
             metrics: Arc::new(metrics::HttpMetrics::default()),
             tiles: Arc::default(),
+            patches: Arc::default(),
         }
     }
 }
 
-/// Bounds on what uploads may cost the server.
+/// Bounds on what requests may cost the server.
 #[derive(Debug, Clone, Copy)]
-pub struct UploadLimits {
+pub struct Limits {
     /// Parts (PATCH bodies, each a blob and a row) an upload may have; past it only a
     /// PATCH that completes the upload is taken.
     pub max_parts_per_upload: i64,
@@ -70,16 +76,41 @@ pub struct UploadLimits {
     /// A local blob folder keeps at least this much free beside what the uploads are
     /// owed, bytes.
     pub min_free_bytes: u64,
+    /// A PATCH that does not complete its upload carries at least this many bytes
+    /// (one whose connection breaks keeps what arrived).
+    pub min_patch_bytes: u64,
+    /// After its first [`Limits::patch_rate_grace`], a PATCH body that averages
+    /// less than this is cut as if interrupted (the bytes that arrived are kept).
+    pub min_patch_rate_bytes_per_s: u64,
+    pub patch_rate_grace: Duration,
+    /// PATCH bodies received at once, in all and from one client address; past them
+    /// a PATCH is answered 429 with Retry-After.
+    pub max_patches_in_flight: usize,
+    pub max_patches_per_client: usize,
+    /// Every other request is answered within this (408 past it), and its body may
+    /// pause at most `request_body_idle` between bytes.
+    pub request_deadline: Duration,
+    pub request_body_idle: Duration,
 }
 
-impl Default for UploadLimits {
-    /// 100 000 parts: a 64 GiB tar in 1 MiB PATCHes with room for 30 000 interruptions;
-    /// no quota; 1 GiB free.
+impl Default for Limits {
+    /// 100 000 parts: a 64 GiB tar in 1 MiB PATCHes with room for 30 000
+    /// interruptions; no quota; 1 GiB free; PATCHes of at least 1 MiB, averaging at
+    /// least 16 KiB/s after their first minute (a GSM link does 30 KiB/s); 256 PATCH
+    /// bodies at once, 16 from one address (the CLI sends one at a time); 30 s per
+    /// other request, its body pausing at most 10 s.
     fn default() -> Self {
         Self {
             max_parts_per_upload: 100_000,
             quota_bytes: None,
             min_free_bytes: 1 << 30,
+            min_patch_bytes: 1 << 20,
+            min_patch_rate_bytes_per_s: 16 << 10,
+            patch_rate_grace: Duration::from_secs(60),
+            max_patches_in_flight: 256,
+            max_patches_per_client: 16,
+            request_deadline: Duration::from_secs(30),
+            request_body_idle: Duration::from_secs(10),
         }
     }
 }
@@ -168,9 +199,7 @@ pub fn router(state: AppState) -> Router {
         )
         .route(
             "/uploads/{id}",
-            axum::routing::head(tus::head)
-                .patch(tus::patch)
-                .delete(tus::delete),
+            axum::routing::head(tus::head).delete(tus::delete),
         )
         .route("/bundles", axum::routing::post(bundles::create_bundle))
         .route("/bundles/{id}", get(bundles::get_bundle))
@@ -205,7 +234,20 @@ pub fn router(state: AppState) -> Router {
         .route(
             "/models/{id}/activate",
             axum::routing::post(models::activate_model),
-        );
+        )
+        // Every request but an upload's PATCH (whose body may stream for hours, bounded
+        // by its own idle time and minimum rate) is answered within the deadline, and
+        // its body may not pause longer than the idle time (`request_deadline`).
+        .route_layer(middleware::from_fn_with_state(
+            state.clone(),
+            request_deadline::buffer_body,
+        ))
+        // Outermost: the deadline covers the body's reading too.
+        .route_layer(TimeoutLayer::with_status_code(
+            StatusCode::REQUEST_TIMEOUT,
+            state.limits.request_deadline,
+        ))
+        .route("/uploads/{id}", axum::routing::patch(tus::patch));
     Router::new()
         .route("/livez", get(livez))
         .route("/readyz", get(readyz))
@@ -308,9 +350,13 @@ pub async fn serve(
             tracing::warn!(error = %e, "cannot set TCP_NODELAY");
         }
     });
-    axum::serve(listener, router(state).into_make_service())
-        .with_graceful_shutdown(shutdown)
-        .await
+    // The peer's address reaches the handlers (per-client limits).
+    axum::serve(
+        listener,
+        router(state).into_make_service_with_connect_info::<std::net::SocketAddr>(),
+    )
+    .with_graceful_shutdown(shutdown)
+    .await
 }
 
 #[cfg(test)]

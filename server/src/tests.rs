@@ -307,6 +307,7 @@ async fn trips_are_listed_newest_first_in_pages_and_bad_parameters_are_problems(
 async fn past_the_part_limit_only_a_completing_patch_is_taken() {
     let mut f = fixture().await;
     f.state.limits.max_parts_per_upload = 2;
+    f.state.limits.min_patch_bytes = 0;
     let app = router(f.state.clone());
     let send = |req: Request<Body>| {
         let app = app.clone();
@@ -367,6 +368,16 @@ async fn create_upload(state: &AppState, length: u64) -> (StatusCode, Value) {
 }
 
 async fn create_upload_named(state: &AppState, name: &str, length: u64) -> (StatusCode, Value) {
+    let (status, _, body) = create_upload_at(state, name, length).await;
+    (status, body)
+}
+
+/// Creates an upload: the status, its Location (if created) and the body.
+async fn create_upload_at(
+    state: &AppState,
+    name: &str,
+    length: u64,
+) -> (StatusCode, Option<String>, Value) {
     use base64::Engine;
     let meta = format!(
         "filename {}",
@@ -384,8 +395,17 @@ async fn create_upload_named(state: &AppState, name: &str, length: u64) -> (Stat
         .await
         .expect("response");
     let status = resp.status();
+    let location = resp
+        .headers()
+        .get("location")
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_owned);
     let body = resp.into_body().collect().await.expect("body").to_bytes();
-    (status, serde_json::from_slice(&body).unwrap_or(Value::Null))
+    (
+        status,
+        location,
+        serde_json::from_slice(&body).unwrap_or(Value::Null),
+    )
 }
 
 async fn upload_rows(f: &Fixture) -> i64 {
@@ -482,9 +502,11 @@ async fn the_running_hashers_kept_in_memory_are_bounded() {
     for _ in 0..3 {
         assert_eq!(create_upload(&f.state, 100).await.0, StatusCode::CREATED);
     }
-    assert_eq!(crate::tus::hashers_kept(), 0);
+    assert_eq!(crate::upload_hash::hashers_kept(), 0);
     for _ in 0..5000 {
-        crate::tus::put_hasher(uuid::Uuid::new_v4(), 1, sha2::Sha256::default());
+        crate::upload_hash::put_hasher(uuid::Uuid::new_v4(), 1, sha2::Sha256::default());
     }
-    assert_eq!(crate::tus::hashers_kept(), 4096);
+    assert_eq!(crate::upload_hash::hashers_kept(), 4096);
 }
+
+mod slow_clients;

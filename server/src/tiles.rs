@@ -15,7 +15,9 @@
 //! Tiles and traces are immutable for a recording: the strong ETag names the
 //! recording's digest and every parameter; `If-None-Match` gives 304; responses carry
 //! `Cache-Control: public, max-age=31536000, immutable`. Rendered tiles are kept in an
-//! in-memory LRU (by bytes) and in the blob store under `tiles/`.
+//! in-memory LRU (by bytes) and, for the default band only (a band is the client's
+//! choice: persisting every one would let requests fill the disk), in the blob store
+//! under `tiles/`.
 
 use std::collections::HashMap;
 use std::sync::{Arc, LazyLock, Mutex};
@@ -475,52 +477,61 @@ pub async fn tile(
         return Ok(immutable(StatusCode::NOT_MODIFIED.into_response(), &etag));
     }
     let cache_key = format!("tiles/{}/{parts}-r{RENDER_VERSION}.png", t.digest);
+    // Only the default band's tiles are kept in the blob store: any other band is a
+    // client's choice of two numbers, and persisting each would let requests fill the
+    // disk. Those live in the memory cache (bounded by bytes) only.
+    let persisted = q.band.is_none();
     let cached = state
         .tiles
         .tiles
         .lock()
         .ok()
         .and_then(|mut m| m.get(&cache_key));
-    let png = match cached {
-        Some(b) => b,
-        None => match state.blobs.get(&cache_key).await {
-            Ok(b) => {
-                if let Ok(mut m) = state.tiles.tiles.lock() {
-                    m.put(cache_key.clone(), b.clone());
-                }
-                b
-            }
-            Err(blob::BlobError::NotFound { .. }) => {
-                let spec = TileSpec {
-                    z,
-                    x,
-                    lo_hz,
-                    hi_hz,
-                    cmap,
-                    fs,
-                    n_samples,
-                    n_frames,
-                    ch: usize::try_from(c.idx).unwrap_or(0),
-                    prefix: t.blob_prefix.clone(),
-                    spectro_levels: u32::try_from(c.spectro_levels).unwrap_or(0),
-                    spectro_base_frames: u64::try_from(c.spectro_base_frames).unwrap_or(0),
-                    stft: state.tiles.plan(fs)?,
-                    digest: t.digest.clone(),
-                };
-                let png = render(&state.blobs, &state.tiles, spec).await?;
-                if let Ok(mut m) = state.tiles.tiles.lock() {
-                    m.put(cache_key.clone(), png.clone());
-                }
-                let (blobs, key, b) = (state.blobs.clone(), cache_key, png.clone());
-                tokio::spawn(async move {
-                    if let Err(e) = blobs.put(&key, b).await {
-                        tracing::warn!(error = %e, "caching a tile");
-                    }
-                });
-                png
-            }
+    let stored = match (&cached, persisted) {
+        (None, true) => match state.blobs.get(&cache_key).await {
+            Ok(b) => Some(b),
+            Err(blob::BlobError::NotFound { .. }) => None,
             Err(e) => return Err(e.into()),
         },
+        _ => None,
+    };
+    let png = if let Some(b) = cached {
+        b
+    } else if let Some(b) = stored {
+        if let Ok(mut m) = state.tiles.tiles.lock() {
+            m.put(cache_key.clone(), b.clone());
+        }
+        b
+    } else {
+        let spec = TileSpec {
+            z,
+            x,
+            lo_hz,
+            hi_hz,
+            cmap,
+            fs,
+            n_samples,
+            n_frames,
+            ch: usize::try_from(c.idx).unwrap_or(0),
+            prefix: t.blob_prefix.clone(),
+            spectro_levels: u32::try_from(c.spectro_levels).unwrap_or(0),
+            spectro_base_frames: u64::try_from(c.spectro_base_frames).unwrap_or(0),
+            stft: state.tiles.plan(fs)?,
+            digest: t.digest.clone(),
+        };
+        let png = render(&state.blobs, &state.tiles, spec).await?;
+        if let Ok(mut m) = state.tiles.tiles.lock() {
+            m.put(cache_key.clone(), png.clone());
+        }
+        if persisted {
+            let (blobs, key, b) = (state.blobs.clone(), cache_key, png.clone());
+            tokio::spawn(async move {
+                if let Err(e) = blobs.put(&key, b).await {
+                    tracing::warn!(error = %e, "caching a tile");
+                }
+            });
+        }
+        png
     };
     let mut r = (StatusCode::OK, Body::from(png)).into_response();
     r.headers_mut()

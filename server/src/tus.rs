@@ -24,10 +24,9 @@
 //! client's with it, and the ingest takes it instead of hashing the file again.
 
 use std::collections::HashMap;
-use std::sync::{LazyLock, Mutex};
 use std::time::{Duration, Instant};
 
-use axum::body::{Body, Bytes};
+use axum::body::Body;
 use axum::extract::{Path, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -42,6 +41,8 @@ use sha2::{Digest, Sha256};
 use uuid::Uuid;
 
 use crate::error::problem_response;
+use crate::upload_admission::{ClientAddr, Refusal};
+use crate::upload_hash::{BatchedHash, drop_hasher, put_hasher, take_hasher};
 use crate::{ApiError, AppState, Problem, ProblemItem};
 
 /// tus protocol version spoken.
@@ -92,6 +93,8 @@ pub enum UploadError {
     Locked(String),
     #[error("{0}")]
     Storage(String),
+    #[error("{0}")]
+    Busy(String),
 }
 
 impl From<db::DbError> for UploadError {
@@ -125,11 +128,16 @@ impl IntoResponse for UploadError {
             ),
             UploadError::Locked(_) => (StatusCode::LOCKED, "upload-locked"),
             UploadError::Storage(_) => (StatusCode::INSUFFICIENT_STORAGE, "insufficient-storage"),
+            UploadError::Busy(_) => (StatusCode::TOO_MANY_REQUESTS, "uploads-busy"),
         };
         let mut r = problem_response(status, slug, Some(this.to_string()), vec![]);
         if status == StatusCode::PRECONDITION_FAILED {
             r.headers_mut()
                 .insert("tus-version", HeaderValue::from_static(TUS_VERSION));
+        }
+        if status == StatusCode::TOO_MANY_REQUESTS {
+            r.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
         }
         with_tus(r)
     }
@@ -215,81 +223,6 @@ pub fn role_of(filename: &str) -> Option<FileRole> {
         f if f.starts_with("aba") && f.ends_with(".wav") => Some(FileRole::Wav),
         f if f.ends_with(".tar") => Some(FileRole::Tar),
         _ => None,
-    }
-}
-
-/// Running whole-file hashers of uploads between PATCHes: upload → (offset hashed up
-/// to, state). At most [`MAX_HASHERS`]; a hasher evicted (or lost with the process)
-/// costs a re-read of the stored parts when the upload completes, nothing else.
-static HASHERS: LazyLock<Mutex<HashMap<Uuid, (i64, Sha256)>>> =
-    LazyLock::new(|| Mutex::new(HashMap::new()));
-
-/// Hashers kept in memory at most (about 200 bytes each).
-const MAX_HASHERS: usize = 4096;
-
-/// The hasher of `id` at `offset`; a fresh one at offset 0 (none is kept for an upload
-/// that has no byte yet).
-fn take_hasher(id: Uuid, offset: i64) -> Option<Sha256> {
-    let mut m = HASHERS.lock().ok()?;
-    match m.remove(&id) {
-        Some((o, h)) if o == offset => Some(h),
-        _ if offset == 0 => Some(Sha256::new()),
-        _ => None,
-    }
-}
-
-pub(crate) fn put_hasher(id: Uuid, offset: i64, h: Sha256) {
-    if let Ok(mut m) = HASHERS.lock() {
-        if m.len() >= MAX_HASHERS && !m.contains_key(&id) {
-            // Any one: its upload re-reads its parts at completion.
-            if let Some(k) = m.keys().next().copied() {
-                m.remove(&k);
-            }
-        }
-        m.insert(id, (offset, h));
-    }
-}
-
-/// How many hashers are kept (for tests).
-#[cfg(test)]
-pub(crate) fn hashers_kept() -> usize {
-    HASHERS.lock().map_or(0, |m| m.len())
-}
-
-fn drop_hasher(id: Uuid) {
-    if let Ok(mut m) = HASHERS.lock() {
-        m.remove(&id);
-    }
-}
-
-/// A SHA-256 advanced on a blocking thread: the PATCH loop hands it each body frame
-/// (a reference-counted `Bytes`, no copy), so hashing overlaps receiving and writing.
-struct BackgroundHash {
-    tx: tokio::sync::mpsc::Sender<Bytes>,
-    task: tokio::task::JoinHandle<Sha256>,
-}
-
-impl BackgroundHash {
-    fn start(mut h: Sha256) -> Self {
-        let (tx, mut rx) = tokio::sync::mpsc::channel::<Bytes>(64);
-        let task = tokio::task::spawn_blocking(move || {
-            while let Some(b) = rx.blocking_recv() {
-                h.update(&b);
-            }
-            h
-        });
-        Self { tx, task }
-    }
-
-    async fn update(&self, b: Bytes) {
-        // The receiver lives until `finish`; a failed send shows there as a failed join.
-        let _ = self.tx.send(b).await;
-    }
-
-    /// The state after every frame sent; `None` if the hashing thread failed.
-    async fn finish(self) -> Option<Sha256> {
-        drop(self.tx);
-        self.task.await.ok()
     }
 }
 
@@ -539,12 +472,15 @@ pub async fn head(
     (status = 204, description = "appended; new Upload-Offset in headers"),
     (status = 409, body = Problem, content_type = "application/problem+json", description = "Upload-Offset is not the upload's, or another PATCH of it is in flight: ask HEAD and resume"),
     (status = 413, body = Problem, content_type = "application/problem+json", description = "the body exceeds the bytes left, or the upload has the most parts an upload may have and this PATCH does not complete it"),
+    (status = 422, body = Problem, content_type = "application/problem+json", description = "a bad header, or a PATCH that does not complete the upload and is smaller than the minimum (1 MiB by default)"),
     (status = 423, body = Problem, content_type = "application/problem+json", description = "its bundle was sealed or decided"),
+    (status = 429, body = Problem, content_type = "application/problem+json", description = "the server, or this client address, receives its most PATCH bodies at once; Retry-After says when to try again"),
     (status = 460, body = Problem, content_type = "application/problem+json"),
     (status = 507, body = Problem, content_type = "application/problem+json", description = "the blob store would keep less than its free-space floor"),
 ))]
 pub async fn patch(
     State(state): State<AppState>,
+    ClientAddr(client): ClientAddr,
     Path(raw): Path<String>,
     headers: HeaderMap,
     body: Body,
@@ -587,9 +523,14 @@ pub async fn patch(
     // Every PATCH body is a blob and a row: past the part limit, only a PATCH declared
     // to complete the upload is taken (tiny PATCHes would otherwise cost a file and a
     // row per byte).
-    let completes = header_str(&headers, "content-length")
-        .and_then(|v| v.parse::<i64>().ok())
-        .is_some_and(|n| offset.checked_add(n) == Some(u.length));
+    let content_length = header_str(&headers, "content-length").and_then(|v| v.parse::<i64>().ok());
+    let completes = content_length.is_some_and(|n| offset.checked_add(n) == Some(u.length));
+    if let Some(n) = content_length
+        && !completes
+        && u64::try_from(n).is_ok_and(|n| n < state.limits.min_patch_bytes)
+    {
+        return Err(too_small(state.limits.min_patch_bytes, u.length - offset));
+    }
     if !completes {
         let parts = uploads::part_count(&state.pool, id).await?;
         if parts >= state.limits.max_parts_per_upload {
@@ -602,6 +543,24 @@ pub async fn patch(
     }
     // The bytes this upload is owed are counted among the outstanding ones already.
     check_storage(&state, 0, false).await?;
+    let _permit = state
+        .patches
+        .admit(
+            client,
+            state.limits.max_patches_in_flight,
+            state.limits.max_patches_per_client,
+        )
+        .map_err(|r| {
+            UploadError::Busy(match r {
+                Refusal::Server { max } => {
+                    format!("the server receives {max} PATCH bodies at once; retry shortly")
+                }
+                Refusal::Client { max } => format!(
+                    "this client address sends {max} PATCH bodies at once already; send \
+                     the next when one ends"
+                ),
+            })
+        })?;
     let attempt = Uuid::new_v4();
     if uploads::claim_patch(&state.pool, id, offset, attempt, PATCH_LEASE).await?
         == PatchClaim::Refused
@@ -680,16 +639,18 @@ async fn receive(state: &AppState, c: &Chunk, body: Body) -> Result<Response, Up
     let key = uploads::part_key(id, offset, c.attempt);
     // The hashes run on their own threads beside the receive loop and the blob writes:
     // the whole file's always, the chunk's only when the client sent one to check.
-    let whole = take_hasher(id, offset).map(BackgroundHash::start);
-    let part_hash = c
+    let mut whole = take_hasher(id, offset).map(BatchedHash::new);
+    let mut part_hash = c
         .checksum
         .is_some()
-        .then(|| BackgroundHash::start(Sha256::new()));
+        .then(|| BatchedHash::new(Sha256::new()));
     let mut writer = state.blobs.writer(&key).await?;
     let mut received: i64 = 0;
     let mut stream = body.into_data_stream();
     let mut interrupted = false;
     let mut renewed = Instant::now();
+    let started = Instant::now();
+    let limits = &state.limits;
     loop {
         let chunk = match tokio::time::timeout(BODY_IDLE, stream.next()).await {
             Ok(Some(Ok(chunk))) => chunk,
@@ -701,6 +662,14 @@ async fn receive(state: &AppState, c: &Chunk, body: Body) -> Result<Response, Up
             }
         };
         received += chunk.len() as i64;
+        // Too slow on average: cut like a broken connection, the bytes so far kept.
+        let elapsed = started.elapsed();
+        if elapsed > limits.patch_rate_grace
+            && (received as f64) < limits.min_patch_rate_bytes_per_s as f64 * elapsed.as_secs_f64()
+        {
+            interrupted = true;
+            tracing::info!(upload = %id, received, ?elapsed, "PATCH body below the minimum rate: cut");
+        }
         if received > room {
             let _ = writer.abort().await;
             // The whole-file state has taken bytes that are not kept: recomputed later.
@@ -709,13 +678,23 @@ async fn receive(state: &AppState, c: &Chunk, body: Body) -> Result<Response, Up
                 "body exceeds the {room} bytes left of Upload-Length"
             )));
         }
-        if let Some(h) = &part_hash {
-            h.update(chunk.clone()).await;
+        if let Some(h) = &mut part_hash
+            && h.update(chunk.clone()).await.is_err()
+        {
+            let _ = writer.abort().await;
+            return Err(hashing_failed(id));
         }
-        if let Some(h) = &whole {
-            h.update(chunk.clone()).await;
+        if let Some(h) = &mut whole
+            && h.update(chunk.clone()).await.is_err()
+        {
+            // Recomputed from the stored parts at completion.
+            drop_hasher(id);
+            whole = None;
         }
         writer.write(&chunk).await?;
+        if interrupted {
+            break;
+        }
         if renewed.elapsed() >= PATCH_LEASE / 3 {
             renewed = Instant::now();
             if !uploads::renew_patch(&state.pool, id, c.attempt, PATCH_LEASE).await? {
@@ -731,17 +710,15 @@ async fn receive(state: &AppState, c: &Chunk, body: Body) -> Result<Response, Up
     let digest: Option<[u8; 32]> = match part_hash {
         None => None,
         Some(h) => match h.finish().await {
-            Some(h) => Some(h.finalize().into()),
-            None => {
+            Ok(h) => Some(h.finalize().into()),
+            Err(_) => {
                 let _ = writer.abort().await;
-                return Err(UploadError::Api(ApiError::Unavailable(
-                    "hashing the chunk failed".into(),
-                )));
+                return Err(hashing_failed(id));
             }
         },
     };
     let whole = match whole {
-        Some(h) => h.finish().await,
+        Some(h) => h.finish().await.ok(),
         None => None,
     };
     let keep = received > 0 && !(interrupted && c.checksum.is_some());
@@ -755,6 +732,16 @@ async fn receive(state: &AppState, c: &Chunk, body: Body) -> Result<Response, Up
             "chunk SHA-256 {} does not match Upload-Checksum",
             hex::encode(digest)
         )));
+    }
+    let completes = offset + received == u.length;
+    if keep
+        && !interrupted
+        && !completes
+        && u64::try_from(received).is_ok_and(|n| n < state.limits.min_patch_bytes)
+    {
+        let _ = writer.abort().await;
+        drop_hasher(id);
+        return Err(too_small(state.limits.min_patch_bytes, room));
     }
     if !keep {
         let _ = writer.abort().await;
@@ -771,7 +758,6 @@ async fn receive(state: &AppState, c: &Chunk, body: Body) -> Result<Response, Up
         blob_key: key.clone(),
         sha256: digest.map(hex::encode),
     };
-    let completes = offset + received == u.length;
     let (file_sha256, running) = if completes {
         match whole_digest(state, c, whole, &part).await {
             Ok(d) => (Some(d), None),
@@ -812,6 +798,23 @@ async fn receive(state: &AppState, c: &Chunk, body: Body) -> Result<Response, Up
         put_hasher(id, new_offset, h);
     }
     Ok(patched(new_offset, u.expires_at))
+}
+
+/// A PATCH that is neither the upload's last nor interrupted, and too small.
+fn too_small(min: u64, left: i64) -> UploadError {
+    bad(
+        "header.Content-Length",
+        format!(
+            "a PATCH that does not complete the upload carries at least {min} bytes \
+             ({left} are left to send)"
+        ),
+    )
+}
+
+fn hashing_failed(id: Uuid) -> UploadError {
+    UploadError::Api(ApiError::Unavailable(format!(
+        "chunk hashing: the hashing thread of upload {id} failed"
+    )))
 }
 
 /// 423 unless the upload's bundle is open: a sealed or decided bundle's uploads take

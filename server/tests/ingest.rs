@@ -41,7 +41,11 @@ mod support {
 
         /// The server alone on this database and blob store (`dir` holds a local one).
         pub fn on(db: db::testing::TestDb, dir: tempfile::TempDir, blobs: blob::BlobStore) -> Self {
-            let router = server::router(server::AppState::new(db.pool.clone(), blobs));
+            let mut state = server::AppState::new(db.pool.clone(), blobs);
+            // These tests split small files into PATCHes of a few bytes to exercise
+            // resumption; the minimum PATCH size has its own test in the server's.
+            state.limits.min_patch_bytes = 0;
+            let router = server::router(state);
             App {
                 db,
                 dir,
@@ -61,13 +65,20 @@ mod support {
         /// after `stall` without a new byte, on a 3 s lease (a cancellation reaches a
         /// running job within a second).
         pub async fn with_follow_stall(stall: Duration) -> Self {
+            Self::with_follow(worker::ingest::FollowPolicy {
+                stall,
+                ..Default::default()
+            })
+            .await
+        }
+
+        /// The server and a worker whose ingest follows open bundles by `policy`.
+        pub async fn with_follow(policy: worker::ingest::FollowPolicy) -> Self {
             let mut app = Self::without_worker().await;
             let mut registry = worker::Registry::standard();
             registry.register(
                 worker::ingest::INGEST_KIND,
-                worker::ingest::Ingest {
-                    follow_stall: stall,
-                },
+                worker::ingest::Ingest { follow: policy },
             );
             app.start_worker_with(registry, Duration::from_secs(3))
                 .await;

@@ -252,11 +252,18 @@ pub struct ServeArgs {
     /// an upload that would leave less is refused with 507.
     #[arg(long, env = "SQUATWATCH_MIN_FREE_GIB", default_value_t = 1.0)]
     pub min_free_gib: f64,
+    /// Upload PATCH bodies received at once; past it a PATCH is answered 429.
+    #[arg(long, env = "SQUATWATCH_MAX_PATCHES_IN_FLIGHT", default_value_t = 256)]
+    pub max_patches_in_flight: usize,
+    /// Upload PATCH bodies received at once from one client address (behind a reverse
+    /// proxy every client has the proxy's: set it to --max-patches-in-flight there).
+    #[arg(long, env = "SQUATWATCH_MAX_PATCHES_PER_CLIENT", default_value_t = 16)]
+    pub max_patches_per_client: usize,
 }
 
 impl ServeArgs {
     /// The upload limits these settings give; an error names a bad one.
-    pub fn upload_limits(&self) -> anyhow::Result<server::UploadLimits> {
+    pub fn upload_limits(&self) -> anyhow::Result<server::Limits> {
         let bytes = |name: &str, gib: f64| -> anyhow::Result<u64> {
             anyhow::ensure!(
                 (0.0..1e9).contains(&gib),
@@ -265,13 +272,15 @@ impl ServeArgs {
             #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
             Ok((gib * f64::from(1u32 << 30)) as u64)
         };
-        Ok(server::UploadLimits {
+        Ok(server::Limits {
             quota_bytes: self
                 .upload_quota_gib
                 .map(|g| bytes("upload-quota-gib", g))
                 .transpose()?,
             min_free_bytes: bytes("min-free-gib", self.min_free_gib)?,
-            ..server::UploadLimits::default()
+            max_patches_in_flight: self.max_patches_in_flight,
+            max_patches_per_client: self.max_patches_per_client,
+            ..server::Limits::default()
         })
     }
 }

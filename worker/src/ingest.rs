@@ -24,7 +24,6 @@ use std::collections::BTreeMap;
 use std::io::Read;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
 
 use blob::BlobStore;
 use bundle::{BundleError, BundleSource, ValidatedBundle, layout};
@@ -36,10 +35,12 @@ use serde_json::{Value, json};
 use tokio::runtime::Handle;
 
 mod convert;
+mod pace;
 mod source;
 mod spectro;
 
 use convert::Converter;
+pub use pace::FollowPolicy;
 use source::{Follow, PartsReader, SealWait, UploadSource, UploadedFile};
 
 use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler, Registry};
@@ -56,26 +57,13 @@ pub const INGEST_KIND: &str = bundles::INGEST_KIND;
 pub const CLEANUP_KIND: &str = bundles::CLEANUP_KIND;
 
 /// Validates and converts one bundle.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct Ingest {
-    /// An open bundle's ingest follows its uploads while bytes keep arriving; after this
-    /// long without a new byte (or without the seal, once every byte was read) it stops
-    /// and leaves the bundle to the ingest its seal queues.
-    pub follow_stall: Duration,
+    /// An open bundle's ingest follows its uploads while bytes keep arriving at the
+    /// policy's pace (or waits for the seal, once every byte was read); past it, it
+    /// stops and leaves the bundle to the ingest its seal queues.
+    pub follow: FollowPolicy,
 }
-
-impl Default for Ingest {
-    fn default() -> Self {
-        Self {
-            follow_stall: FOLLOW_STALL,
-        }
-    }
-}
-
-/// [`Ingest::follow_stall`] by default: longer than the depot CLI's first four retries
-/// (2, 4, 8 and 16 s apart), so a dropped connection that comes back soon is still
-/// followed.
-pub const FOLLOW_STALL: Duration = Duration::from_secs(40);
 
 /// Deletes a decided bundle's uploads and a conversion not kept.
 #[derive(Debug)]
@@ -312,7 +300,7 @@ fn retry(e: impl std::fmt::Display) -> JobFailure {
 
 impl JobHandler for Ingest {
     fn run(&self, ctx: Arc<JobContext>) -> BoxFuture<'static, Result<Completion, JobFailure>> {
-        let follow_stall = self.follow_stall;
+        let policy = self.follow;
         Box::pin(async move {
             let args: IngestJob = bundles::job_args(INGEST_KIND, &ctx.job.args)
                 .map_err(|e| JobFailure::Permanent(e.to_string()))?;
@@ -360,15 +348,21 @@ impl JobHandler for Ingest {
                 }
             }
             // An open bundle (never a tar): read its uploads as they arrive.
-            let follow = (b.is_open() && tar.is_none()).then(|| {
+            let follow = if b.is_open() && tar.is_none() {
+                let received = bundles::received_bytes(&ctx.pool, b.id)
+                    .await
+                    .map_err(retry)?;
                 let f = Follow {
                     pool: ctx.pool.clone(),
-                    stall: follow_stall,
+                    bundle_id: b.id,
+                    pace: Arc::new(pace::Pace::new(policy, received)),
                     gave_up: Arc::new(AtomicBool::new(false)),
                     cancel: ctx.cancel.clone(),
                 };
-                (f, b.id)
-            });
+                Some((f, b.id))
+            } else {
+                None
+            };
             let files = match tar {
                 Some(parts) => Files::Tar(parts),
                 None => Files::Separate(separate),

@@ -223,6 +223,26 @@ async fn an_open_bundle_is_converted_while_its_wavs_arrive() {
     app.stop().await;
 }
 
+/// The bundle's following ingest gave up: it waits, still open, for its seal, with
+/// nothing kept.
+async fn assert_waits_for_its_seal(app: &App, id: i64) {
+    let b = app.bundle(id).await;
+    assert_eq!(
+        (
+            b["state"].as_str(),
+            b["job_id"].as_i64(),
+            b["open"].as_bool()
+        ),
+        (Some("queued"), None, Some(true)),
+        "{b}"
+    );
+    assert_eq!(
+        recording_bytes(app, id),
+        0,
+        "nothing kept of the stopped ingest"
+    );
+}
+
 /// Uploads that stall, or a seal that does not come after the last byte: the ingest
 /// stops following and keeps nothing, the bundle waits for its seal, and the seal
 /// queues an ingest that reads the uploads whole.
@@ -248,21 +268,7 @@ async fn an_open_bundle_left_waiting_is_ingested_whole_after_its_seal() {
             || async { job_state(&app, first_job).await == "completed" },
         )
         .await;
-        let b = app.bundle(id).await;
-        assert_eq!(
-            (
-                b["state"].as_str(),
-                b["job_id"].as_i64(),
-                b["open"].as_bool()
-            ),
-            (Some("queued"), None, Some(true)),
-            "{b}"
-        );
-        assert_eq!(
-            recording_bytes(&app, id),
-            0,
-            "nothing kept of the stopped ingest"
-        );
+        assert_waits_for_its_seal(&app, id).await;
         if stop_at_half {
             send(&app, wav, half, wav.data.len()).await;
             for f in files.iter().filter(|f| f.is_wav()).skip(1) {
@@ -276,6 +282,46 @@ async fn an_open_bundle_left_waiting_is_ingested_whole_after_its_seal() {
         let v = app.verdict(id).await;
         assert_trip_is(&app, &v, &spec, &src).await;
     }
+    app.stop().await;
+}
+
+/// A client that trickles bytes (each within the stall time, too few per window) holds
+/// the following ingest for one window only: it gives up, keeps nothing, and the seal
+/// ingests the bundle whole.
+#[tokio::test]
+async fn an_open_bundle_trickled_below_the_minimum_rate_is_not_followed() {
+    let app = App::with_follow(worker::ingest::FollowPolicy {
+        stall: Duration::from_secs(20),
+        rate_window: Duration::from_millis(600),
+        min_rate_bytes_per_s: 1 << 20,
+        deadline: Duration::from_secs(3600),
+    })
+    .await;
+    let (spec, src) = recording(10.0);
+    let (files, id, job) = opened(&app, &src).await;
+    let wav = files.iter().find(|f| f.is_wav()).expect("wav");
+    // 2 kB every 100 ms: 20 kB/s, each piece well within the stall time.
+    let started = std::time::Instant::now();
+    let mut at = 0;
+    while job_state(&app, job).await != "completed" {
+        assert!(
+            started.elapsed() < Duration::from_secs(15),
+            "the ingest still follows a trickle after {:?}",
+            started.elapsed()
+        );
+        send(&app, wav, at, at + 2000).await;
+        at += 2000;
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert_waits_for_its_seal(&app, id).await;
+    send(&app, wav, at, wav.data.len()).await;
+    for f in files.iter().filter(|f| f.is_wav()).skip(1) {
+        send_whole(&app, f).await;
+    }
+    let (status, v) = seal(&app, id, digests(&files)).await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{v}");
+    let v = app.verdict(id).await;
+    assert_trip_is(&app, &v, &spec, &src).await;
     app.stop().await;
 }
 

@@ -238,9 +238,8 @@ async fn tiles_show_the_chirp_on_its_rows_and_the_impulse_at_every_zoom() {
     app.stop().await;
 }
 
-#[tokio::test]
-async fn tiles_and_traces_are_immutable_with_strong_etags() {
-    let app = App::new().await;
+/// A 25 s one-channel trip of [`signal`], ingested; its id.
+async fn short_trip(app: &App) -> i64 {
     let spec = FixtureSpec {
         sample_rate_hz: FS,
         duration_s: 25.0,
@@ -255,8 +254,13 @@ async fn tiles_and_traces_are_immutable_with_strong_etags() {
         wav_bytes(SampleFormat::Float32, false, 1, FS, &data),
     );
     let b = app.submit(&src).await;
-    let v = app.verdict(b).await;
-    let trip = v["trip_id"].as_i64().expect("trip");
+    app.verdict(b).await["trip_id"].as_i64().expect("trip")
+}
+
+#[tokio::test]
+async fn tiles_and_traces_are_immutable_with_strong_etags() {
+    let app = App::new().await;
+    let trip = short_trip(&app).await;
 
     for uri in [
         format!("/api/v1/trips/{trip}/channels/0/tiles/0/0.png"),
@@ -333,5 +337,40 @@ async fn tiles_and_traces_are_immutable_with_strong_etags() {
         )
         .await;
     assert_eq!(r.status(), 422);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn only_default_band_tiles_are_stored_so_requests_cannot_fill_the_disk() {
+    let app = App::new().await;
+    let trip = short_trip(&app).await;
+    let stored_tiles = || {
+        app.blob_files()
+            .into_iter()
+            .filter(|f| f.contains("/tiles/") && f.ends_with(".png"))
+            .count()
+    };
+    let before = stored_tiles();
+    // Distinct bands: each renders (200), none is written to the blob store.
+    for k in 0..4 {
+        let (status, _) = tile(&app, trip, 0, 0, &format!("?band={k}-{}", 5000 + k)).await;
+        assert_eq!(status, 200, "band {k}");
+    }
+    // The default band's tile is stored (the write is in the background).
+    let (status, default_px) = tile(&app, trip, 0, 0, "").await;
+    assert_eq!(status, 200);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while stored_tiles() < before + 1 && std::time::Instant::now() < deadline {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    assert_eq!(
+        stored_tiles(),
+        before + 1,
+        "only the default band's tile is stored"
+    );
+    // A non-default band equal to the default one renders the same image.
+    let (_, explicit) = tile(&app, trip, 0, 0, &format!("?band=0-{}", FS / 2)).await;
+    assert_eq!(explicit, default_px);
+    assert_eq!(stored_tiles(), before + 1);
     app.stop().await;
 }

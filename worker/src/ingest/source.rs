@@ -20,6 +20,7 @@ use db::{PgPool, bundles};
 use tokio::runtime::Handle;
 use uuid::Uuid;
 
+use super::pace::Pace;
 use crate::JobFailure;
 
 /// The pauses between looks at an upload still arriving: doubling from the first to
@@ -33,8 +34,10 @@ const READ_CHUNK: u64 = 8 << 20;
 #[derive(Clone)]
 pub(super) struct Follow {
     pub pool: PgPool,
-    /// No new part for this long: the reader gives up.
-    pub stall: Duration,
+    pub bundle_id: i64,
+    /// When the reader gives up: no new part for the stall time, the bundle taking
+    /// bytes too slowly, or following for too long.
+    pub pace: Arc<Pace>,
     /// Set when a reader gave up (stall, or parts that do not extend those read): the
     /// ingest then leaves the bundle to its seal, whatever the validation found.
     pub gave_up: Arc<AtomicBool>,
@@ -197,12 +200,23 @@ impl PartsReader {
                 self.parts = parts;
                 return Ok(());
             }
-            if since.elapsed() >= f.stall {
+            let stalled = if since.elapsed() >= f.pace.stall() {
+                Some(format!(
+                    "upload {id}: no new bytes for {:?}",
+                    f.pace.stall()
+                ))
+            } else if f.pace.due() {
+                let received = self
+                    .rt
+                    .block_on(bundles::received_bytes(&f.pool, f.bundle_id))
+                    .map_err(SourceFault::io)?;
+                f.pace.check(received).err()
+            } else {
+                None
+            };
+            if let Some(why) = stalled {
                 f.gave_up.store(true, Ordering::Relaxed);
-                return Err(io::Error::new(
-                    io::ErrorKind::TimedOut,
-                    format!("upload {id}: no new bytes for {:?}", f.stall),
-                ));
+                return Err(io::Error::new(io::ErrorKind::TimedOut, why));
             }
             std::thread::sleep(pause);
             pause = (pause * 2).min(FOLLOW_POLL.1);
@@ -330,7 +344,8 @@ pub(super) enum SealWait {
 }
 
 /// Waits until the client seals the bundle (or it is decided otherwise), while its
-/// uploads keep growing; [`SealWait::Stalled`] after `follow.stall` without a new byte.
+/// uploads keep growing; [`SealWait::Stalled`] after the stall time without a new
+/// byte, or when the bundle's pace fails ([`Pace::check`]).
 pub(super) fn wait_for_seal(
     rt: &Handle,
     follow: &Follow,
@@ -357,7 +372,17 @@ pub(super) fn wait_for_seal(
             .map_err(super::retry)?;
         if now > received {
             (received, since, pause) = (now, Instant::now(), FOLLOW_POLL.0);
-        } else if since.elapsed() >= follow.stall {
+        } else if since.elapsed() >= follow.pace.stall() {
+            return Ok(SealWait::Stalled);
+        }
+        if follow.pace.due()
+            && let Err(why) = follow.pace.check(now)
+        {
+            tracing::info!(
+                bundle = bundle_id,
+                why,
+                "no longer following the open bundle"
+            );
             return Ok(SealWait::Stalled);
         }
         std::thread::sleep(pause);
