@@ -26,18 +26,32 @@ use uuid::Uuid;
 use crate::error::problem_response;
 use crate::{ApiError, AppState, Problem, ProblemItem};
 
+/// An upload's id (in the document's schemas only).
+#[derive(Debug, ToSchema)]
+#[schema(pattern = "^[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}$")]
+#[allow(dead_code)]
+pub struct UploadId(String);
+
+/// A SHA-256 in hex (in the document's schemas only).
+#[derive(Debug, ToSchema)]
+#[schema(pattern = "^[0-9a-fA-F]{64}$")]
+#[allow(dead_code)]
+pub struct Sha256Hex(String);
+
 /// `POST /api/v1/bundles` body.
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct NewBundle {
     /// Upload ids of the bundle's files (trip.json, position.csv, defects.csv,
     /// aba*.wav), or of one `.tar` of the bundle folder.
+    #[schema(value_type = Vec<UploadId>, min_items = 1)]
     pub uploads: Vec<String>,
     /// The client's whole-file SHA-256 (hex) of any of these uploads, by upload id,
     /// for a client that hashed while sending instead of declaring the digest at
     /// creation: each must equal the digest the server computed over the stored bytes.
     /// In an open bundle, only of uploads already complete; the rest go with the seal.
     #[serde(default)]
+    #[schema(value_type = BTreeMap<String, Sha256Hex>)]
     pub sha256: BTreeMap<String, String>,
     /// Create the bundle before its uploads are complete (separate files only, not a
     /// `.tar`): the ingest starts at once and follows the files as they arrive; the
@@ -54,6 +68,7 @@ pub struct SealBundle {
     /// id: each must equal the digest the server computed over the stored bytes, or the
     /// bundle is rejected.
     #[serde(default)]
+    #[schema(value_type = BTreeMap<String, Sha256Hex>)]
     pub sha256: BTreeMap<String, String>,
 }
 
@@ -355,7 +370,7 @@ pub(crate) async fn stop_ingest(state: &AppState, job_id: Option<i64>) {
 /// the files of an existing trip is a duplicate at once, and otherwise the ingest that
 /// followed the uploads commits its verdict, or one is queued if none follows. Sealing
 /// a sealed or decided bundle again answers its state (a retry after a lost answer).
-#[utoipa::path(post, path = "/api/v1/bundles/{id}/seal", params(("id" = i64, Path)), request_body = SealBundle, responses(
+#[utoipa::path(post, path = "/api/v1/bundles/{id}/seal", params(("id" = i64, Path, minimum = 1, maximum = 9.0e18)), request_body = SealBundle, responses(
     (status = 202, body = BundleView),
     (status = 404, body = Problem, content_type = "application/problem+json"),
     (status = 409, body = Problem, content_type = "application/problem+json", description = "an upload is not complete: the bundle stays open"),
@@ -367,6 +382,10 @@ pub async fn seal_bundle(
     body: axum::extract::Json<Value>,
 ) -> Result<Response, ApiError> {
     let id = crate::error::positive_id(&raw, "bundle")?;
+    // An unknown bundle is 404 whatever the body says.
+    if bundles::get(&state.pool, id).await?.is_none() {
+        return Err(ApiError::not_found(format!("bundle {id}")));
+    }
     let req: SealBundle = parse_body(body.0)?;
     let mut claims = BTreeMap::new();
     let mut bad = Vec::new();
@@ -446,7 +465,7 @@ fn parse_body<T: serde::de::DeserializeOwned>(body: Value) -> Result<T, ApiError
 }
 
 /// A bundle's state, progress, trip id or rejection (problem+json).
-#[utoipa::path(get, path = "/api/v1/bundles/{id}", params(("id" = i64, Path)), responses(
+#[utoipa::path(get, path = "/api/v1/bundles/{id}", params(("id" = i64, Path, minimum = 1, maximum = 9.0e18)), responses(
     (status = 200, body = BundleView),
     (status = 404, body = Problem, content_type = "application/problem+json"),
 ))]

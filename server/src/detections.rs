@@ -116,6 +116,7 @@ pub struct TripDetections {
 #[serde(deny_unknown_fields)]
 pub struct ProcessRequest {
     /// A trained model (default: the active one).
+    #[schema(minimum = 1)]
     pub model_id: Option<i64>,
 }
 
@@ -217,7 +218,7 @@ pub(crate) fn csv_field(s: &str) -> String {
 
 /// A trip's processing state and detections (JSON or CSV).
 #[utoipa::path(get, path = "/api/v1/trips/{trip}/detections",
-    params(("trip" = i64, Path), ("format" = Option<String>, Query, description = "csv or json")),
+    params(("trip" = i64, Path, minimum = 1, maximum = 9.0e18), ("format" = Option<String>, Query, pattern = "^(csv|json)$", description = "else by Accept; default json")),
     responses((status = 200, body = TripDetections),
               (status = 200, content_type = "text/csv", description = "trip_id,channel,t_s,line,track,km,rail,kind,probability,peak_aba_m_per_s2,site_id"),
               (status = 404, body = crate::Problem, content_type = "application/problem+json"),
@@ -270,7 +271,7 @@ pub async fn trip_detections(
 }
 
 /// (Re)process a trip: with the model named, or the active one.
-#[utoipa::path(post, path = "/api/v1/trips/{trip}/process", params(("trip" = i64, Path)),
+#[utoipa::path(post, path = "/api/v1/trips/{trip}/process", params(("trip" = i64, Path, minimum = 1, maximum = 9.0e18)),
     request_body(content = ProcessRequest, description = "optional"),
     responses((status = 202, body = ProcessQueued),
               (status = 404, body = crate::Problem, content_type = "application/problem+json"),

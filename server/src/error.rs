@@ -119,16 +119,21 @@ impl IntoResponse for ApiError {
     }
 }
 
-/// A path segment that must be a positive integer id of `what` (`bundle`, `job`).
+/// The largest id the API takes (the document's `maximum`, which is a float there:
+/// `i64::MAX` itself has no exact one). Database ids are sequences far below it.
+pub const MAX_ID: i64 = 9_000_000_000_000_000_000;
+
+/// A path segment that must be an integer id of `what` (`bundle`, `job`) in
+/// `1..=MAX_ID`.
 pub fn positive_id(raw: &str, what: &str) -> Result<i64, ApiError> {
     raw.parse::<i64>()
         .ok()
-        .filter(|id| *id > 0)
+        .filter(|id| (1..=MAX_ID).contains(id))
         .ok_or_else(|| ApiError::BadRequest {
-            detail: format!("{what} id {raw:?} is not a positive integer"),
+            detail: format!("{what} id {raw:?} is not an integer in 1..={MAX_ID}"),
             errors: vec![ProblemItem {
                 location: "path.id".into(),
-                reason: "not a positive integer".into(),
+                reason: format!("not an integer in 1..={MAX_ID}"),
             }],
         })
 }

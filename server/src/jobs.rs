@@ -47,7 +47,7 @@ fn state_name(s: JobState) -> &'static str {
 
 /// A job's state, progress and error history.
 #[utoipa::path(get, path = "/api/v1/jobs/{id}",
-    params(("id" = i64, Path, description = "job id")),
+    params(("id" = i64, Path, description = "job id", minimum = 1, maximum = 9.0e18)),
     responses(
         (status = 200, body = JobView),
         (status = 404, body = crate::Problem, content_type = "application/problem+json"),
@@ -91,7 +91,7 @@ pub struct CancelView {
 
 /// Cancels a queued job at once, or asks a running one to stop.
 #[utoipa::path(post, path = "/api/v1/jobs/{id}/cancel",
-    params(("id" = i64, Path, description = "job id")),
+    params(("id" = i64, Path, description = "job id", minimum = 1, maximum = 9.0e18)),
     responses(
         (status = 202, body = CancelView),
         (status = 404, body = crate::Problem, content_type = "application/problem+json"),

@@ -13,6 +13,7 @@ pub mod error;
 mod jobs;
 mod metrics;
 mod models;
+mod openapi;
 mod request_deadline;
 mod sites;
 mod tiles;
@@ -35,10 +36,10 @@ use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
-use utoipa::OpenApi;
 use utoipa_swagger_ui::SwaggerUi;
 
 pub use error::{ApiError, Problem, ProblemItem};
+pub use openapi::openapi;
 pub use tus::MAX_UPLOAD_BYTES;
 
 /// What every handler can reach.
@@ -113,77 +114,6 @@ impl Default for Limits {
             request_body_idle: Duration::from_secs(10),
         }
     }
-}
-
-#[derive(OpenApi)]
-#[openapi(
-    info(
-        title = "squatwatch",
-        description = "Rail surface defect detection from SMW axle box accelerations, and the WERAN wheel/rail model."
-    ),
-    paths(
-        livez,
-        readyz,
-        jobs::get_job,
-        jobs::cancel_job,
-        tus::options,
-        tus::create,
-        tus::head,
-        tus::patch,
-        tus::delete,
-        bundles::create_bundle,
-        bundles::get_bundle,
-        bundles::seal_bundle,
-        trips::list_trips,
-        tiles::get_trip,
-        tiles::tile,
-        tiles::trace,
-        detections::trip_detections,
-        detections::process_trip,
-        models::create_model,
-        models::list_models,
-        models::get_model,
-        models::get_artefact,
-        models::activate_model,
-        sites::line_sites,
-        sites::get_site,
-        sites::put_verdict
-    ),
-    components(schemas(
-        Problem,
-        ProblemItem,
-        jobs::JobView,
-        jobs::CancelView,
-        bundles::NewBundle,
-        bundles::SealBundle,
-        bundles::BundleView,
-        trips::TripList,
-        trips::TripListItem,
-        tiles::TripView,
-        tiles::TileGeometry,
-        tiles::TraceView,
-        tiles::FixView,
-        detections::DetectionView,
-        detections::ProcessingView,
-        detections::TripDetections,
-        detections::ProcessRequest,
-        detections::ProcessQueued,
-        models::NewModelRequest,
-        models::ModelView,
-        models::ModelList,
-        models::ActivationView,
-        sites::SiteView,
-        sites::SiteMap,
-        sites::SiteDetail,
-        sites::PassView,
-        sites::VerdictRequest
-    ))
-)]
-struct ApiDoc;
-
-/// The OpenAPI document of the API.
-pub fn openapi() -> utoipa::openapi::OpenApi {
-    ApiDoc::openapi()
 }
 
 static REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");

@@ -206,7 +206,7 @@ async fn model_or_404(state: &AppState, raw: &str) -> Result<ModelRecord, ApiErr
 }
 
 /// A model: state, progress, provenance, report.
-#[utoipa::path(get, path = "/api/v1/models/{id}", params(("id" = i64, Path)),
+#[utoipa::path(get, path = "/api/v1/models/{id}", params(("id" = i64, Path, minimum = 1, maximum = 9.0e18)),
     responses((status = 200, body = ModelView),
               (status = 404, body = crate::Problem, content_type = "application/problem+json")))]
 pub async fn get_model(
@@ -218,7 +218,7 @@ pub async fn get_model(
 }
 
 /// The trained detector (`detect::detector::Detector` as JSON).
-#[utoipa::path(get, path = "/api/v1/models/{id}/artefact", params(("id" = i64, Path)),
+#[utoipa::path(get, path = "/api/v1/models/{id}/artefact", params(("id" = i64, Path, minimum = 1, maximum = 9.0e18)),
     responses((status = 200, body = Object),
               (status = 404, body = crate::Problem, content_type = "application/problem+json"),
               (status = 409, body = crate::Problem, content_type = "application/problem+json")))]
@@ -240,7 +240,7 @@ pub async fn get_artefact(
 }
 
 /// Make a trained model the active one; every trip is queued for processing with it.
-#[utoipa::path(post, path = "/api/v1/models/{id}/activate", params(("id" = i64, Path)),
+#[utoipa::path(post, path = "/api/v1/models/{id}/activate", params(("id" = i64, Path, minimum = 1, maximum = 9.0e18)),
     responses((status = 200, body = ActivationView),
               (status = 404, body = crate::Problem, content_type = "application/problem+json"),
               (status = 409, body = crate::Problem, content_type = "application/problem+json")))]

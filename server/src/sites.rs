@@ -142,8 +142,14 @@ impl From<PassRecord> for PassView {
 #[serde(deny_unknown_fields)]
 pub struct VerdictRequest {
     /// confirmed or rejected.
+    #[schema(pattern = "^(confirmed|rejected)$")]
     pub verdict: String,
+    /// At most 2000 characters; no control characters but line breaks and tabs.
     #[serde(default)]
+    #[schema(
+        max_length = 2000,
+        pattern = r"^[^\u0000-\u0008\u000B-\u001F\u007F-\u009F]*$"
+    )]
     pub comment: Option<String>,
 }
 
@@ -324,12 +330,13 @@ const CHUNK_BYTES: usize = 64 * 1024;
 /// written while the rows arrive.
 #[utoipa::path(get, path = "/api/v1/lines/{line}/sites",
     params(("line" = String, Path),
-           ("from_km" = Option<f64>, Query), ("to_km" = Option<f64>, Query),
-           ("kind" = Option<String>, Query, description = "squat, insulated_joint or weld"),
-           ("severity" = Option<String>, Query, description = "light, moderate or severe"),
-           ("since" = Option<String>, Query, description = "RFC 3339: last seen at or after"),
-           ("verdict" = Option<String>, Query, description = "confirmed, rejected or none"),
-           ("limit" = Option<i64>, Query), ("format" = Option<String>, Query, description = "json, csv or geojson")),
+           ("from_km" = Option<f64>, Query, description = "at most to_km"), ("to_km" = Option<f64>, Query),
+           ("kind" = Option<String>, Query, pattern = "^(squat|insulated_joint|weld)$"),
+           ("severity" = Option<String>, Query, pattern = "^(light|moderate|severe)$"),
+           ("since" = Option<String>, Query, format = DateTime, description = "RFC 3339: last seen at or after"),
+           ("verdict" = Option<String>, Query, pattern = "^(confirmed|rejected|none)$"),
+           ("limit" = Option<i64>, Query, minimum = 1, maximum = 100000, description = "default 10 000"),
+           ("format" = Option<String>, Query, pattern = "^(json|csv|geojson)$", description = "else by Accept; default json")),
     responses((status = 200, body = SiteMap),
               (status = 200, content_type = "text/csv"),
               (status = 200, content_type = "application/geo+json"),
@@ -342,10 +349,11 @@ pub async fn line_sites(
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     use futures_util::StreamExt;
-    let (mut q, format) = map_query(&line, raw.as_deref(), &headers)?;
+    // An unknown line is 404 whatever the query says.
     if !sites::line_known(&state.pool, &line).await? {
         return Err(ApiError::not_found(format!("line {line:?}")));
     }
+    let (mut q, format) = map_query(&line, raw.as_deref(), &headers)?;
     let limit = usize::try_from(q.limit).unwrap_or(usize::MAX);
     q.limit += 1;
     let mut head = Vec::new();
@@ -450,7 +458,7 @@ fn head_string(buf: &mut Vec<u8>) -> impl std::fmt::Write + '_ {
 }
 
 /// A site and its passes.
-#[utoipa::path(get, path = "/api/v1/sites/{id}", params(("id" = i64, Path)),
+#[utoipa::path(get, path = "/api/v1/sites/{id}", params(("id" = i64, Path, minimum = 1, maximum = 9.0e18)),
     responses((status = 200, body = SiteDetail),
               (status = 404, body = crate::Problem, content_type = "application/problem+json")))]
 pub async fn get_site(
@@ -469,7 +477,7 @@ pub async fn get_site(
 }
 
 /// An engineer's verdict on a site; confirmed and rejected sites label training data.
-#[utoipa::path(put, path = "/api/v1/sites/{id}/verdict", params(("id" = i64, Path)),
+#[utoipa::path(put, path = "/api/v1/sites/{id}/verdict", params(("id" = i64, Path, minimum = 1, maximum = 9.0e18)),
     request_body = VerdictRequest,
     responses((status = 200, body = SiteView),
               (status = 404, body = crate::Problem, content_type = "application/problem+json"),

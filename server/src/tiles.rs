@@ -237,7 +237,7 @@ fn geometry(t: &TripRecord) -> TileGeometry {
 }
 
 /// A trip's metadata, channels, warnings, defects and tile geometry.
-#[utoipa::path(get, path = "/api/v1/trips/{trip}", params(("trip" = i64, Path)), responses(
+#[utoipa::path(get, path = "/api/v1/trips/{trip}", params(("trip" = i64, Path, minimum = 1, maximum = 9.0e18)), responses(
     (status = 200, body = TripView),
     (status = 404, body = crate::Problem, content_type = "application/problem+json")))]
 pub async fn get_trip(
@@ -428,9 +428,11 @@ impl TileCache {
 
 /// One spectrogram tile as PNG.
 #[utoipa::path(get, path = "/api/v1/trips/{trip}/channels/{ch}/tiles/{z}/{x}.png",
-    params(("trip" = i64, Path), ("ch" = i32, Path), ("z" = u32, Path), ("x" = String, Path, description = "tile index then .png"),
-           ("band" = Option<String>, Query, description = "lo-hi Hz"), ("cmap" = Option<String>, Query, description = "viridis or inferno")),
+    params(("trip" = i64, Path, minimum = 1, maximum = 9.0e18), ("ch" = i32, Path, minimum = 0, maximum = 63), ("z" = u32, Path, minimum = 0, maximum = 63), ("x" = String, Path, description = "tile index then .png", pattern = r"^[0-9]{1,19}\.png$"),
+           ("band" = Option<String>, Query, description = "lo-hi Hz, 0 <= lo < hi <= Nyquist", pattern = r"^[0-9]{1,6}(\.[0-9]{1,6})?-[0-9]{1,6}(\.[0-9]{1,6})?$"),
+           ("cmap" = Option<String>, Query, description = "viridis or inferno", pattern = "^(viridis|inferno)$")),
     responses((status = 200, content_type = "image/png"), (status = 304),
+              (status = 400, body = crate::Problem, content_type = "application/problem+json", description = "the query string does not parse (a `cmap` not in the list, a repeated key)"),
               (status = 404, body = crate::Problem, content_type = "application/problem+json"),
               (status = 422, body = crate::Problem, content_type = "application/problem+json")))]
 pub async fn tile(
@@ -458,7 +460,9 @@ pub async fn tile(
     }
     let zmax = layout::zmax(n_frames);
     if z > zmax {
-        return Err(bad("path.z", format!("zoom levels are 0..={zmax}")));
+        return Err(ApiError::not_found(format!(
+            "tile z={z} (zoom levels are 0..={zmax})"
+        )));
     }
     let g = layout::frames_per_px(n_frames, z);
     let tiles = n_frames.div_ceil(g * layout::TILE_WIDTH_PX);
@@ -801,8 +805,9 @@ pub struct TraceView {
 
 /// The ABA trace of a window, with km and speed.
 #[utoipa::path(get, path = "/api/v1/trips/{trip}/channels/{ch}/trace",
-    params(("trip" = i64, Path), ("ch" = i32, Path), ("t0_s" = f64, Query), ("t1_s" = f64, Query), ("px" = u64, Query)),
+    params(("trip" = i64, Path, minimum = 1, maximum = 9.0e18), ("ch" = i32, Path, minimum = 0, maximum = 63), ("t0_s" = f64, Query, minimum = 0), ("t1_s" = f64, Query, minimum = 0), ("px" = u64, Query, minimum = 1, maximum = 20000)),
     responses((status = 200, body = TraceView), (status = 304),
+              (status = 400, body = crate::Problem, content_type = "application/problem+json", description = "the query string does not parse (a repeated key)"),
               (status = 404, body = crate::Problem, content_type = "application/problem+json"),
               (status = 422, body = crate::Problem, content_type = "application/problem+json")))]
 pub async fn trace(

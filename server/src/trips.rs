@@ -43,7 +43,8 @@ pub struct TripList {
 
 /// Trips, newest first, `limit` per page (1–500, default 100), keyset-paginated by `before`.
 #[utoipa::path(get, path = "/api/v1/trips",
-    params(("limit" = Option<i64>, Query), ("before" = Option<i64>, Query, description = "list ids below this")),
+    params(("limit" = Option<i64>, Query, minimum = 1, maximum = 500, description = "default 100"),
+           ("before" = Option<i64>, Query, minimum = 1, maximum = 9.0e18, description = "list ids below this")),
     responses((status = 200, body = TripList),
               (status = 422, body = crate::Problem, content_type = "application/problem+json")))]
 pub async fn list_trips(
@@ -70,7 +71,7 @@ pub async fn list_trips(
                 }),
             },
             "before" => match value.parse::<i64>() {
-                Ok(v) if v > 0 => before = Some(v),
+                Ok(v) if (1..=crate::error::MAX_ID).contains(&v) => before = Some(v),
                 _ => errors.push(ProblemItem {
                     location: loc,
                     reason: format!("{value:?} is not a positive trip id"),

@@ -164,7 +164,24 @@ fn header_str<'a>(h: &'a HeaderMap, name: &str) -> Option<&'a str> {
     h.get(name).and_then(|v| v.to_str().ok())
 }
 
-fn check_version(h: &HeaderMap) -> Result<(), UploadError> {
+/// 422 naming every one of `required` (besides `Tus-Resumable`; name, why) that is
+/// missing, then
+/// 412 when `Tus-Resumable` is not the version spoken (tus 1.0).
+fn check_tus(h: &HeaderMap, required: &[(&str, &str)]) -> Result<(), UploadError> {
+    let missing: Vec<ProblemItem> = std::iter::once(("Tus-Resumable", "required: 1.0.0"))
+        .chain(required.iter().copied())
+        .filter(|(name, _)| !h.contains_key(*name))
+        .map(|(name, reason)| ProblemItem {
+            location: format!("header.{name}"),
+            reason: reason.into(),
+        })
+        .collect();
+    if !missing.is_empty() {
+        return Err(UploadError::Api(ApiError::BadRequest {
+            detail: format!("{} required header(s) missing", missing.len()),
+            errors: missing,
+        }));
+    }
     match header_str(h, "tus-resumable") {
         Some(TUS_VERSION) => Ok(()),
         _ => Err(UploadError::Version),
@@ -289,7 +306,11 @@ async fn check_storage(state: &AppState, new_bytes: u64, quota: bool) -> Result<
 }
 
 /// Creates an upload (tus creation).
-#[utoipa::path(post, path = "/api/v1/uploads", responses(
+#[utoipa::path(post, path = "/api/v1/uploads",
+    params(("Tus-Resumable" = String, Header, pattern = r"^1\.0\.0$", description = "the tus version: 1.0.0 (else 412)"),
+           ("Upload-Length" = u64, Header, minimum = 0, maximum = 68719476736.0, description = "the file's bytes; at most the role's limit (413)"),
+           ("Upload-Metadata" = String, Header, description = "tus metadata: `filename` (required; base64 of the file's name in the bundle), `role`, `sha256` (hex), each value base64")),
+    responses(
     (status = 201, description = "created; Location names the upload"),
     (status = 412, body = Problem, content_type = "application/problem+json"),
     (status = 413, body = Problem, content_type = "application/problem+json"),
@@ -300,7 +321,16 @@ pub async fn create(
     State(state): State<AppState>,
     headers: HeaderMap,
 ) -> Result<Response, UploadError> {
-    check_version(&headers)?;
+    check_tus(
+        &headers,
+        &[
+            (
+                "Upload-Length",
+                "required (Upload-Defer-Length is not supported)",
+            ),
+            ("Upload-Metadata", "required: `filename` at least"),
+        ],
+    )?;
     sweep_expired(&state).await;
     let mut errors = Vec::new();
     let length = match header_str(&headers, "upload-length").map(str::parse::<u64>) {
@@ -312,13 +342,8 @@ pub async fn create(
             ));
             None
         }
-        None => {
-            errors.push((
-                "header.Upload-Length",
-                "required (Upload-Defer-Length is not supported)".to_owned(),
-            ));
-            None
-        }
+        // Present: `check_tus` requires it.
+        None => None,
     };
     if let Some(n) = length
         && n > MAX_UPLOAD_BYTES
@@ -436,15 +461,15 @@ pub async fn create(
 }
 
 /// The upload's offset (tus core).
-#[utoipa::path(head, path = "/api/v1/uploads/{id}", params(("id" = String, Path)), responses(
+#[utoipa::path(head, path = "/api/v1/uploads/{id}", params(("id" = String, Path, pattern = r"^[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}$"), ("Tus-Resumable" = String, Header, pattern = r"^1\.0\.0$", description = "the tus version: 1.0.0 (else 412)")), responses(
     (status = 200, description = "Upload-Offset and Upload-Length in headers"),
-    (status = 404), (status = 410)))]
+    (status = 404), (status = 410), (status = 412), (status = 422, description = "the id is not a UUID")))]
 pub async fn head(
     State(state): State<AppState>,
     Path(raw): Path<String>,
     headers: HeaderMap,
 ) -> Result<Response, UploadError> {
-    check_version(&headers)?;
+    check_tus(&headers, &[])?;
     let u = load(&state, parse_upload_id(&raw)?).await?;
     let mut r = StatusCode::OK.into_response();
     let h = r.headers_mut();
@@ -468,8 +493,16 @@ pub async fn head(
 
 /// Appends a chunk (tus core + checksum). One PATCH at a time per upload: a second
 /// one while the first runs is answered 409.
-#[utoipa::path(patch, path = "/api/v1/uploads/{id}", params(("id" = String, Path)), request_body(content = Vec<u8>, content_type = "application/offset+octet-stream"), responses(
+#[utoipa::path(patch, path = "/api/v1/uploads/{id}",
+    params(("id" = String, Path, pattern = r"^[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}$"), ("Tus-Resumable" = String, Header, pattern = r"^1\.0\.0$", description = "the tus version: 1.0.0 (else 412)"),
+           ("Upload-Offset" = u64, Header, minimum = 0, maximum = 68719476736.0, description = "the upload's offset, as HEAD says (else 409)"),
+           ("Upload-Checksum" = Option<String>, Header, nullable = false, pattern = r"^sha256 [A-Za-z0-9+/]{42}[AEIMQUYcgkosw048]=$", description = "the chunk's SHA-256, base64 (canonical: 44 characters), 460 on a mismatch")),
+    request_body(content = Vec<u8>, content_type = "application/offset+octet-stream"), responses(
     (status = 204, description = "appended; new Upload-Offset in headers"),
+    (status = 404, body = Problem, content_type = "application/problem+json"),
+    (status = 410, body = Problem, content_type = "application/problem+json", description = "the upload expired"),
+    (status = 412, body = Problem, content_type = "application/problem+json"),
+    (status = 415, body = Problem, content_type = "application/problem+json", description = "Content-Type is not application/offset+octet-stream"),
     (status = 409, body = Problem, content_type = "application/problem+json", description = "Upload-Offset is not the upload's, or another PATCH of it is in flight: ask HEAD and resume"),
     (status = 413, body = Problem, content_type = "application/problem+json", description = "the body exceeds the bytes left, or the upload has the most parts an upload may have and this PATCH does not complete it"),
     (status = 422, body = Problem, content_type = "application/problem+json", description = "a bad header, or a PATCH that does not complete the upload and is smaller than the minimum (1 MiB by default)"),
@@ -485,7 +518,10 @@ pub async fn patch(
     headers: HeaderMap,
     body: Body,
 ) -> Result<Response, UploadError> {
-    check_version(&headers)?;
+    check_tus(
+        &headers,
+        &[("Upload-Offset", "required: the offset HEAD gives")],
+    )?;
     if header_str(&headers, "content-type") != Some("application/offset+octet-stream") {
         return Err(UploadError::MediaType);
     }
@@ -903,14 +939,17 @@ pub(crate) async fn reject_open_bundle(
 }
 
 /// Terminates an upload (tus termination).
-#[utoipa::path(delete, path = "/api/v1/uploads/{id}", params(("id" = String, Path)), responses(
-    (status = 204, description = "deleted"), (status = 404), (status = 423)))]
+#[utoipa::path(delete, path = "/api/v1/uploads/{id}", params(("id" = String, Path, pattern = r"^[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}$"), ("Tus-Resumable" = String, Header, pattern = r"^1\.0\.0$", description = "the tus version: 1.0.0 (else 412)")), responses(
+    (status = 204, description = "deleted"),
+    (status = 404, body = Problem, content_type = "application/problem+json"), (status = 410, body = Problem, content_type = "application/problem+json"), (status = 412, body = Problem, content_type = "application/problem+json"),
+    (status = 422, body = Problem, content_type = "application/problem+json", description = "the id is not a UUID"),
+    (status = 423, body = Problem, content_type = "application/problem+json")))]
 pub async fn delete(
     State(state): State<AppState>,
     Path(raw): Path<String>,
     headers: HeaderMap,
 ) -> Result<Response, UploadError> {
-    check_version(&headers)?;
+    check_tus(&headers, &[])?;
     let id = parse_upload_id(&raw)?;
     let u = uploads::get_upload(&state.pool, id)
         .await?

@@ -210,9 +210,10 @@ async fn tiles_show_the_chirp_on_its_rows_and_the_impulse_at_every_zoom() {
 
     // Bad parameters are 422/404 problems, never 500.
     for (uri, status) in [
+        // A zoom past the deepest is a tile that does not exist, as x past the last.
         (
             format!("/api/v1/trips/{trip}/channels/0/tiles/{}/0.png", zmax + 1),
-            422,
+            404,
         ),
         (
             format!("/api/v1/trips/{trip}/channels/0/tiles/0/0.png?band=9000-100"),

@@ -177,12 +177,24 @@ async fn chunk_and_file_checksums_are_enforced() {
         )
         .await;
     assert_eq!(r.status(), StatusCode::NOT_FOUND);
-    // Missing Tus-Resumable: 412 with problem+json.
+    // Missing Tus-Resumable: 422 naming it; another version: 412 (tus 1.0), each
+    // with problem+json.
     let r = app
         .call(Request::head(&path2).body(Body::empty()).expect("request"))
         .await;
+    assert_eq!(r.status(), StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+    let r = app
+        .call(
+            Request::head(&path2)
+                .header("tus-resumable", "0.2.2")
+                .body(Body::empty())
+                .expect("request"),
+        )
+        .await;
     assert_eq!(r.status(), StatusCode::PRECONDITION_FAILED);
     assert_eq!(r.headers()["content-type"], "application/problem+json");
+    assert_eq!(r.headers()["tus-version"], "1.0.0");
     app.stop().await;
 }
 

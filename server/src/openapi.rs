@@ -1,0 +1,148 @@
+//! The OpenAPI document: every operation as its handler declares it, plus the
+//! answers any operation can give that no handler names (added here in one place so
+//! the document tells the whole truth): 503 when a store is out of reach, 408 past the
+//! request deadline, the body refusals of a JSON body, and 422 for bad parameters.
+
+use utoipa::OpenApi;
+use utoipa::openapi::path::Operation;
+use utoipa::openapi::{Content, Ref, RefOr, Response};
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "squatwatch",
+        description = "Rail surface defect detection from SMW axle box accelerations, and the WERAN wheel/rail model."
+    ),
+    paths(
+        crate::livez,
+        crate::readyz,
+        crate::jobs::get_job,
+        crate::jobs::cancel_job,
+        crate::tus::options,
+        crate::tus::create,
+        crate::tus::head,
+        crate::tus::patch,
+        crate::tus::delete,
+        crate::bundles::create_bundle,
+        crate::bundles::get_bundle,
+        crate::bundles::seal_bundle,
+        crate::trips::list_trips,
+        crate::tiles::get_trip,
+        crate::tiles::tile,
+        crate::tiles::trace,
+        crate::detections::trip_detections,
+        crate::detections::process_trip,
+        crate::models::create_model,
+        crate::models::list_models,
+        crate::models::get_model,
+        crate::models::get_artefact,
+        crate::models::activate_model,
+        crate::sites::line_sites,
+        crate::sites::get_site,
+        crate::sites::put_verdict
+    ),
+    components(schemas(
+        crate::Problem,
+        crate::ProblemItem,
+        crate::jobs::JobView,
+        crate::jobs::CancelView,
+        crate::bundles::NewBundle,
+        crate::bundles::UploadId,
+        crate::bundles::Sha256Hex,
+        crate::bundles::SealBundle,
+        crate::bundles::BundleView,
+        crate::trips::TripList,
+        crate::trips::TripListItem,
+        crate::tiles::TripView,
+        crate::tiles::TileGeometry,
+        crate::tiles::TraceView,
+        crate::tiles::FixView,
+        crate::detections::DetectionView,
+        crate::detections::ProcessingView,
+        crate::detections::TripDetections,
+        crate::detections::ProcessRequest,
+        crate::detections::ProcessQueued,
+        crate::models::NewModelRequest,
+        crate::models::ModelView,
+        crate::models::ModelList,
+        crate::models::ActivationView,
+        crate::sites::SiteView,
+        crate::sites::SiteMap,
+        crate::sites::SiteDetail,
+        crate::sites::PassView,
+        crate::sites::VerdictRequest
+    ))
+)]
+struct ApiDoc;
+
+/// The OpenAPI document of the API.
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    let mut doc = ApiDoc::openapi();
+    for (path, item) in &mut doc.paths.paths {
+        let ops = [
+            ("GET", &mut item.get),
+            ("PUT", &mut item.put),
+            ("POST", &mut item.post),
+            ("DELETE", &mut item.delete),
+            ("OPTIONS", &mut item.options),
+            ("HEAD", &mut item.head),
+            ("PATCH", &mut item.patch),
+        ];
+        for (method, op) in ops {
+            if let Some(op) = op {
+                add_common_answers(path, method, op);
+            }
+        }
+    }
+    doc
+}
+
+fn problem(description: &str) -> RefOr<Response> {
+    let mut r = Response::new(description);
+    r.content.insert(
+        "application/problem+json".into(),
+        RefOr::T(Content::new(Some(
+            RefOr::<utoipa::openapi::schema::Schema>::Ref(Ref::from_schema_name("Problem")),
+        ))),
+    );
+    RefOr::T(r)
+}
+
+fn add_common_answers(path: &str, method: &str, op: &mut Operation) {
+    let api = path.starts_with("/api/v1/");
+    let streams_body = method == "PATCH" && path == "/api/v1/uploads/{id}";
+    let json_body = op
+        .request_body
+        .as_ref()
+        .is_some_and(|b| matches!(b, RefOr::T(b) if b.content.contains_key("application/json")));
+    let has_params = op.parameters.as_ref().is_some_and(|p| !p.is_empty());
+    let mut add = |status: &str, description: &str| {
+        op.responses
+            .responses
+            .entry(status.into())
+            .or_insert_with(|| problem(description));
+    };
+    if api || path == "/readyz" {
+        add(
+            "503",
+            "a store behind the server is out of reach; Retry-After says when to try again",
+        );
+    }
+    if api && !streams_body {
+        add(
+            "408",
+            "the request took longer than the deadline, or its body paused too long",
+        );
+    }
+    if json_body {
+        add("400", "the body is not JSON");
+        add("413", "the body is larger than 2 MiB");
+        add("415", "Content-Type is not application/json");
+    }
+    if has_params || json_body {
+        add(
+            "422",
+            "a parameter or the body is invalid; `errors` names each",
+        );
+    }
+}
