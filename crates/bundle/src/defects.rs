@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::issue::{Issue, Location, Reason, Warning};
 use crate::position::{
-    MAX_ISSUES_PER_FILE, csv_reader, invalid, parse_number, push_capped, resolve_header, row_issue,
+    MAX_ISSUES_PER_FILE, csv_reader, invalid, parse_km, push_capped, resolve_header, row_issue,
     well_formed_record,
 };
 
@@ -183,7 +183,7 @@ pub fn parse_defects(
             },
             &mut issues,
         );
-        let km = parse_number(field(2));
+        let km = parse_km(field(2));
         let rail = choice(field(3), &[("left", Rail::Left), ("right", Rail::Right)]);
         let kind = choice(
             field(4),

@@ -58,7 +58,10 @@ pub use position::{
     ODOMETER_WINDOW_S, POSITION_FILE, SLOW_SPEED_M_S, check_coverage, continuous_runs,
     is_discontinuity, parse_positions,
 };
-pub use source::{BundleSource, MemorySource, SourceFault, TAR_FILE, TarSource, source_fault};
+pub use source::{
+    BundleSource, MAX_TAR_HEADER_BYTES, MemorySource, SourceFault, TAR_FILE, TarSource,
+    source_fault,
+};
 pub use trip::{Axis, Channel, FORMAT, Orientation, Side, TRIP_FILE, TripJson, parse_trip};
 pub use wav::{SampleFormat, WavFormat, read_wav_format};
 
@@ -364,11 +367,14 @@ where
     let mut names = src.list();
     names.sort();
 
+    // Segment-like names (`aba-…wav`) are judged by `segment_names`; any other name,
+    // `abab.wav` too, is ignored with a warning rather than silently.
     let known = |n: &str| {
         n == TRIP_FILE
             || n == POSITION_FILE
             || n == DEFECTS_FILE
-            || (n.starts_with("aba") && n.ends_with(".wav"))
+            || n == "aba.wav"
+            || (n.starts_with("aba-") && n.ends_with(".wav"))
     };
     for n in names.iter().filter(|n| !known(n)) {
         warnings.push(Warning {

@@ -56,6 +56,8 @@ const OPTIONAL: [&str; 3] = ["track", "lat", "lon"];
 
 /// Cap on findings per CSV file, so a garbage file yields a readable report.
 pub(crate) const MAX_ISSUES_PER_FILE: usize = 1000;
+/// Unknown CSV columns warned about by name; the rest are counted.
+const MAX_IGNORED_COLUMNS: usize = 20;
 
 /// Column indices resolved from a header, or the header's issues.
 pub(crate) fn resolve_header(
@@ -67,52 +69,77 @@ pub(crate) fn resolve_header(
 ) -> Result<Vec<Option<usize>>, Vec<Issue>> {
     let mut issues = Vec::new();
     let names: Vec<&str> = header.iter().collect();
-    for (i, n) in names.iter().enumerate() {
+    // A header line may hold millions of columns: the findings are capped, unknown
+    // columns named up to a limit and then counted, duplicates found by hashing.
+    let mut seen = std::collections::HashSet::new();
+    let mut unknown = 0usize;
+    let at_column = |n: &str, r: Reason| {
+        Issue::new(
+            file,
+            Location::Column {
+                column: crate::text::excerpt(n),
+            },
+            r,
+        )
+    };
+    for n in &names {
         if let Some(r) = crate::text::control_reason(n, false) {
-            issues.push(Issue::new(
-                file,
-                Location::Column {
-                    column: crate::text::excerpt(n),
-                },
-                r,
-            ));
-        } else if names[..i].contains(n) {
-            issues.push(Issue::new(
-                file,
-                Location::Column {
-                    column: (*n).to_owned(),
-                },
-                Reason::Duplicate {
-                    what: "column".to_owned(),
-                    name: (*n).to_owned(),
-                },
-            ));
+            push_capped(&mut issues, at_column(n, r));
+        } else if !seen.insert(*n) {
+            let r = Reason::Duplicate {
+                what: "column".to_owned(),
+                name: crate::text::excerpt(n),
+            };
+            push_capped(&mut issues, at_column(n, r));
         } else if !required.contains(n) && !optional.contains(n) {
-            warnings.push(Warning {
-                file: file.to_owned(),
-                at: Location::Column {
-                    column: (*n).to_owned(),
-                },
-                kind: WarningKind::IgnoredField {
-                    name: (*n).to_owned(),
-                },
-                message: format!("{file} column `{n}`: not part of smw-trip/1, ignored"),
-            });
+            unknown += 1;
+            if unknown <= MAX_IGNORED_COLUMNS {
+                let n = crate::text::excerpt(n);
+                warnings.push(Warning {
+                    file: file.to_owned(),
+                    at: Location::Column { column: n.clone() },
+                    kind: WarningKind::IgnoredField { name: n.clone() },
+                    message: format!("{file} column `{n}`: not part of smw-trip/1, ignored"),
+                });
+            }
         }
+    }
+    if unknown > MAX_IGNORED_COLUMNS {
+        let more = unknown - MAX_IGNORED_COLUMNS;
+        warnings.push(Warning {
+            file: file.to_owned(),
+            at: Location::File,
+            kind: WarningKind::IgnoredField {
+                name: format!("and {more} more"),
+            },
+            message: format!("{file}: and {more} more columns not part of smw-trip/1, ignored"),
+        });
     }
     let mut cols = Vec::new();
     for r in required {
         let idx = names.iter().position(|n| n == r);
         if idx.is_none() {
-            issues.push(Issue::new(
-                file,
-                Location::Column {
-                    column: (*r).to_owned(),
-                },
-                Reason::Missing,
-            ));
+            push_capped(
+                &mut issues,
+                Issue::new(
+                    file,
+                    Location::Column {
+                        column: (*r).to_owned(),
+                    },
+                    Reason::Missing,
+                ),
+            );
         }
         cols.push(idx);
+    }
+    if issues.len() >= MAX_ISSUES_PER_FILE {
+        issues.push(Issue::new(
+            file,
+            Location::File,
+            Reason::MalformedRow {
+                detail: format!("more than {MAX_ISSUES_PER_FILE} errors; later ones not listed"),
+            },
+        ));
     }
     for o in optional {
         cols.push(names.iter().position(|n| n == o));
@@ -205,6 +232,15 @@ pub(crate) fn parse_number(v: &str) -> Result<f64, Reason> {
     }
 }
 
+/// Parse a `km` field: finite, and finite in metres too (`1.7976931348623157e308` km
+/// is a finite f64 but an infinite chainage).
+pub(crate) fn parse_km(v: &str) -> Result<f64, Reason> {
+    match parse_number(v)? {
+        x if (x * 1000.0).is_finite() => Ok(x),
+        _ => Err(invalid(v, "a finite decimal number of km")),
+    }
+}
+
 /// Parse and validate `position.csv` (all rules except coverage, which needs
 /// the recording's duration: [`check_coverage`]).
 pub fn parse_positions(
@@ -241,12 +277,19 @@ pub fn parse_positions(
         };
         let field = |i: usize| cols[i].and_then(|c| rec.get(c)).unwrap_or("");
         let mut row_ok = true;
-        let mut num = |i: usize, issues: &mut Vec<Issue>| match parse_number(field(i)) {
-            Ok(x) => Some(x),
-            Err(r) => {
-                row_ok = false;
-                push_capped(issues, row_issue(f, line_no, Some(REQUIRED[i]), r));
-                None
+        let mut num = |i: usize, issues: &mut Vec<Issue>| {
+            let parsed = if REQUIRED[i] == "km" {
+                parse_km(field(i))
+            } else {
+                parse_number(field(i))
+            };
+            match parsed {
+                Ok(x) => Some(x),
+                Err(r) => {
+                    row_ok = false;
+                    push_capped(issues, row_issue(f, line_no, Some(REQUIRED[i]), r));
+                    None
+                }
             }
         };
         let t = num(0, &mut issues);

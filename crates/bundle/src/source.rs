@@ -1,7 +1,7 @@
 //! Where bundle files come from: a trait the shells implement (a folder on
 //! disk, an object store), an in-memory source, and an uncompressed tar.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::io::{self, Cursor, Read, Seek, SeekFrom};
 
 use crate::issue::{BundleErrors, Issue, Location, Reason};
@@ -104,12 +104,50 @@ struct TarFile {
     size: u64,
 }
 
+/// Most bytes indexing a tar may read, headers and the GNU long names/links and pax
+/// records before them (the tar reader holds each record whole; file data is seeked
+/// over, not read). A bundle of a thousand segments needs about 1 MB; the limit also
+/// bounds the number of entries, and so the index, to 32 768.
+pub const MAX_TAR_HEADER_BYTES: u64 = 16 << 20;
+
+/// The archive as indexing reads it: reads beyond [`MAX_TAR_HEADER_BYTES`] in all fail,
+/// so that no header can make the index hold more than that.
+struct Budgeted<'r, R> {
+    inner: &'r mut R,
+    left: u64,
+}
+
+impl<R: Read> Read for Budgeted<'_, R> {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        if self.left == 0 && !buf.is_empty() {
+            return Err(io::Error::other(format!(
+                "the archive's headers (names, links, pax records) exceed {MAX_TAR_HEADER_BYTES} bytes"
+            )));
+        }
+        let cap = buf
+            .len()
+            .min(usize::try_from(self.left).unwrap_or(usize::MAX));
+        let n = self.inner.read(&mut buf[..cap])?;
+        self.left -= n as u64;
+        Ok(n)
+    }
+}
+
+impl<R: Seek> Seek for Budgeted<'_, R> {
+    fn seek(&mut self, to: SeekFrom) -> io::Result<u64> {
+        self.inner.seek(to)
+    }
+}
+
 /// An uncompressed `.tar` of one bundle folder, indexed once (headers only;
 /// data is skipped by seeking) and then read file by file.
 ///
 /// Rejected entries: absolute paths, `..` components, non-UTF-8 paths, hard
 /// and symbolic links, any type other than regular file or directory,
-/// entries outside the single top-level folder, duplicate names.
+/// entries outside the single top-level folder, duplicate names, files whose data
+/// runs past the end of the archive (a cut tar). An archive whose headers cannot be
+/// read, or exceed [`MAX_TAR_HEADER_BYTES`], is refused at the header where reading
+/// stopped.
 #[derive(Debug)]
 pub struct TarSource<R> {
     reader: R,
@@ -135,34 +173,53 @@ impl<R: Read + Seek> TarSource<R> {
         let mut issues = Vec::new();
         let mut folder: Option<String> = None;
         let mut files: BTreeMap<String, TarFile> = BTreeMap::new();
-        let mut dirs: Vec<String> = Vec::new();
+        let mut dirs: BTreeSet<String> = BTreeSet::new();
+        let unavailable = |e: &io::Error| {
+            source_fault(e).map(|f| crate::BundleError::Unavailable {
+                file: TAR_FILE.to_owned(),
+                detail: f.to_string(),
+            })
+        };
+        // Where an unreadable entry is: the header after the last entry read (or that
+        // entry's own, when its size points past any archive).
+        let io_err = |offset: u64, e: io::Error| {
+            Issue::new(
+                TAR_FILE,
+                Location::Offset { offset },
+                Reason::Unreadable {
+                    detail: e.to_string(),
+                },
+            )
+        };
+        let len = match reader
+            .seek(SeekFrom::End(0))
+            .and_then(|n| reader.seek(SeekFrom::Start(0)).map(|_| n))
         {
-            let mut archive = tar::Archive::new(&mut reader);
-            let unavailable = |e: &io::Error| {
-                source_fault(e).map(|f| crate::BundleError::Unavailable {
-                    file: TAR_FILE.to_owned(),
-                    detail: f.to_string(),
-                })
-            };
-            let io_err = |e: io::Error| {
-                Issue::new(
-                    TAR_FILE,
-                    Location::File,
-                    Reason::Unreadable {
-                        detail: e.to_string(),
-                    },
-                )
-            };
+            Ok(n) => n,
+            Err(e) => {
+                return Err(unavailable(&e).unwrap_or_else(|| {
+                    crate::BundleError::Invalid(BundleErrors {
+                        errors: vec![io_err(0, e)],
+                    })
+                }));
+            }
+        };
+        {
+            let mut archive = tar::Archive::new(Budgeted {
+                inner: &mut reader,
+                left: MAX_TAR_HEADER_BYTES,
+            });
             let entries = match archive.entries_with_seek() {
                 Ok(e) => e,
                 Err(e) => {
                     return Err(unavailable(&e).unwrap_or_else(|| {
                         crate::BundleError::Invalid(BundleErrors {
-                            errors: vec![io_err(e)],
+                            errors: vec![io_err(0, e)],
                         })
                     }));
                 }
             };
+            let (mut last_header, mut next_header) = (0u64, 0u64);
             for entry in entries {
                 let entry = match entry {
                     Ok(e) => e,
@@ -170,11 +227,20 @@ impl<R: Read + Seek> TarSource<R> {
                         if let Some(fault) = unavailable(&e) {
                             return Err(fault);
                         }
-                        issues.push(io_err(e));
+                        let at = if next_header < len {
+                            next_header
+                        } else {
+                            last_header
+                        };
+                        issues.push(io_err(at, e));
                         break;
                     }
                 };
                 let at = entry.raw_header_position();
+                last_header = at;
+                next_header = entry
+                    .raw_file_position()
+                    .saturating_add(entry.size().div_ceil(512).saturating_mul(512));
                 let Ok(path) = std::str::from_utf8(&entry.path_bytes()).map(str::to_owned) else {
                     issues.push(tar_issue(
                         at,
@@ -242,7 +308,7 @@ impl<R: Read + Seek> TarSource<R> {
                 }
                 let name = rest.join("/");
                 if is_dir {
-                    if dirs.contains(&name) {
+                    if !dirs.insert(name) {
                         issues.push(Issue::new(
                             TAR_FILE,
                             Location::Offset { offset: at },
@@ -252,7 +318,6 @@ impl<R: Read + Seek> TarSource<R> {
                             },
                         ));
                     }
-                    dirs.push(name);
                     continue;
                 }
                 if files.contains_key(&name) {
@@ -266,13 +331,20 @@ impl<R: Read + Seek> TarSource<R> {
                     ));
                     continue;
                 }
-                files.insert(
-                    name,
-                    TarFile {
-                        data_offset: entry.raw_file_position(),
-                        size: entry.size(),
-                    },
-                );
+                let (data_offset, size) = (entry.raw_file_position(), entry.size());
+                if data_offset.saturating_add(size) > len {
+                    // A cut archive: the file would be short (a CSV cut at a row
+                    // boundary would even pass).
+                    issues.push(tar_issue(
+                        at,
+                        &path,
+                        &format!(
+                            "the archive ends inside the entry's {size} bytes of data (truncated tar)"
+                        ),
+                    ));
+                    continue;
+                }
+                files.insert(name, TarFile { data_offset, size });
             }
         }
         let Some(folder) = folder else {

@@ -2,6 +2,8 @@
 //! generator wrote, and every validation rule rejects with its own error
 //! (file + row/field/frame + reason).
 
+#[path = "bundle/fuzz.rs"]
+mod fuzz;
 #[path = "bundle/limits.rs"]
 mod limits;
 #[path = "bundle/sources.rs"]
