@@ -1928,8 +1928,11 @@ fn main() {
     rows.push((
         "server peak RSS (VmHWM)".into(),
         server_hwm.map_or("?".into(), |m| format!("{m:.0} MB")),
-        "<= 200 MB".into(),
-        server_hwm.map(|m| m <= 200.0),
+        // The server's budgets: tile and frame-block caches 64 + 96 MB, at most 64 PATCH
+        // bodies at once of <= 6 MiB each (two write buffers and the hash batches),
+        // ~30 MB of its own.
+        "<= 600 MB (budgets)".into(),
+        server_hwm.map(|m| m <= 600.0),
     ));
     for (p, m) in &worker_hwm {
         rows.push((format!("worker {p} peak RSS (VmHWM)"), m.map_or("?".into(), |m| format!("{m:.0} MB")), "—".into(), None));

@@ -97,9 +97,10 @@ pub struct Limits {
 impl Default for Limits {
     /// 100 000 parts: a 64 GiB tar in 1 MiB PATCHes with room for 30 000
     /// interruptions; no quota; 1 GiB free; PATCHes of at least 1 MiB, averaging at
-    /// least 16 KiB/s after their first minute (a GSM link does 30 KiB/s); 256 PATCH
-    /// bodies at once, 16 from one address (the CLI sends one at a time); 30 s per
-    /// other request, its body pausing at most 10 s.
+    /// least 16 KiB/s after their first minute (a GSM link does 30 KiB/s); 64 PATCH
+    /// bodies at once (each holds up to ~6 MiB: two 1 MiB write buffers and the hash
+    /// batches), 16 from one address (the CLI sends one at a time); 30 s per other
+    /// request, its body pausing at most 10 s.
     fn default() -> Self {
         Self {
             max_parts_per_upload: 100_000,
@@ -108,7 +109,7 @@ impl Default for Limits {
             min_patch_bytes: 1 << 20,
             min_patch_rate_bytes_per_s: 16 << 10,
             patch_rate_grace: Duration::from_secs(60),
-            max_patches_in_flight: 256,
+            max_patches_in_flight: 64,
             max_patches_per_client: 16,
             request_deadline: Duration::from_secs(30),
             request_body_idle: Duration::from_secs(10),

@@ -252,8 +252,9 @@ pub struct ServeArgs {
     /// an upload that would leave less is refused with 507.
     #[arg(long, env = "SQUATWATCH_MIN_FREE_GIB", default_value_t = 1.0)]
     pub min_free_gib: f64,
-    /// Upload PATCH bodies received at once; past it a PATCH is answered 429.
-    #[arg(long, env = "SQUATWATCH_MAX_PATCHES_IN_FLIGHT", default_value_t = 256)]
+    /// Upload PATCH bodies received at once (each holds up to ~6 MiB of memory); past
+    /// it a PATCH is answered 429.
+    #[arg(long, env = "SQUATWATCH_MAX_PATCHES_IN_FLIGHT", default_value_t = 64)]
     pub max_patches_in_flight: usize,
     /// Upload PATCH bodies received at once from one client address (behind a reverse
     /// proxy every client has the proxy's: set it to --max-patches-in-flight there).
