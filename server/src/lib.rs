@@ -7,6 +7,7 @@
 //! - errors are RFC 9457 problem+json ([`error`]); every response carries an
 //!   `x-request-id`, which is also on every log line of the request.
 
+pub mod auth;
 mod bundles;
 mod detections;
 pub mod error;

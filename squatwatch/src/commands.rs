@@ -23,6 +23,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Work(a) => block_on(work(a)),
         Command::Db(a) => block_on(db_command(a)),
         Command::Enqueue(a) => block_on(enqueue(a)),
+        Command::Token(a) => block_on(crate::token::run(a)),
         Command::Upload(a) => block_on(crate::upload::run(a)),
         Command::Synth(a) => crate::synth::synth(&a),
         Command::Train(a) => crate::detection::train(&a),

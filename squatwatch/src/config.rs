@@ -46,6 +46,8 @@ pub enum Command {
     Db(DbArgs),
     /// Enqueue jobs (operations and benchmarks).
     Enqueue(EnqueueArgs),
+    /// Create, list and revoke API tokens on the database directly (`docs/access.md`).
+    Token(TokenArgs),
     /// Run a WERAN scenario and write its outputs.
     Simulate(SimulateArgs),
     /// Solve one static 3D contact case and print the result as JSON.
@@ -390,6 +392,41 @@ pub enum DbAction {
     Start(StoreArgs),
     /// Stop the embedded cluster.
     Stop(StoreArgs),
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct TokenArgs {
+    #[command(flatten)]
+    pub store: StoreArgs,
+    #[command(subcommand)]
+    pub action: TokenAction,
+}
+
+#[derive(Debug, Clone, Subcommand)]
+pub enum TokenAction {
+    /// Creates a token and prints its secret once (standard output).
+    Create {
+        /// viewer, uploader, engineer or admin (each includes the ones before it).
+        #[arg(long, value_parser = parse_role)]
+        role: db::tokens::Role,
+        /// What the token is for, e.g. "depot Frankfurt" (1 to 100 characters).
+        #[arg(long)]
+        label: String,
+        /// Expires this many days after its creation (default: never).
+        #[arg(long)]
+        expires_days: Option<f64>,
+    },
+    /// Lists every token without its secret (which is not stored).
+    List,
+    /// Revokes a token: it is refused from then on.
+    Revoke { id: i64 },
+}
+
+fn parse_role(s: &str) -> Result<db::tokens::Role, String> {
+    db::tokens::Role::parse(s).ok_or_else(|| {
+        let names: Vec<&str> = db::tokens::Role::ALL.iter().map(|r| r.as_str()).collect();
+        format!("must be one of {}", names.join(", "))
+    })
 }
 
 #[derive(Debug, Clone, Args)]

@@ -5,12 +5,14 @@
 //! are the two halves for a real deployment; `db` manages the embedded cluster;
 //! `simulate` and `contact` run the WERAN model and the 3D contact solver from files;
 //! `synth` writes synthetic trip bundles; `upload` sends a bundle to a server; `train`
-//! and `detect` are the detector's offline path (no server).
+//! and `detect` are the detector's offline path (no server); `token` manages API tokens
+//! on the database directly.
 
 mod commands;
 mod config;
 mod detection;
 mod synth;
+mod token;
 mod up;
 mod upload;
 

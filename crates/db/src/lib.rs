@@ -19,6 +19,7 @@ pub mod models;
 pub mod queue;
 pub mod sites;
 pub mod testing;
+pub mod tokens;
 pub mod trips;
 pub mod uploads;
 
