@@ -129,9 +129,9 @@ async fn a_patch_body_below_the_minimum_rate_is_cut_and_keeps_its_bytes() {
         .ok()
         .and_then(|v| v.parse().ok())
         .expect("offset");
-    // Cut at the first frame after 300 ms: 7 frames at 50 ms apart, give or take
-    // the scheduler; well before the 40.
-    assert!((500..=1500).contains(&offset), "cut at {offset} bytes");
+    // Cut at the first frame after 300 ms: 7 frames when they come 50 ms apart, at
+    // least 2 however late the scheduler delivers them; always well before the 40.
+    assert!((200..=1500).contains(&offset), "cut at {offset} bytes");
     assert!(
         started.elapsed() < Duration::from_millis(1500),
         "{:?}",
