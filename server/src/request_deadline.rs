@@ -2,7 +2,7 @@
 //! and is bounded by its own idle time and minimum rate, `tus`): the body is read with
 //! at most [`crate::Limits::request_body_idle`] between frames, else 408.
 
-use axum::body::Body;
+use axum::body::{Body, HttpBody};
 use axum::extract::{Request, State};
 use axum::http::StatusCode;
 use axum::middleware::Next;
@@ -16,12 +16,15 @@ use crate::error::problem_response;
 const MAX_BODY_BYTES: usize = 2 << 20;
 
 /// Reads the request's body with the idle limit between frames, then hands it on.
-/// A GET or HEAD without a body passes through untouched.
+/// A request without a body (most are GETs: tiles, traces) passes through untouched.
 pub(crate) async fn buffer_body(
     State(state): State<AppState>,
     req: Request,
     next: Next,
 ) -> Response {
+    if req.body().size_hint().exact() == Some(0) {
+        return next.run(req).await;
+    }
     let (parts, body) = req.into_parts();
     let idle = state.limits.request_body_idle;
     let mut stream = body.into_data_stream();
