@@ -1,14 +1,24 @@
 # A real deployment: Postgres, MinIO (S3-compatible blob store), the server, and any
 # number of workers:   docker compose up --build --scale worker=4
 # The binaries read the same variables as on a single machine (see README).
+#
+# No credential is written here: each comes from the environment (or an `.env` file
+# beside this one, kept out of version control), and compose refuses to start without
+# them, e.g.
+#   POSTGRES_PASSWORD=$(openssl rand -hex 24) MINIO_ROOT_USER=squatwatch \
+#   MINIO_ROOT_PASSWORD=$(openssl rand -hex 24) docker compose up --build
+# Only the server is published, on 127.0.0.1: put the TLS proxy in front of it
+# (docs/access.md) and run the server with SQUATWATCH_TRUST_PROXY=true behind it.
+# The first admin token, printed once:
+#   docker compose run --rm server token create --role admin --label "first admin"
 x-squatwatch-env: &squatwatch-env
-  DATABASE_URL: postgres://squatwatch:squatwatch@postgres:5432/squatwatch
+  DATABASE_URL: postgres://squatwatch:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/squatwatch
   S3_BUCKET: squatwatch
   S3_ENDPOINT: http://minio:9000
   S3_REGION: us-east-1
   S3_ALLOW_HTTP: "true"
-  AWS_ACCESS_KEY_ID: squatwatch
-  AWS_SECRET_ACCESS_KEY: squatwatch-secret
+  AWS_ACCESS_KEY_ID: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER}
+  AWS_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD}
   SQUATWATCH_LOG: info,sqlx=warn
   SQUATWATCH_LOG_FORMAT: json
 
@@ -17,7 +27,7 @@ services:
     image: postgres:15
     environment:
       POSTGRES_USER: squatwatch
-      POSTGRES_PASSWORD: squatwatch
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}
       POSTGRES_DB: squatwatch
     volumes:
       - pgdata:/var/lib/postgresql/data
@@ -31,12 +41,10 @@ services:
     image: minio/minio:latest
     command: server /data --console-address ":9001"
     environment:
-      MINIO_ROOT_USER: squatwatch
-      MINIO_ROOT_PASSWORD: squatwatch-secret
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD}
     volumes:
       - blobs:/data
-    ports:
-      - "9001:9001"
     healthcheck:
       test: ["CMD", "mc", "ready", "local"]
       interval: 5s
@@ -49,8 +57,12 @@ services:
     depends_on:
       minio:
         condition: service_healthy
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD}
+    # $$: the container's shell, not compose, expands these.
     entrypoint: >
-      /bin/sh -c "mc alias set local http://minio:9000 squatwatch squatwatch-secret &&
+      /bin/sh -c "mc alias set local http://minio:9000 \"$$MINIO_ROOT_USER\" \"$$MINIO_ROOT_PASSWORD\" &&
                   mc mb --ignore-existing local/squatwatch"
     restart: "no"
 
@@ -61,7 +73,7 @@ services:
       <<: *squatwatch-env
       SQUATWATCH_BIND: 0.0.0.0:8080
     ports:
-      - "8080:8080"
+      - "127.0.0.1:8080:8080"
     depends_on:
       postgres:
         condition: service_healthy

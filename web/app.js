@@ -1,5 +1,71 @@
 // @ts-check
-// The landing page: readiness and queue state, read from the same endpoints operators use.
+// The landing page: logging in with an API token (a session cookie, so that tile images
+// load too), readiness and queue state from the endpoints operators use, and the trips.
+
+/**
+ * The value of cookie `name` in a `document.cookie` string, or "".
+ * @param {string} cookies
+ * @param {string} name
+ * @returns {string}
+ */
+export function cookieValue(cookies, name) {
+  for (const part of cookies.split(";")) {
+    const [k, ...v] = part.trim().split("=");
+    if (k === name) return v.join("=");
+  }
+  return "";
+}
+
+/** Headers of a state-changing request of this session: its CSRF token. */
+function csrfHeaders() {
+  return { "X-CSRF-Token": cookieValue(document.cookie, "sw_csrf") };
+}
+
+/**
+ * Shows who the page acts as, or the login form.
+ * @param {{label: string, role: string} | null} who
+ */
+function showSession(who) {
+  const form = /** @type {HTMLFormElement} */ (document.getElementById("login"));
+  const whoami = /** @type {HTMLElement} */ (document.getElementById("whoami"));
+  form.hidden = who !== null;
+  whoami.hidden = who === null;
+  const out = /** @type {HTMLOutputElement} */ (document.getElementById("who"));
+  out.textContent = who ? `${who.label} (${who.role})` : "";
+}
+
+/** @returns {Promise<{label: string, role: string} | null>} */
+async function currentSession() {
+  const r = await fetch("/api/v1/session");
+  return r.ok ? r.json() : null;
+}
+
+async function logIn(/** @type {SubmitEvent} */ ev) {
+  ev.preventDefault();
+  const input = /** @type {HTMLInputElement} */ (document.getElementById("token"));
+  const error = /** @type {HTMLOutputElement} */ (document.getElementById("login-error"));
+  const r = await fetch("/api/v1/session", {
+    method: "POST",
+    headers: { "Content-Type": "application/json" },
+    body: JSON.stringify({ token: input.value }),
+  });
+  input.value = "";
+  if (!r.ok) {
+    error.textContent = (await r.json()).detail ?? `${r.status}`;
+    return;
+  }
+  error.textContent = "";
+  showSession(await r.json());
+  refresh();
+  refreshTrips();
+}
+
+async function logOut() {
+  await fetch("/api/v1/session", { method: "DELETE", headers: csrfHeaders() });
+  showSession(null);
+  const trips = /** @type {HTMLTableSectionElement} */ (document.querySelector("#trips tbody"));
+  trips.replaceChildren();
+}
 
 /**
  * Parses `squatwatch_jobs{state="…"} N` samples from Prometheus text.
@@ -27,7 +93,9 @@ async function refresh() {
     ready.className = "bad";
   }
   const body = /** @type {HTMLTableSectionElement} */ (document.querySelector("#jobs tbody"));
-  const text = await (await fetch("/metrics")).text();
+  const m = await fetch("/metrics");
+  if (!m.ok) return;
+  const text = await m.text();
   body.replaceChildren(
     ...jobCounts(text).map(([state, n]) => {
       const tr = document.createElement("tr");
@@ -81,6 +149,9 @@ async function refreshTrips() {
   body.replaceChildren(...list.trips.map(tripRow));
 }
 
+document.getElementById("login")?.addEventListener("submit", logIn);
+document.getElementById("logout")?.addEventListener("click", logOut);
+showSession(await currentSession());
 refresh();
 refreshTrips();
 setInterval(refresh, 5000);

@@ -1,7 +1,7 @@
 //! Tile latency with N concurrent clients (std only, built by `bench/ingest/run` with
 //! `rustc -O`, so the client costs little CPU beside the server on a small machine).
 //!
-//! Usage: tile_load HOST:PORT URI_FILE [CLIENTS]
+//! Usage: tile_load HOST:PORT URI_FILE CLIENTS TOKEN
 //! Requests every URI of URI_FILE (one path a line) once with CLIENTS keep-alive
 //! connections (default 16) — the uncached pass, tiles rendered on demand — then the
 //! same URIs again (served from the cache), and prints p50/p95 of each pass.
@@ -16,21 +16,29 @@ use std::time::Instant;
 struct Conn {
     r: BufReader<TcpStream>,
     w: TcpStream,
+    /// Sent as `Authorization: Bearer`.
+    token: String,
 }
 
 impl Conn {
-    fn open(addr: &str) -> Self {
+    fn open(addr: &str, token: &str) -> Self {
         let s = TcpStream::connect(addr).expect("connect");
         s.set_nodelay(true).expect("nodelay");
         Self {
             r: BufReader::new(s.try_clone().expect("clone socket")),
             w: s,
+            token: token.to_owned(),
         }
     }
 
     /// GET `path`; returns the status after reading the whole body (Content-Length).
     fn get(&mut self, path: &str, body: &mut Vec<u8>) -> u16 {
-        write!(self.w, "GET {path} HTTP/1.1\r\nHost: bench\r\n\r\n").expect("send");
+        write!(
+            self.w,
+            "GET {path} HTTP/1.1\r\nHost: bench\r\nAuthorization: Bearer {}\r\n\r\n",
+            self.token
+        )
+        .expect("send");
         let mut line = String::new();
         self.r.read_line(&mut line).expect("status line");
         let status = line
@@ -59,14 +67,15 @@ impl Conn {
 }
 
 /// Runs every URI once over `clients` connections; returns the sorted latencies, s.
-fn pass(addr: &str, uris: &Arc<Vec<String>>, clients: usize) -> Vec<f64> {
+fn pass(addr: &str, token: &str, uris: &Arc<Vec<String>>, clients: usize) -> Vec<f64> {
     let next = Arc::new(AtomicUsize::new(0));
     let lat = Arc::new(Mutex::new(Vec::with_capacity(uris.len())));
     let threads: Vec<_> = (0..clients)
         .map(|_| {
-            let (addr, uris, next, lat) = (addr.to_owned(), uris.clone(), next.clone(), lat.clone());
+            let (addr, token) = (addr.to_owned(), token.to_owned());
+            let (uris, next, lat) = (uris.clone(), next.clone(), lat.clone());
             std::thread::spawn(move || {
-                let mut c = Conn::open(&addr);
+                let mut c = Conn::open(&addr, &token);
                 let mut body = Vec::new();
                 let mut mine = Vec::new();
                 loop {
@@ -91,11 +100,11 @@ fn pass(addr: &str, uris: &Arc<Vec<String>>, clients: usize) -> Vec<f64> {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    if args.len() < 3 {
-        eprintln!("usage: tile_load HOST:PORT URI_FILE [CLIENTS]");
+    if args.len() < 5 {
+        eprintln!("usage: tile_load HOST:PORT URI_FILE CLIENTS TOKEN");
         std::process::exit(2);
     }
-    let clients: usize = args.get(3).map_or(16, |c| c.parse().expect("CLIENTS"));
+    let clients: usize = args[3].parse().expect("CLIENTS");
     let uris: Vec<String> = std::fs::read_to_string(&args[2])
         .expect("URI file")
         .lines()
@@ -106,7 +115,7 @@ fn main() {
     let q = |v: &[f64], p: f64| v[((v.len() - 1) as f64 * p) as usize] * 1e3;
     for (name, target) in [("uncached", 20.0), ("cached:  ", 2.0)] {
         let t = Instant::now();
-        let v = pass(&args[1], &uris, clients);
+        let v = pass(&args[1], &args[4], &uris, clients);
         let wall = t.elapsed().as_secs_f64();
         println!(
             "tiles {name} {} requests, {clients} clients (Rust client): p50 {:.2} ms, p95 {:.2} ms, {:.0} req/s (target p95 <= {target} ms)",

@@ -68,6 +68,9 @@ struct Opts {
     slow_bytes: u64,
     slow_rate: usize,
     seed: bool,
+    /// An admin token: it makes every client an uploader token of its own (as every
+    /// depot has), and reads the catalogue.
+    admin_token: String,
 }
 
 fn usage() -> ! {
@@ -100,6 +103,7 @@ fn parse_opts() -> Opts {
         slow_bytes: 4 << 20,
         slow_rate: 1024,
         seed: true,
+        admin_token: String::new(),
     };
     let mut i = 1;
     while i < args.len() {
@@ -126,6 +130,7 @@ fn parse_opts() -> Opts {
             "--slow-mib" => o.slow_bytes = (num(&v) * 1048576.0) as u64,
             "--slow-rate" => o.slow_rate = (num(&v) as usize).max(1),
             "--seed" => o.seed = num(&v) != 0.0,
+            "--admin-token" => o.admin_token = v,
             _ => usage(),
         }
         i += 2;
@@ -621,6 +626,8 @@ struct Http {
     dst: SocketAddrV4,
     src: Option<Ipv4Addr>,
     conn: Option<Conn>,
+    /// Sent as `Authorization: Bearer` on every request.
+    token: String,
 }
 
 fn stale(e: &io::Error) -> bool {
@@ -634,8 +641,8 @@ fn stale(e: &io::Error) -> bool {
 }
 
 impl Http {
-    fn new(dst: SocketAddrV4, src: Option<Ipv4Addr>) -> Self {
-        Http { dst, src, conn: None }
+    fn new(dst: SocketAddrV4, src: Option<Ipv4Addr>, token: &str) -> Self {
+        Http { dst, src, conn: None, token: token.to_owned() }
     }
 
     fn conn(&mut self) -> io::Result<&mut Conn> {
@@ -653,6 +660,9 @@ impl Http {
     /// One request; `body` goes after `Expect: 100-continue` when `expect` (the answer
     /// may come before it: then it is never sent, and the connection is closed).
     fn send(&mut self, method: &str, path: &str, headers: &[(&str, String)], body: &[u8], expect: bool) -> io::Result<Resp> {
+        let mut with_token = headers.to_vec();
+        with_token.push(("Authorization", format!("Bearer {}", self.token)));
+        let headers = &with_token[..];
         for attempt in 0..2 {
             let c = self.conn()?;
             let reused = c.used;
@@ -765,11 +775,14 @@ struct Ctx {
     seed_trip: Option<i64>,
     /// When the uploaders' first PATCH was answered 204, ms after the start.
     first_204_ms: AtomicU64,
+    /// Each client's uploader token: the uploaders', then the slow clients'.
+    tokens: Vec<String>,
 }
 
 impl Ctx {
-    fn new(o: &Opts, seed_trip: Option<i64>) -> Self {
+    fn new(o: &Opts, seed_trip: Option<i64>, tokens: Vec<String>) -> Self {
         Ctx {
+            tokens,
             o: o.clone(),
             t0: Instant::now(),
             counts: Counts::default(),
@@ -1040,7 +1053,7 @@ fn send_file(ctx: &Ctx, http: &mut Http, loc: &str, data: &[u8], rng: &mut Rng) 
 
 fn uploader(ctx: &Ctx, i: usize, b: &Bundle) -> UpResult {
     let mut res = UpResult::default();
-    let mut http = Http::new(ctx.o.addr, source(ctx.o.addrs, false, i));
+    let mut http = Http::new(ctx.o.addr, source(ctx.o.addrs, false, i), &ctx.tokens[i]);
     let mut rng = Rng::new(0xC0FFEE + i as u64);
     let mut ids = Vec::new();
     let mut shas = Vec::new();
@@ -1182,7 +1195,7 @@ struct SlowResult {
 
 /// Trickles one PATCH of the rest of the upload from `offset` until the server answers
 /// or `end`; returns (outcome, seconds, bytes sent, the offset the answer gave).
-fn trickle(ctx: &Ctx, src: Option<Ipv4Addr>, loc: &str, offset: u64, end: Instant) -> (String, f64, u64, Option<u64>, Option<f64>) {
+fn trickle(ctx: &Ctx, src: Option<Ipv4Addr>, token: &str, loc: &str, offset: u64, end: Instant) -> (String, f64, u64, Option<u64>, Option<f64>) {
     let left = ctx.o.slow_bytes - offset;
     let started = Instant::now();
     let s = match open(ctx.o.addr, src) {
@@ -1193,6 +1206,7 @@ fn trickle(ctx: &Ctx, src: Option<Ipv4Addr>, loc: &str, offset: u64, end: Instan
     let mut w = s;
     let req = format!(
         "PATCH {loc} HTTP/1.1\r\nHost: bench\r\nTus-Resumable: 1.0.0\r\nContent-Type: application/offset+octet-stream\r\n\
+         Authorization: Bearer {token}\r\n\
          Upload-Offset: {offset}\r\nContent-Length: {left}\r\nExpect: 100-continue\r\n\r\n"
     );
     if let Err(e) = w.write_all(req.as_bytes()) {
@@ -1269,7 +1283,8 @@ fn trickle(ctx: &Ctx, src: Option<Ipv4Addr>, loc: &str, offset: u64, end: Instan
 fn slow_client(ctx: &Ctx, i: usize) -> SlowResult {
     let mut res = SlowResult::default();
     let src = source(ctx.o.addrs, true, i);
-    let mut http = Http::new(ctx.o.addr, src);
+    let token = &ctx.tokens[ctx.o.uploaders + i];
+    let mut http = Http::new(ctx.o.addr, src, token);
     let mut rng = Rng::new(0x510 + i as u64);
     let name = format!("aba-slow{i:02}.wav");
     let loc = match create_upload(ctx, &mut http, "slow", &name, ctx.o.slow_bytes, &mut rng) {
@@ -1282,7 +1297,7 @@ fn slow_client(ctx: &Ctx, i: usize) -> SlowResult {
     let end = ctx.t0 + Duration::from_secs_f64(ctx.o.trickle_s);
     let mut offset = 0u64;
     while Instant::now() < end && !ctx.past_deadline() {
-        let (outcome, el, sent, new_offset, retry) = trickle(ctx, src, &loc, offset, end);
+        let (outcome, el, sent, new_offset, retry) = trickle(ctx, src, token, &loc, offset, end);
         ctx.counts.add(format!("slow PATCH {outcome}"));
         res.sent += sent;
         let kept = new_offset.map(|o| o.saturating_sub(offset));
@@ -1351,8 +1366,8 @@ fn lats_of(v: &[(f64, f64)]) -> Vec<f64> {
 /// seed's, or without one the first trip this run accepted.
 fn probe(ctx: &Ctx) -> Probe {
     let mut p = Probe::default();
-    let mut live = Http::new(ctx.o.addr, None);
-    let mut tiles = Http::new(ctx.o.addr, None);
+    let mut live = Http::new(ctx.o.addr, None, &ctx.o.admin_token);
+    let mut tiles = Http::new(ctx.o.addr, None, &ctx.o.admin_token);
     let mut tick = 0u64;
     let mut next_trip = usize::from(ctx.seed_trip.is_none());
     let mut band = 0u64;
@@ -1514,6 +1529,34 @@ fn write_bundle(args: &[String]) {
     }
 }
 
+/// One uploader token per client (uploaders, then slow clients), made with the admin
+/// token through the API before the load starts.
+fn mint_tokens(o: &Opts) -> Vec<String> {
+    if o.admin_token.is_empty() {
+        eprintln!("--admin-token is required (the run script passes up's data/admin-token)");
+        std::process::exit(2);
+    }
+    let t = Instant::now();
+    let mut http = Http::new(o.addr, None, &o.admin_token);
+    let n = o.uploaders + o.slow;
+    let tokens: Vec<String> = (0..n)
+        .map(|i| {
+            let body = format!("{{\"label\": \"load client {i}\", \"role\": \"uploader\", \"expires_in_days\": 1}}");
+            let hs = [("Content-Type", "application/json".to_owned())];
+            match http.send("POST", "/api/v1/tokens", &hs, body.as_bytes(), false) {
+                Ok(r) if r.status == 201 => r
+                    .json()
+                    .and_then(|j| j.get("secret").and_then(J::str).map(str::to_owned))
+                    .unwrap_or_else(|| panic!("token {i}: no secret in the answer")),
+                Ok(r) => panic!("token {i}: {} {}", r.status, r.detail()),
+                Err(e) => panic!("token {i}: {e}"),
+            }
+        })
+        .collect();
+    println!("tokens: {n} uploader tokens made in {:.2} s (one per client)", t.elapsed().as_secs_f64());
+    tokens
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     if args.get(1).map(String::as_str) == Some("--write-bundle") && args.len() >= 3 {
@@ -1549,8 +1592,11 @@ fn main() {
     let workers_before = o.server_pid.map(workers).unwrap_or_default();
     // The seed: one more bundle, uploaded and ingested before the load starts, so the
     // probe has a trip to ask tiles of from the first second on.
+    let tokens = mint_tokens(&o);
     let seed_trip = if o.seed {
-        let seed_ctx = Ctx::new(&o, None);
+        let mut seed_tokens = vec![String::new(); o.uploaders];
+        seed_tokens.push(o.admin_token.clone());
+        let seed_ctx = Ctx::new(&o, None, seed_tokens);
         let t = Instant::now();
         let r = uploader(&seed_ctx, o.uploaders, &make_bundle(o.uploaders, nonce, o.wav_s, o.channels));
         println!(
@@ -1564,7 +1610,7 @@ fn main() {
     } else {
         None
     };
-    let ctx = Arc::new(Ctx::new(&o, seed_trip));
+    let ctx = Arc::new(Ctx::new(&o, seed_trip, tokens));
     let bundles = Arc::new(bundles);
     let stack = 256 << 10;
     let pr = {
@@ -1596,7 +1642,7 @@ fn main() {
     let rss = rss.map(|t| t.join().unwrap_or_default()).unwrap_or_default();
 
     // ------------------------------------------------ the catalogue, the server's counts
-    let mut http = Http::new(o.addr, None);
+    let mut http = Http::new(o.addr, None, &o.admin_token);
     let mut trips: Vec<(i64, String)> = Vec::new();
     let mut before: Option<i64> = None;
     let mut list_error = None;

@@ -16,13 +16,14 @@ use axum::extract::{Path, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
-use db::bundles::{self, BundlePart, BundleState, Created, FileRole, Sealed};
+use db::bundles::{self, BundlePart, BundleRecord, BundleState, Created, FileRole, Sealed};
 use db::uploads;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use utoipa::ToSchema;
 use uuid::Uuid;
 
+use crate::access::Caller;
 use crate::error::problem_response;
 use crate::{ApiError, AppState, Problem, ProblemItem};
 
@@ -211,6 +212,7 @@ async fn view(state: &AppState, b: bundles::BundleRecord) -> Result<BundleView, 
 ))]
 pub async fn create_bundle(
     State(state): State<AppState>,
+    caller: Caller,
     body: axum::extract::Json<Value>,
 ) -> Result<Response, ApiError> {
     let req: NewBundle = parse_body(body.0)?;
@@ -225,7 +227,9 @@ pub async fn create_bundle(
             });
             continue;
         };
-        match uploads::get_upload(&state.pool, id).await? {
+        let upload = uploads::get_upload(&state.pool, id).await?;
+        // Someone else's upload is not found, like an id that does not exist.
+        match upload.filter(|u| caller.may_touch(u.owner_token_id)) {
             None => errors.push(ProblemItem {
                 location: loc,
                 reason: format!("upload {id} not found"),
@@ -319,7 +323,7 @@ pub async fn create_bundle(
         });
     }
     let mut tx = state.pool.begin().await.map_err(db::DbError::from)?;
-    let bundle_id = match bundles::create(&mut tx, &parts, req.open).await? {
+    let bundle_id = match bundles::create(&mut tx, &parts, req.open, caller.token_id).await? {
         Created::Queued { bundle_id, .. } | Created::Duplicate { bundle_id, .. } => bundle_id,
         Created::Unavailable { upload_ids } => {
             return Err(ApiError::Conflict(format!(
@@ -378,14 +382,13 @@ pub(crate) async fn stop_ingest(state: &AppState, job_id: Option<i64>) {
 ))]
 pub async fn seal_bundle(
     State(state): State<AppState>,
+    caller: Caller,
     Path(raw): Path<String>,
     body: axum::extract::Json<Value>,
 ) -> Result<Response, ApiError> {
     let id = crate::error::positive_id(&raw, "bundle")?;
-    // An unknown bundle is 404 whatever the body says.
-    if bundles::get(&state.pool, id).await?.is_none() {
-        return Err(ApiError::not_found(format!("bundle {id}")));
-    }
+    // An unknown bundle (or someone else's) is 404 whatever the body says.
+    find(&state, &caller, id).await?;
     let req: SealBundle = parse_body(body.0)?;
     let mut claims = BTreeMap::new();
     let mut bad = Vec::new();
@@ -471,11 +474,18 @@ fn parse_body<T: serde::de::DeserializeOwned>(body: Value) -> Result<T, ApiError
 ))]
 pub async fn get_bundle(
     State(state): State<AppState>,
+    caller: Caller,
     Path(raw): Path<String>,
 ) -> Result<Json<BundleView>, ApiError> {
     let id = crate::error::positive_id(&raw, "bundle")?;
-    let b = bundles::get(&state.pool, id)
-        .await?
-        .ok_or_else(|| ApiError::not_found(format!("bundle {id}")))?;
+    let b = find(&state, &caller, id).await?;
     Ok(Json(view(&state, b).await?))
+}
+
+/// The bundle, if `caller` may touch it: someone else's is not found.
+async fn find(state: &AppState, caller: &Caller, id: i64) -> Result<BundleRecord, ApiError> {
+    bundles::get(&state.pool, id)
+        .await?
+        .filter(|b| caller.may_touch(b.owner_token_id))
+        .ok_or_else(|| ApiError::not_found(format!("bundle {id}")))
 }

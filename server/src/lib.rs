@@ -2,11 +2,14 @@
 //!
 //! - `/livez` (process up), `/readyz` (database and blob store reachable),
 //!   `/metrics` (Prometheus text);
+//! - every route's role is declared in `routes.rs` and enforced by [`access`];
 //! - `/api/v1/…` — versioned API, documented at `/api/openapi.json` and browsable at
 //!   `/api/docs` (Swagger UI served from the binary: no CDN);
 //! - errors are RFC 9457 problem+json ([`error`]); every response carries an
 //!   `x-request-id`, which is also on every log line of the request.
 
+pub mod access;
+mod audit;
 pub mod auth;
 mod bundles;
 mod detections;
@@ -16,8 +19,11 @@ mod metrics;
 mod models;
 mod openapi;
 mod request_deadline;
+mod routes;
+mod sessions;
 mod sites;
 mod tiles;
+mod tokens;
 mod trips;
 mod tus;
 mod upload_admission;
@@ -32,7 +38,6 @@ use axum::extract::{MatchedPath, Request, State};
 use axum::http::{HeaderName, Method, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::Response;
-use axum::routing::get;
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
 use tower_http::timeout::TimeoutLayer;
@@ -49,7 +54,9 @@ pub struct AppState {
     pub pool: db::PgPool,
     pub blobs: blob::BlobStore,
     pub limits: Limits,
+    pub access: access::AccessPolicy,
     metrics: Arc<metrics::HttpMetrics>,
+    failed_auth: Arc<access::throttle::FailedAuth>,
     tiles: Arc<tiles::TileCaches>,
     patches: Arc<upload_admission::PatchAdmission>,
 }
@@ -60,7 +67,9 @@ impl AppState {
             pool,
             blobs,
             limits: Limits::default(),
+            access: access::AccessPolicy::default(),
             metrics: Arc::new(metrics::HttpMetrics::default()),
+            failed_auth: Arc::default(),
             tiles: Arc::default(),
             patches: Arc::default(),
         }
@@ -85,10 +94,10 @@ pub struct Limits {
     /// less than this is cut as if interrupted (the bytes that arrived are kept).
     pub min_patch_rate_bytes_per_s: u64,
     pub patch_rate_grace: Duration,
-    /// PATCH bodies received at once, in all and from one client address; past them
-    /// a PATCH is answered 429 with Retry-After.
+    /// PATCH bodies received at once, in all and with one API token; past them a
+    /// PATCH is answered 429 with Retry-After.
     pub max_patches_in_flight: usize,
-    pub max_patches_per_client: usize,
+    pub max_patches_per_token: usize,
     /// Every other request is answered within this (408 past it), and its body may
     /// pause at most `request_body_idle` between bytes.
     pub request_deadline: Duration,
@@ -100,7 +109,7 @@ impl Default for Limits {
     /// interruptions; no quota; 1 GiB free; PATCHes of at least 1 MiB, averaging at
     /// least 16 KiB/s after their first minute (a GSM link does 30 KiB/s); 64 PATCH
     /// bodies at once (each holds up to ~6 MiB: two 1 MiB write buffers and the hash
-    /// batches), 16 from one address (the CLI sends one at a time); 30 s per other
+    /// batches), 16 with one token (the CLI sends one at a time); 30 s per other
     /// request, its body pausing at most 10 s.
     fn default() -> Self {
         Self {
@@ -111,7 +120,7 @@ impl Default for Limits {
             min_patch_rate_bytes_per_s: 16 << 10,
             patch_rate_grace: Duration::from_secs(60),
             max_patches_in_flight: 64,
-            max_patches_per_client: 16,
+            max_patches_per_token: 16,
             request_deadline: Duration::from_secs(30),
             request_body_idle: Duration::from_secs(10),
         }
@@ -120,71 +129,44 @@ impl Default for Limits {
 
 static REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
 
-/// The whole application router.
+/// The whole application router: the operations of [`routes`], each behind its
+/// access check ([`access::gate`]), the API's deadlines, the frontend and the API
+/// browser.
 pub fn router(state: AppState) -> Router {
-    let api = Router::new()
-        .route("/jobs/{id}", get(jobs::get_job))
-        .route("/jobs/{id}/cancel", axum::routing::post(jobs::cancel_job))
-        .route(
-            "/uploads",
-            axum::routing::options(tus::options).post(tus::create),
-        )
-        .route(
-            "/uploads/{id}",
-            axum::routing::head(tus::head).delete(tus::delete),
-        )
-        .route("/bundles", axum::routing::post(bundles::create_bundle))
-        .route("/bundles/{id}", get(bundles::get_bundle))
-        .route(
-            "/bundles/{id}/seal",
-            axum::routing::post(bundles::seal_bundle),
-        )
-        .route("/trips", get(trips::list_trips))
-        .route("/trips/{trip}", get(tiles::get_trip))
-        .route(
-            "/trips/{trip}/channels/{ch}/tiles/{z}/{x}",
-            get(tiles::tile),
-        )
-        .route("/trips/{trip}/channels/{ch}/trace", get(tiles::trace))
-        .route("/trips/{trip}/detections", get(detections::trip_detections))
-        .route(
-            "/trips/{trip}/process",
-            axum::routing::post(detections::process_trip),
-        )
-        .route(
-            "/models",
-            get(models::list_models).post(models::create_model),
-        )
-        .route("/models/{id}", get(models::get_model))
-        .route("/lines/{line}/sites", get(sites::line_sites))
-        .route("/sites/{id}", get(sites::get_site))
-        .route(
-            "/sites/{id}/verdict",
-            axum::routing::put(sites::put_verdict),
-        )
-        .route("/models/{id}/artefact", get(models::get_artefact))
-        .route(
-            "/models/{id}/activate",
-            axum::routing::post(models::activate_model),
-        )
-        // Every request but an upload's PATCH (whose body may stream for hours, bounded
-        // by its own idle time and minimum rate) is answered within the deadline, and
-        // its body may not pause longer than the idle time (`request_deadline`).
+    let ops = routes::operations();
+    let table: access::AccessTable = ops
+        .iter()
+        .map(|o| ((o.method.clone(), o.path), o.access))
+        .collect();
+    let (bounded, unbounded): (Vec<_>, Vec<_>) = ops.into_iter().partition(|o| o.has_deadline());
+    let mut routed = Router::new();
+    for o in bounded {
+        routed = routed.route(o.path, o.route);
+    }
+    // Every API request but an upload's PATCH (whose body may stream for hours,
+    // bounded by its own idle time and minimum rate) is answered within the deadline,
+    // and its body may not pause longer than the idle time (`request_deadline`).
+    routed = routed
         .route_layer(middleware::from_fn_with_state(
             state.clone(),
             request_deadline::buffer_body,
         ))
-        // Outermost: the deadline covers the body's reading too.
+        // Outside the body's buffering: the deadline covers its reading too.
         .route_layer(TimeoutLayer::with_status_code(
             StatusCode::REQUEST_TIMEOUT,
             state.limits.request_deadline,
-        ))
-        .route("/uploads/{id}", axum::routing::patch(tus::patch));
+        ));
+    for o in unbounded {
+        routed = routed.route(o.path, o.route);
+    }
+    // Outermost of the routes: nothing is read or buffered for a caller not allowed.
+    let gate = access::Gate {
+        state: state.clone(),
+        table: Arc::new(table),
+    };
+    let routed = routed.route_layer(middleware::from_fn_with_state(gate, access::gate));
     Router::new()
-        .route("/livez", get(livez))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics::render))
-        .nest("/api/v1", api)
+        .merge(routed)
         .merge(web::routes())
         .merge(SwaggerUi::new("/api/docs").url("/api/openapi.json", openapi()))
         .fallback(not_found)
@@ -199,7 +181,9 @@ pub fn router(state: AppState) -> Router {
                     .get(&REQUEST_ID)
                     .and_then(|v| v.to_str().ok())
                     .unwrap_or("-");
-                tracing::info_span!("request", request_id = %id, method = %req.method(), uri = %req.uri())
+                // The path only: a query string is the client's text (no secret is
+                // ever taken from one, but nothing of it needs to be in the log).
+                tracing::info_span!("request", request_id = %id, method = %req.method(), path = %req.uri().path())
             }),
         )
         .layer(SetRequestIdLayer::new(REQUEST_ID.clone(), MakeRequestUuid))

@@ -1,11 +1,21 @@
-//! The OpenAPI document: every operation as its handler declares it, plus the
-//! answers any operation can give that no handler names (added here in one place so
-//! the document tells the whole truth): 503 when a store is out of reach, 408 past the
-//! request deadline, the body refusals of a JSON body, and 422 for bad parameters.
+//! The OpenAPI document: every operation as its handler declares it, plus what no
+//! handler names (added here in one place so the document tells the whole truth): who
+//! may call it (the security schemes, each operation's requirement and role, from
+//! `routes.rs`), the refusals of authentication, 503 when a store is out of reach, 408
+//! past the request deadline, the body refusals of a JSON body, and 422 for bad
+//! parameters.
 
+use std::collections::HashMap;
+
+use axum::http::Method;
 use utoipa::OpenApi;
 use utoipa::openapi::path::Operation;
+use utoipa::openapi::security::{
+    ApiKey, ApiKeyValue, Http, HttpAuthScheme, SecurityRequirement, SecurityScheme,
+};
 use utoipa::openapi::{Content, Ref, RefOr, Response};
+
+use crate::access::{Access, SESSION_COOKIE};
 
 #[derive(OpenApi)]
 #[openapi(
@@ -16,6 +26,13 @@ use utoipa::openapi::{Content, Ref, RefOr, Response};
     paths(
         crate::livez,
         crate::readyz,
+        crate::sessions::log_in,
+        crate::sessions::who_am_i,
+        crate::sessions::log_out,
+        crate::tokens::list_tokens,
+        crate::tokens::create_token,
+        crate::tokens::revoke_token,
+        crate::audit::list_events,
         crate::jobs::get_job,
         crate::jobs::cancel_job,
         crate::tus::options,
@@ -44,6 +61,14 @@ use utoipa::openapi::{Content, Ref, RefOr, Response};
     components(schemas(
         crate::Problem,
         crate::ProblemItem,
+        crate::sessions::LoginRequest,
+        crate::sessions::SessionView,
+        crate::tokens::TokenView,
+        crate::tokens::TokenList,
+        crate::tokens::NewTokenRequest,
+        crate::tokens::CreatedToken,
+        crate::audit::AuditEvent,
+        crate::audit::AuditPage,
         crate::jobs::JobView,
         crate::jobs::CancelView,
         crate::bundles::NewBundle,
@@ -78,6 +103,29 @@ struct ApiDoc;
 /// The OpenAPI document of the API.
 pub fn openapi() -> utoipa::openapi::OpenApi {
     let mut doc = ApiDoc::openapi();
+    if let Some(c) = doc.components.as_mut() {
+        c.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(
+                Http::builder()
+                    .scheme(HttpAuthScheme::Bearer)
+                    .description(Some("An API token: `Authorization: Bearer swt_…`"))
+                    .build(),
+            ),
+        );
+        c.add_security_scheme(
+            "session",
+            SecurityScheme::ApiKey(ApiKey::Cookie(ApiKeyValue::with_description(
+                SESSION_COOKIE,
+                "A browser session (POST /api/v1/session); its state-changing requests also \
+                 send the sw_csrf cookie's value in X-CSRF-Token",
+            ))),
+        );
+    }
+    let access: HashMap<(Method, &str), Access> = crate::routes::operations()
+        .into_iter()
+        .map(|o| ((o.method, o.path), o.access))
+        .collect();
     for (path, item) in &mut doc.paths.paths {
         let ops = [
             ("GET", &mut item.get),
@@ -90,6 +138,10 @@ pub fn openapi() -> utoipa::openapi::OpenApi {
         ];
         for (method, op) in ops {
             if let Some(op) = op {
+                let m = Method::from_bytes(method.as_bytes()).unwrap_or(Method::GET);
+                if let Some(a) = access.get(&(m, routed_path(path).as_str())) {
+                    add_access(*a, op);
+                }
                 add_common_answers(path, method, op);
             }
         }
@@ -106,6 +158,59 @@ fn problem(description: &str) -> RefOr<Response> {
         ))),
     );
     RefOr::T(r)
+}
+
+/// The route template of a documented path. A tile's documented path names its
+/// extension (`{x}.png`), which a route template cannot: the route is `{x}` and the
+/// handler takes the `.png` off.
+pub(crate) fn routed_path(documented: &str) -> String {
+    documented.replace("{x}.png", "{x}")
+}
+
+/// Who may call the operation: its security requirement, its role in the
+/// description, and the refusals of authentication.
+fn add_access(access: Access, op: &mut Operation) {
+    let role = match access {
+        Access::Open => {
+            op.security = Some(vec![]);
+            return;
+        }
+        Access::Metrics => {
+            return;
+        }
+        Access::Role(r) => r,
+    };
+    let none: [&str; 0] = [];
+    op.security = Some(vec![
+        SecurityRequirement::new("bearer", none),
+        SecurityRequirement::new("session", none),
+    ]);
+    let note = format!(
+        "Role: `{}` or above (viewer < uploader < engineer < admin).",
+        role.as_str()
+    );
+    op.description = Some(match op.description.take() {
+        Some(d) if !d.is_empty() => format!("{d}\n\n{note}"),
+        _ => note,
+    });
+    let mut add = |status: &str, description: &str| {
+        op.responses
+            .responses
+            .entry(status.into())
+            .or_insert_with(|| problem(description));
+    };
+    add(
+        "401",
+        "no credentials, or a token or session that is unknown, revoked or expired",
+    );
+    add(
+        "403",
+        "the caller's role is below the operation's, or a session's request lacks its CSRF token",
+    );
+    add(
+        "429",
+        "too many failed authentications from this address; Retry-After says when to try again",
+    );
 }
 
 fn add_common_answers(path: &str, method: &str, op: &mut Operation) {

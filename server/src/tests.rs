@@ -23,11 +23,54 @@ async fn fixture() -> Fixture {
     })
     .expect("blobs");
     let state = AppState::new(db.pool.clone(), blobs);
+    token_with(&db.pool, ADMIN, db::tokens::Role::Admin, "test admin").await;
     Fixture {
         db,
         _blob_dir: blob_dir,
         state,
     }
+}
+
+/// The secret of the admin token in every fixture's database (each test has its own).
+pub(crate) const ADMIN: &str = "swt_test-admin";
+
+/// Stores a token whose secret is `secret`; its id.
+pub(crate) async fn token_with(
+    pool: &db::PgPool,
+    secret: &str,
+    role: db::tokens::Role,
+    label: &str,
+) -> i64 {
+    db::tokens::create(
+        pool,
+        &db::tokens::NewToken {
+            label,
+            role,
+            secret_sha256: crate::auth::secret_sha256(secret),
+            created_by: "test",
+            expires_at: None,
+        },
+    )
+    .await
+    .expect("token")
+    .id
+}
+
+/// The router as a client holding [`ADMIN`] sees it: a request without
+/// `Authorization` (or a session cookie) is sent with the admin's bearer token.
+pub(crate) fn app(state: &AppState) -> axum::Router {
+    router(state.clone()).layer(axum::middleware::map_request(
+        |mut req: Request<Body>| async move {
+            let h = req.headers_mut();
+            if !h.contains_key("authorization") && !h.contains_key("cookie") {
+                h.insert(
+                    "authorization",
+                    format!("Bearer {ADMIN}").parse().expect("header"),
+                );
+            }
+            req
+        },
+    ))
 }
 
 async fn call(
@@ -41,7 +84,15 @@ async fn call(
         .header("x-request-id", "test-req-1")
         .body(Body::empty())
         .expect("request");
-    let resp = router(state.clone()).oneshot(req).await.expect("response");
+    respond(app(state), req).await
+}
+
+/// `req` through `router`: the answer's status, headers and whole body.
+pub(crate) async fn respond(
+    router: axum::Router,
+    req: Request<Body>,
+) -> (StatusCode, axum::http::HeaderMap, Vec<u8>) {
+    let resp = router.oneshot(req).await.expect("response");
     let status = resp.status();
     let headers = resp.headers().clone();
     let body = resp
@@ -308,7 +359,7 @@ async fn past_the_part_limit_only_a_completing_patch_is_taken() {
     let mut f = fixture().await;
     f.state.limits.max_parts_per_upload = 2;
     f.state.limits.min_patch_bytes = 0;
-    let app = router(f.state.clone());
+    let app = app(&f.state);
     let send = |req: Request<Body>| {
         let app = app.clone();
         async move { app.oneshot(req).await.expect("response") }
@@ -383,7 +434,7 @@ async fn create_upload_at(
         "filename {}",
         base64::engine::general_purpose::STANDARD.encode(name)
     );
-    let resp = router(state.clone())
+    let resp = app(state)
         .oneshot(
             Request::post("/api/v1/uploads")
                 .header("tus-resumable", "1.0.0")
@@ -509,4 +560,5 @@ async fn the_running_hashers_kept_in_memory_are_bounded() {
     assert_eq!(crate::upload_hash::hashers_kept(), 4096);
 }
 
+mod access;
 mod slow_clients;

@@ -40,8 +40,9 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 use uuid::Uuid;
 
+use crate::access::Caller;
 use crate::error::problem_response;
-use crate::upload_admission::{ClientAddr, Refusal};
+use crate::upload_admission::Refusal;
 use crate::upload_hash::{BatchedHash, drop_hasher, put_hasher, take_hasher};
 use crate::{ApiError, AppState, Problem, ProblemItem};
 
@@ -247,10 +248,18 @@ fn parse_upload_id(raw: &str) -> Result<Uuid, UploadError> {
     Uuid::parse_str(raw).map_err(|_| bad("path.id", "not an upload id (UUID)"))
 }
 
-async fn load(state: &AppState, id: Uuid) -> Result<UploadRecord, UploadError> {
-    let u = uploads::get_upload(&state.pool, id)
+/// The upload, if `caller` may touch it: someone else's is not found, like an id that
+/// does not exist (no one learns which ids are taken).
+async fn find(state: &AppState, caller: &Caller, id: Uuid) -> Result<UploadRecord, UploadError> {
+    uploads::get_upload(&state.pool, id)
         .await?
-        .ok_or_else(|| UploadError::Api(ApiError::not_found(format!("upload {id}"))))?;
+        .filter(|u| caller.may_touch(u.owner_token_id))
+        .ok_or_else(|| UploadError::Api(ApiError::not_found(format!("upload {id}"))))
+}
+
+/// The upload, if `caller` may touch it and it has not expired.
+async fn load(state: &AppState, caller: &Caller, id: Uuid) -> Result<UploadRecord, UploadError> {
+    let u = find(state, caller, id).await?;
     if u.completed_at.is_none() && u.expires_at <= Utc::now() {
         return Err(UploadError::Gone(format!("upload {id} expired")));
     }
@@ -319,6 +328,7 @@ async fn check_storage(state: &AppState, new_bytes: u64, quota: bool) -> Result<
 ))]
 pub async fn create(
     State(state): State<AppState>,
+    caller: Caller,
     headers: HeaderMap,
 ) -> Result<Response, UploadError> {
     check_tus(
@@ -447,6 +457,7 @@ pub async fn create(
             sha256,
             metadata,
             expires_at: Utc::now() + ChronoDuration::hours(UPLOAD_LIFETIME_H),
+            owner_token_id: caller.token_id,
         },
     )
     .await?;
@@ -466,11 +477,12 @@ pub async fn create(
     (status = 404), (status = 410), (status = 412), (status = 422, description = "the id is not a UUID")))]
 pub async fn head(
     State(state): State<AppState>,
+    caller: Caller,
     Path(raw): Path<String>,
     headers: HeaderMap,
 ) -> Result<Response, UploadError> {
     check_tus(&headers, &[])?;
-    let u = load(&state, parse_upload_id(&raw)?).await?;
+    let u = load(&state, &caller, parse_upload_id(&raw)?).await?;
     let mut r = StatusCode::OK.into_response();
     let h = r.headers_mut();
     h.insert("upload-offset", num(u.offset));
@@ -507,13 +519,13 @@ pub async fn head(
     (status = 413, body = Problem, content_type = "application/problem+json", description = "the body exceeds the bytes left, or the upload has the most parts an upload may have and this PATCH does not complete it"),
     (status = 422, body = Problem, content_type = "application/problem+json", description = "a bad header, or a PATCH that does not complete the upload and is smaller than the minimum (1 MiB by default)"),
     (status = 423, body = Problem, content_type = "application/problem+json", description = "its bundle was sealed or decided"),
-    (status = 429, body = Problem, content_type = "application/problem+json", description = "the server, or this client address, receives its most PATCH bodies at once; Retry-After says when to try again"),
+    (status = 429, body = Problem, content_type = "application/problem+json", description = "the server, or this token, receives its most PATCH bodies at once; Retry-After says when to try again"),
     (status = 460, body = Problem, content_type = "application/problem+json"),
     (status = 507, body = Problem, content_type = "application/problem+json", description = "the blob store would keep less than its free-space floor"),
 ))]
 pub async fn patch(
     State(state): State<AppState>,
-    ClientAddr(client): ClientAddr,
+    caller: Caller,
     Path(raw): Path<String>,
     headers: HeaderMap,
     body: Body,
@@ -546,7 +558,7 @@ pub async fn patch(
             )
         }
     };
-    let u = load(&state, id).await?;
+    let u = load(&state, &caller, id).await?;
     if let Some(bundle_id) = u.bundle_id {
         locked_unless_open(&state, id, bundle_id).await?;
     }
@@ -582,18 +594,18 @@ pub async fn patch(
     let _permit = state
         .patches
         .admit(
-            client,
+            caller.token_id,
             state.limits.max_patches_in_flight,
-            state.limits.max_patches_per_client,
+            state.limits.max_patches_per_token,
         )
         .map_err(|r| {
             UploadError::Busy(match r {
                 Refusal::Server { max } => {
                     format!("the server receives {max} PATCH bodies at once; retry shortly")
                 }
-                Refusal::Client { max } => format!(
-                    "this client address sends {max} PATCH bodies at once already; send \
-                     the next when one ends"
+                Refusal::Token { max } => format!(
+                    "this token sends {max} PATCH bodies at once already; send the next \
+                     when one ends"
                 ),
             })
         })?;
@@ -946,14 +958,13 @@ pub(crate) async fn reject_open_bundle(
     (status = 423, body = Problem, content_type = "application/problem+json")))]
 pub async fn delete(
     State(state): State<AppState>,
+    caller: Caller,
     Path(raw): Path<String>,
     headers: HeaderMap,
 ) -> Result<Response, UploadError> {
     check_tus(&headers, &[])?;
     let id = parse_upload_id(&raw)?;
-    let u = uploads::get_upload(&state.pool, id)
-        .await?
-        .ok_or_else(|| UploadError::Api(ApiError::not_found(format!("upload {id}"))))?;
+    let u = find(&state, &caller, id).await?;
     if u.bundle_id.is_some() {
         return Err(UploadError::Locked(format!(
             "upload {id} belongs to a bundle"

@@ -1,13 +1,11 @@
-//! How many PATCH bodies the server receives at once, in all and per client address:
-//! a PATCH holds a connection, a claim and a blob writer for as long as its body
-//! streams, so slow clients could otherwise hold every one of them.
+//! How many PATCH bodies the server receives at once, in all and per API token: a
+//! PATCH holds a connection, a claim and a blob writer for as long as its body
+//! streams, so slow clients could otherwise hold every one of them. Per token, not
+//! per address: the depots behind one NAT or proxy do not share a limit, and a token
+//! used from many addresses does not multiply it.
 
 use std::collections::HashMap;
-use std::net::{IpAddr, SocketAddr};
 use std::sync::{Arc, Mutex};
-
-use axum::extract::{ConnectInfo, FromRequestParts};
-use axum::http::request::Parts;
 
 /// The counts of PATCH bodies being received.
 #[derive(Debug, Default)]
@@ -18,7 +16,7 @@ pub(crate) struct PatchAdmission {
 #[derive(Debug, Default)]
 struct Counts {
     total: usize,
-    per_client: HashMap<IpAddr, usize>,
+    per_token: HashMap<i64, usize>,
 }
 
 /// Why a PATCH was not admitted.
@@ -26,43 +24,39 @@ struct Counts {
 pub(crate) enum Refusal {
     /// The server receives its most PATCH bodies at once.
     Server { max: usize },
-    /// This client address sends its most at once.
-    Client { max: usize },
+    /// This token sends its most at once.
+    Token { max: usize },
 }
 
 /// A PATCH admitted; its counts go when it drops.
 #[derive(Debug)]
 pub(crate) struct PatchPermit {
     admission: Arc<PatchAdmission>,
-    client: Option<IpAddr>,
+    token_id: i64,
 }
 
 impl PatchAdmission {
-    /// Admits one more PATCH from `client` (unknown when the router runs without a
-    /// socket, as in tests) within `max_total` and `max_per_client` at once.
+    /// Admits one more PATCH of token `token_id` within `max_total` and
+    /// `max_per_token` at once.
     pub(crate) fn admit(
         self: &Arc<Self>,
-        client: Option<IpAddr>,
+        token_id: i64,
         max_total: usize,
-        max_per_client: usize,
+        max_per_token: usize,
     ) -> Result<PatchPermit, Refusal> {
         let mut c = self.counts.lock().unwrap_or_else(|p| p.into_inner());
         if c.total >= max_total {
             return Err(Refusal::Server { max: max_total });
         }
-        if let Some(ip) = client {
-            let n = c.per_client.entry(ip).or_insert(0);
-            if *n >= max_per_client {
-                return Err(Refusal::Client {
-                    max: max_per_client,
-                });
-            }
-            *n += 1;
+        let n = c.per_token.entry(token_id).or_insert(0);
+        if *n >= max_per_token {
+            return Err(Refusal::Token { max: max_per_token });
         }
+        *n += 1;
         c.total += 1;
         Ok(PatchPermit {
             admission: Arc::clone(self),
-            client,
+            token_id,
         })
     }
 
@@ -81,32 +75,12 @@ impl Drop for PatchPermit {
             .lock()
             .unwrap_or_else(|p| p.into_inner());
         c.total = c.total.saturating_sub(1);
-        if let Some(ip) = self.client
-            && let Some(n) = c.per_client.get_mut(&ip)
-        {
+        if let Some(n) = c.per_token.get_mut(&self.token_id) {
             *n -= 1;
             if *n == 0 {
-                c.per_client.remove(&ip);
+                c.per_token.remove(&self.token_id);
             }
         }
-    }
-}
-
-/// The peer's address of the connection, when the server runs on a socket
-/// (`serve` records it); `None` in an in-process router.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct ClientAddr(pub Option<IpAddr>);
-
-impl<S: Send + Sync> FromRequestParts<S> for ClientAddr {
-    type Rejection = std::convert::Infallible;
-
-    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
-        Ok(ClientAddr(
-            parts
-                .extensions
-                .get::<ConnectInfo<SocketAddr>>()
-                .map(|ConnectInfo(a)| a.ip()),
-        ))
     }
 }
 
@@ -114,27 +88,24 @@ impl<S: Send + Sync> FromRequestParts<S> for ClientAddr {
 mod tests {
     use super::*;
 
-    /// The counts are exact under admission and release, per client and in all.
+    /// The counts are exact under admission and release, per token and in all.
     #[test]
-    fn permits_count_per_client_and_in_all() {
+    fn permits_count_per_token_and_in_all() {
         let a = Arc::new(PatchAdmission::default());
-        let (x, y) = (IpAddr::from([10, 0, 0, 1]), IpAddr::from([10, 0, 0, 2]));
-        let p1 = a.admit(Some(x), 3, 2).expect("first");
-        let p2 = a.admit(Some(x), 3, 2).expect("second");
+        let (x, y, z) = (1, 2, 3);
+        let p1 = a.admit(x, 3, 2).expect("first");
+        let p2 = a.admit(x, 3, 2).expect("second");
+        assert_eq!(a.admit(x, 3, 2).map(|_| ()), Err(Refusal::Token { max: 2 }));
+        let p3 = a.admit(y, 3, 2).expect("other token");
         assert_eq!(
-            a.admit(Some(x), 3, 2).map(|_| ()),
-            Err(Refusal::Client { max: 2 })
-        );
-        let p3 = a.admit(Some(y), 3, 2).expect("other client");
-        assert_eq!(
-            a.admit(None, 3, 2).map(|_| ()),
+            a.admit(z, 3, 2).map(|_| ()),
             Err(Refusal::Server { max: 3 })
         );
         drop(p1);
-        let p4 = a.admit(Some(x), 3, 2).expect("a slot came free");
+        let p4 = a.admit(x, 3, 2).expect("a slot came free");
         assert_eq!(a.in_flight(), 3);
         drop((p2, p3, p4));
         assert_eq!(a.in_flight(), 0);
-        assert!(a.counts.lock().expect("lock").per_client.is_empty());
+        assert!(a.counts.lock().expect("lock").per_token.is_empty());
     }
 }

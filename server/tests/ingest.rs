@@ -17,6 +17,36 @@ mod support {
     use sha2::{Digest, Sha256};
     use tower::ServiceExt;
 
+    /// The secret of the admin token of every [`test_db`].
+    pub const ADMIN: &str = "swt_test-admin";
+
+    pub fn admin_bearer() -> String {
+        format!("Bearer {ADMIN}")
+    }
+
+    /// A fresh test database holding the [`ADMIN`] token.
+    pub async fn test_db() -> db::testing::TestDb {
+        let db = db::testing::TestDb::new().await.expect("test database");
+        add_admin(&db.pool).await;
+        db
+    }
+
+    /// Stores the [`ADMIN`] token.
+    pub async fn add_admin(pool: &db::PgPool) {
+        db::tokens::create(
+            pool,
+            &db::tokens::NewToken {
+                label: "test admin",
+                role: db::tokens::Role::Admin,
+                secret_sha256: server::auth::secret_sha256(ADMIN),
+                created_by: "test",
+                expires_at: None,
+            },
+        )
+        .await
+        .expect("admin token");
+    }
+
     pub struct App {
         pub db: db::testing::TestDb,
         pub dir: tempfile::TempDir,
@@ -33,13 +63,14 @@ mod support {
 
         /// The server alone; the jobs wait for [`App::start_worker`] or another process.
         pub async fn without_worker() -> Self {
-            let db = db::testing::TestDb::new().await.expect("test database");
+            let db = test_db().await;
             let dir = tempfile::tempdir().expect("tempdir");
             let blobs = blob_store(&dir);
             Self::on(db, dir, blobs)
         }
 
-        /// The server alone on this database and blob store (`dir` holds a local one).
+        /// The server alone on this database (made by [`test_db`], so it holds the
+        /// [`ADMIN`] token) and blob store (`dir` holds a local one).
         pub fn on(db: db::testing::TestDb, dir: tempfile::TempDir, blobs: blob::BlobStore) -> Self {
             let mut state = server::AppState::new(db.pool.clone(), blobs);
             // These tests split small files into PATCHes of a few bytes to exercise
@@ -123,7 +154,13 @@ mod support {
             }
         }
 
-        pub async fn call(&self, req: Request<Body>) -> Response<Body> {
+        /// A request as a client holding [`ADMIN`] sends it: with the admin's bearer
+        /// token unless it carries credentials of its own.
+        pub async fn call(&self, mut req: Request<Body>) -> Response<Body> {
+            let h = req.headers_mut();
+            if !h.contains_key("authorization") && !h.contains_key("cookie") {
+                h.insert("authorization", admin_bearer().parse().expect("header"));
+            }
             self.router.clone().oneshot(req).await.expect("infallible")
         }
 
@@ -440,9 +477,14 @@ mod support {
         mut body: impl FnMut(u64, &mut [u8]),
     ) -> (u16, String) {
         let mut s = TcpStream::connect(("127.0.0.1", port)).expect("connect");
+        let auth = if head.to_ascii_lowercase().contains("\r\nauthorization:") {
+            String::new()
+        } else {
+            format!("Authorization: {}\r\n", admin_bearer())
+        };
         write!(
             s,
-            "{head}Content-Length: {len}\r\nConnection: close\r\n\r\n"
+            "{head}{auth}Content-Length: {len}\r\nConnection: close\r\n\r\n"
         )
         .expect("head");
         let mut buf = vec![0u8; 1 << 20];
@@ -508,8 +550,10 @@ mod support {
         write!(
             s,
             "PATCH {path} HTTP/1.1\r\nHost: x\r\nTus-Resumable: 1.0.0\r\nUpload-Offset: {offset}\r\n\
+             Authorization: {}\r\n\
              Content-Type: application/offset+octet-stream\r\nContent-Length: {}\r\n\
              Expect: 100-continue\r\nConnection: close\r\n\r\n",
+            admin_bearer(),
             body.len()
         )
         .expect("head");

@@ -66,6 +66,15 @@ async fn main() -> anyhow::Result<()> {
         root: blob_dir.path().to_path_buf(),
         direct_io: false,
     })?;
+    // A viewer's token, as a track engineer's browser would hold.
+    let (_, token) = server::auth::issue(
+        &t.pool,
+        "map bench",
+        db::tokens::Role::Viewer,
+        "bench",
+        None,
+    )
+    .await?;
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
     tokio::spawn(server::serve(
@@ -99,7 +108,7 @@ async fn main() -> anyhow::Result<()> {
         let rt = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()?;
-        rt.block_on(client(addr))
+        rt.block_on(client(addr, &token))
     });
     report
         .join()
@@ -107,7 +116,7 @@ async fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-async fn client(addr: std::net::SocketAddr) -> anyhow::Result<()> {
+async fn client(addr: std::net::SocketAddr, token: &str) -> anyhow::Result<()> {
     let client = reqwest::Client::builder().build()?;
     let whole = format!("from_km=10&to_km={}", 10.0 + SECTION_KM);
     let cases = [
@@ -139,7 +148,7 @@ async fn client(addr: std::net::SocketAddr) -> anyhow::Result<()> {
         let mut bytes = 0;
         for _ in 0..ROUNDS + 10 {
             let start = Instant::now();
-            let r = client.get(&url).send().await?;
+            let r = client.get(&url).bearer_auth(token).send().await?;
             anyhow::ensure!(r.status().is_success(), "{what}: {}", r.status());
             bytes = r.bytes().await?.len();
             times.push(start.elapsed());

@@ -110,6 +110,7 @@ async fn stop_cluster(pg: Option<EmbeddedPostgres>) -> anyhow::Result<()> {
 
 async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     let limits = a.upload_limits()?;
+    let access = a.access.policy()?;
     let (url, pg) = resolve_database(&a.store).await?;
     let (pool, blobs) = open_stores(&url, &a.store, 20).await?;
     let listener = tokio::net::TcpListener::bind(&a.bind)
@@ -118,6 +119,7 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     tracing::info!(url = %format!("http://{}", listener.local_addr()?), "serving");
     let mut state = server::AppState::new(pool, blobs);
     state.limits = limits;
+    state.access = access;
     server::serve(listener, state, shutdown_signal()).await?;
     stop_cluster(pg).await
 }

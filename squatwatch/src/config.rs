@@ -144,9 +144,17 @@ pub struct UploadArgs {
         default_value = "http://127.0.0.1:8080"
     )]
     pub server: String,
-    /// API token (role `uploader`).
+    /// API token (role `uploader` or above). Absent: the one in --token-file.
     #[arg(long, env = "SQUATWATCH_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// File holding the API token when --token is not given: by default the local
+    /// admin token that `squatwatch up` made on its first start.
+    #[arg(
+        long,
+        env = "SQUATWATCH_TOKEN_FILE",
+        default_value = "data/admin-token"
+    )]
+    pub token_file: PathBuf,
     /// PATCH size, MiB.
     #[arg(long, default_value_t = 16)]
     pub chunk_mb: u64,
@@ -219,10 +227,87 @@ impl StoreArgs {
     }
 }
 
+/// Who may read `/metrics`.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum MetricsArg {
+    /// Anyone who reaches the port.
+    Open,
+    /// Any valid API token (Authorization: Bearer) or browser session.
+    Token,
+    /// Not served.
+    Off,
+}
+
+/// How the server authenticates requests (`docs/access.md`).
+#[derive(Debug, Clone, Args)]
+pub struct AccessArgs {
+    /// Who may read /metrics.
+    #[arg(long, env = "SQUATWATCH_METRICS", value_enum, default_value = "token")]
+    pub metrics: MetricsArg,
+    /// Behind a reverse proxy that sets X-Forwarded-For and X-Forwarded-Proto: take
+    /// the client's address from the first and, when it says https, mark cookies
+    /// Secure. Never without such a proxy: clients could name any address.
+    #[arg(long, env = "SQUATWATCH_TRUST_PROXY")]
+    pub trust_proxy: bool,
+    /// Mark cookies Secure whatever the request says (the server is reached over TLS
+    /// only).
+    #[arg(long, env = "SQUATWATCH_SECURE_COOKIES")]
+    pub secure_cookies: bool,
+    /// A browser session lasts this many hours from its login.
+    #[arg(long, env = "SQUATWATCH_SESSION_HOURS", default_value_t = 12.0)]
+    pub session_hours: f64,
+    /// Failed authentications a client address may have at once; past them its
+    /// requests with credentials are answered 429.
+    #[arg(long, env = "SQUATWATCH_FAILED_AUTH_BURST", default_value_t = 10)]
+    pub failed_auth_burst: u32,
+    /// One failed authentication is forgiven per this many seconds.
+    #[arg(long, env = "SQUATWATCH_FAILED_AUTH_REFILL_S", default_value_t = 6.0)]
+    pub failed_auth_refill_s: f64,
+}
+
+impl AccessArgs {
+    pub fn policy(&self) -> anyhow::Result<server::access::AccessPolicy> {
+        anyhow::ensure!(
+            self.session_hours.is_finite()
+                && self.session_hours > 0.0
+                && self.session_hours <= 24.0 * 30.0,
+            "--session-hours must be a number of hours in (0, 720], got {}",
+            self.session_hours
+        );
+        anyhow::ensure!(
+            self.failed_auth_burst >= 1,
+            "--failed-auth-burst must be at least 1"
+        );
+        anyhow::ensure!(
+            self.failed_auth_refill_s.is_finite()
+                && (0.001..=86_400.0).contains(&self.failed_auth_refill_s),
+            "--failed-auth-refill-s must be a number of seconds in [0.001, 86400], got {}",
+            self.failed_auth_refill_s
+        );
+        use server::access::MetricsAccess;
+        Ok(server::access::AccessPolicy {
+            metrics: match self.metrics {
+                MetricsArg::Open => MetricsAccess::Open,
+                MetricsArg::Token => MetricsAccess::Token,
+                MetricsArg::Off => MetricsAccess::Off,
+            },
+            trust_proxy: self.trust_proxy,
+            secure_cookies: self.secure_cookies,
+            session_lifetime: Duration::from_secs_f64(self.session_hours * 3600.0),
+            failed_auth: server::access::ThrottlePolicy {
+                burst: self.failed_auth_burst,
+                refill: Duration::from_secs_f64(self.failed_auth_refill_s),
+            },
+        })
+    }
+}
+
 #[derive(Debug, Clone, Args)]
 pub struct UpArgs {
     #[command(flatten)]
     pub store: StoreArgs,
+    #[command(flatten)]
+    pub access: AccessArgs,
     /// Address of the HTTP server.
     #[arg(long, env = "SQUATWATCH_BIND", default_value = "127.0.0.1:8080")]
     pub bind: String,
@@ -244,6 +329,8 @@ pub struct UpArgs {
 pub struct ServeArgs {
     #[command(flatten)]
     pub store: StoreArgs,
+    #[command(flatten)]
+    pub access: AccessArgs,
     #[arg(long, env = "SQUATWATCH_BIND", default_value = "127.0.0.1:8080")]
     pub bind: String,
     /// Bytes all uploads not yet ingested may declare together, GiB (default: no quota);
@@ -258,10 +345,9 @@ pub struct ServeArgs {
     /// it a PATCH is answered 429.
     #[arg(long, env = "SQUATWATCH_MAX_PATCHES_IN_FLIGHT", default_value_t = 64)]
     pub max_patches_in_flight: usize,
-    /// Upload PATCH bodies received at once from one client address (behind a reverse
-    /// proxy every client has the proxy's: set it to --max-patches-in-flight there).
-    #[arg(long, env = "SQUATWATCH_MAX_PATCHES_PER_CLIENT", default_value_t = 16)]
-    pub max_patches_per_client: usize,
+    /// Upload PATCH bodies received at once with one API token.
+    #[arg(long, env = "SQUATWATCH_MAX_PATCHES_PER_TOKEN", default_value_t = 16)]
+    pub max_patches_per_token: usize,
 }
 
 impl ServeArgs {
@@ -282,7 +368,7 @@ impl ServeArgs {
                 .transpose()?,
             min_free_bytes: bytes("min-free-gib", self.min_free_gib)?,
             max_patches_in_flight: self.max_patches_in_flight,
-            max_patches_per_client: self.max_patches_per_client,
+            max_patches_per_token: self.max_patches_per_token,
             ..server::Limits::default()
         })
     }

@@ -3,59 +3,35 @@
 //! only its SHA-256 is stored.
 
 use anyhow::{Context, bail};
-use chrono::{Duration, Utc};
-use db::tokens::{self, NewToken};
+use chrono::Utc;
+use db::tokens;
 
 use crate::commands::resolve_database;
 use crate::config::{TokenAction, TokenArgs};
 
-/// Longest label, characters (the schema's bound).
-const MAX_LABEL_CHARS: usize = 100;
-
 pub async fn run(a: TokenArgs) -> anyhow::Result<()> {
+    // Checked before the database is opened (which may start the embedded cluster).
+    let mut expires_at = None;
     if let TokenAction::Create {
         label,
         expires_days,
         ..
     } = &a.action
     {
-        let n = label.trim().chars().count();
-        if n == 0 || n > MAX_LABEL_CHARS || label.chars().any(char::is_control) {
-            bail!("--label must be 1 to {MAX_LABEL_CHARS} characters without control characters");
-        }
-        if let Some(d) = expires_days
-            && !(d.is_finite() && *d > 0.0 && *d <= 36_500.0)
-        {
-            bail!("--expires-days must be a number of days in (0, 36500], got {d}");
-        }
+        tokens::check_label(label).map_err(|e| anyhow::anyhow!("--label: {e}"))?;
+        expires_at = expires_days
+            .map(tokens::expiry_after_days)
+            .transpose()
+            .map_err(|e| anyhow::anyhow!("--expires-days: {e}"))?;
     }
     let (url, _pg) = resolve_database(&a.store).await?;
     let pool = db::connect(&url, 2)
         .await
         .context("cannot open the database")?;
     match a.action {
-        TokenAction::Create {
-            role,
-            label,
-            expires_days,
-        } => {
-            let secret = server::auth::mint_secret();
-            let expires_at = expires_days.map(|d| {
-                #[allow(clippy::cast_possible_truncation)]
-                let ms = (d * 86_400_000.0).round() as i64;
-                Utc::now() + Duration::milliseconds(ms)
-            });
-            let t = tokens::create(
-                &pool,
-                &NewToken {
-                    label: label.trim(),
-                    role,
-                    secret_sha256: server::auth::secret_sha256(&secret),
-                    created_by: "cli",
-                    expires_at,
-                },
-            )
-            .await?;
+        TokenAction::Create { role, label, .. } => {
+            let (t, secret) =
+                server::auth::issue(&pool, label.trim(), role, "cli", expires_at).await?;
             eprintln!(
                 "token {} ({}, {:?}) created; its secret, shown only now:",
                 t.id,

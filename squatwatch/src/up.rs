@@ -10,6 +10,11 @@
 //! generated once into `<data>/demo/`, uploaded through the public upload API like any
 //! depot's bundle and ingested by the workers, so a new user sees trips at once.
 //!
+//! On the first start (or when the token in `<data>/admin-token` no longer works) a
+//! local admin token is made, printed once beside the URL and kept in
+//! `<data>/admin-token` (mode 0600), where `squatwatch upload` finds it by default.
+//! The demo is loaded with an uploader token of its own.
+//!
 //! Unless `--no-default-model`, a first start (no model in the database) queues the
 //! training of the default detector from `docs/examples/default-model.json`, to be
 //! activated when trained: every trip, the demo's included, is then processed with it.
@@ -22,13 +27,17 @@ use nix::unistd::Pid;
 use tokio::process::{Child, Command};
 use tokio::sync::watch;
 
+use db::tokens::Role;
+
 use crate::commands::{open_stores, resolve_database, shutdown_signal};
 use crate::config::UpArgs;
 
 pub async fn up(a: UpArgs) -> anyhow::Result<()> {
+    // Reject bad settings before starting anything.
+    a.work.to_config()?;
+    let access = a.access.policy()?;
     let (url, pg) = resolve_database(&a.store).await?;
     let (pool, blobs) = open_stores(&url, &a.store, 20).await?;
-    a.work.to_config()?; // reject bad worker settings before starting anything
     let listener = tokio::net::TcpListener::bind(&a.bind)
         .await
         .with_context(|| format!("cannot listen on {}", a.bind))?;
@@ -48,15 +57,21 @@ pub async fn up(a: UpArgs) -> anyhow::Result<()> {
     if !a.no_default_model {
         queue_default_model(&pool).await?;
     }
+    let admin = local_admin_token(&pool, &a.store.data_dir).await?;
     println!("squatwatch is up: http://{addr}  (API browser: http://{addr}/api/docs)");
-    if !a.no_demo {
-        tokio::spawn(load_demo(addr, a.store.data_dir.clone()));
+    match admin {
+        LocalAdmin::Made { secret, path } => println!(
+            "local admin token (shown once; kept in {}, which `squatwatch upload` reads):\n  {secret}",
+            path.display()
+        ),
+        LocalAdmin::Kept { path } => println!("local admin token: in {}", path.display()),
     }
-    let server = tokio::spawn(server::serve(
-        listener,
-        server::AppState::new(pool, blobs),
-        shutdown_signal(),
-    ));
+    if !a.no_demo {
+        tokio::spawn(load_demo(addr, pool.clone(), a.store.data_dir.clone()));
+    }
+    let mut state = server::AppState::new(pool, blobs);
+    state.access = access;
+    let server = tokio::spawn(server::serve(listener, state, shutdown_signal()));
     let served = server.await;
     tracing::info!("stopping workers");
     let _ = stop_tx.send(true);
@@ -73,7 +88,7 @@ pub async fn up(a: UpArgs) -> anyhow::Result<()> {
 
 /// Generates (first start only) and uploads the demo campaign; a marker file records
 /// that it was ingested. Failures are logged: the system runs without demo data.
-async fn load_demo(addr: std::net::SocketAddr, data_dir: std::path::PathBuf) {
+async fn load_demo(addr: std::net::SocketAddr, pool: db::PgPool, data_dir: std::path::PathBuf) {
     let bundles = match crate::synth::demo_bundles(&data_dir).await {
         Ok(b) => b,
         Err(e) => {
@@ -88,11 +103,31 @@ async fn load_demo(addr: std::net::SocketAddr, data_dir: std::path::PathBuf) {
         return;
     }
     tracing::info!(bundles = bundles.len(), "loading the demo campaign");
+    // The demo arrives as a depot's upload would: with an uploader token, which
+    // expires a day later.
+    let token = match make_token(
+        &pool,
+        "demo loader (squatwatch up)",
+        Role::Uploader,
+        Some(1.0),
+    )
+    .await
+    {
+        Ok(t) => t,
+        Err(e) => {
+            tracing::warn!(
+                error = format!("{e:#}"),
+                "demo not loaded: no uploader token"
+            );
+            return;
+        }
+    };
     for b in &bundles {
         let args = crate::config::UploadArgs {
             bundle: b.clone(),
             server: format!("http://{addr}"),
-            token: None,
+            token: Some(token.clone()),
+            token_file: data_dir.join(ADMIN_TOKEN_FILE),
             chunk_mb: 16,
             chunk_checksum: false,
             state_dir: Some(data_dir.join("demo").join("upload-state")),
@@ -109,6 +144,77 @@ async fn load_demo(addr: std::net::SocketAddr, data_dir: std::path::PathBuf) {
         tracing::warn!(error = %e, "cannot write the demo marker");
     }
     tracing::info!("demo campaign loaded");
+}
+
+/// The local admin token's file in the data folder.
+pub const ADMIN_TOKEN_FILE: &str = "admin-token";
+
+/// What [`local_admin_token`] found.
+enum LocalAdmin {
+    /// A new token: its secret, to be printed this once, and where it is kept.
+    Made {
+        secret: String,
+        path: std::path::PathBuf,
+    },
+    /// The token in the file works.
+    Kept { path: std::path::PathBuf },
+}
+
+/// The local admin token of `<data_dir>/admin-token`: kept when it still
+/// authenticates as an admin, otherwise made anew (a first start, a fresh database,
+/// a revoked token) and written there with mode 0600.
+async fn local_admin_token(
+    pool: &db::PgPool,
+    data_dir: &std::path::Path,
+) -> anyhow::Result<LocalAdmin> {
+    let path = data_dir.join(ADMIN_TOKEN_FILE);
+    if let Ok(s) = std::fs::read_to_string(&path) {
+        let hash = server::auth::secret_sha256(s.trim());
+        if let Some(t) = db::tokens::authenticate(pool, &hash).await?
+            && t.role == Role::Admin
+        {
+            return Ok(LocalAdmin::Kept { path });
+        }
+    }
+    let secret = make_token(pool, "local admin (squatwatch up)", Role::Admin, None).await?;
+    std::fs::create_dir_all(data_dir)
+        .with_context(|| format!("cannot make {}", data_dir.display()))?;
+    write_private(&path, &format!("{secret}\n"))
+        .with_context(|| format!("cannot write the admin token to {}", path.display()))?;
+    Ok(LocalAdmin::Made { secret, path })
+}
+
+/// Makes a token on the database directly; its secret.
+async fn make_token(
+    pool: &db::PgPool,
+    label: &str,
+    role: Role,
+    expires_days: Option<f64>,
+) -> anyhow::Result<String> {
+    let expires_at = expires_days
+        .map(db::tokens::expiry_after_days)
+        .transpose()
+        .map_err(|e| anyhow::anyhow!(e))?;
+    let (_, secret) = server::auth::issue(pool, label, role, "squatwatch up", expires_at).await?;
+    Ok(secret)
+}
+
+/// Writes `text` to `path` readable by its owner only: to a temporary file made with
+/// mode 0600, renamed over the old one (no moment with the secret world-readable or
+/// half-written).
+fn write_private(path: &std::path::Path, text: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let tmp = path.with_extension("tmp");
+    let _ = std::fs::remove_file(&tmp);
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(&tmp)?;
+    f.write_all(text.as_bytes())?;
+    f.sync_all()?;
+    std::fs::rename(&tmp, path)
 }
 
 /// The default model's dataset (`docs/examples/default-model.json`).

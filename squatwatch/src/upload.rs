@@ -382,7 +382,29 @@ async fn problem_text(r: reqwest::Response) -> String {
             e["reason"].as_str().unwrap_or("")
         ));
     }
+    if status == reqwest::StatusCode::UNAUTHORIZED {
+        s.push_str(
+            "\n  give an API token of role uploader or above: --token, SQUATWATCH_TOKEN, or \
+             --token-file (by default data/admin-token, made by `squatwatch up`)",
+        );
+    }
     s
+}
+
+/// The token to send: `--token`, else the first line of `--token-file` if it exists.
+fn token_of(args: &UploadArgs) -> anyhow::Result<Option<String>> {
+    if let Some(t) = &args.token {
+        return Ok(Some(t.trim().to_owned()));
+    }
+    match std::fs::read_to_string(&args.token_file) {
+        Ok(s) => Ok(s
+            .lines()
+            .next()
+            .map(|l| l.trim().to_owned())
+            .filter(|l| !l.is_empty())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e).with_context(|| format!("--token-file {}", args.token_file.display())),
+    }
 }
 
 /// The wait before retry `attempt`: 2^attempt s up to 60 s, times a random factor in
@@ -465,7 +487,13 @@ async fn refused(
     state_file: &Path,
     what: &str,
 ) -> anyhow::Error {
+    let status = r.status();
     let msg = problem_text(r).await;
+    // Not allowed is not a bad bundle: the uploads and their state stay, and a rerun
+    // with the right token resumes them.
+    if status == reqwest::StatusCode::UNAUTHORIZED || status == reqwest::StatusCode::FORBIDDEN {
+        return anyhow::anyhow!("{what}: {msg}");
+    }
     for u in urls {
         c.terminate(u).await;
     }
@@ -565,7 +593,7 @@ async fn upload(args: &UploadArgs) -> anyhow::Result<()> {
     let c = Client {
         http: reqwest::Client::new(),
         base: args.server.trim_end_matches('/').to_owned(),
-        token: args.token.clone(),
+        token: token_of(args)?,
     };
     let state_file = state_path(args, &args.bundle)?;
     let mut state: State = std::fs::read(&state_file)

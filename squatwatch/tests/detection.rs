@@ -75,6 +75,7 @@ async fn a_campaign_is_uploaded_trained_on_processed_and_its_detections_served()
         async move { http_get(&a, "/readyz").is_ok_and(|(s, _)| s == 200) }
     })
     .await;
+    use_admin_token_of(&data.path().join("data")).await;
     // Before any model: nothing requested, and processing on demand needs a model.
     let mut dirs: Vec<_> = std::fs::read_dir(&bundles)
         .expect("bundles")
@@ -89,6 +90,8 @@ async fn a_campaign_is_uploaded_trained_on_processed_and_its_detections_served()
             .arg("upload")
             .arg(d)
             .args(["--server", &format!("http://{addr}")])
+            .arg("--token-file")
+            .arg(data.path().join("data/admin-token"))
             .arg("--state-dir")
             .arg(data.path().join("upload-state"))
             .env("SQUATWATCH_LOG", "warn")

@@ -122,7 +122,7 @@ async fn sigterm_lets_a_worker_finish_its_running_job() {
 async fn up_starts_the_whole_system_on_its_embedded_defaults_and_stops_cleanly() {
     let data = DataDir::new();
     let addr = format!("127.0.0.1:{}", free_port());
-    let child = up_command(
+    let mut child = up_command(
         data.path(),
         &addr,
         &["--workers", "2", "--no-demo", "--no-default-model"],
@@ -130,6 +130,16 @@ async fn up_starts_the_whole_system_on_its_embedded_defaults_and_stops_cleanly()
     .stdout(Stdio::piped())
     .spawn()
     .expect("spawn up");
+    // Standard output: the URL, then the admin token made on this first start.
+    let stdout = child.stdout.take().expect("stdout");
+    let printed = std::thread::spawn(move || {
+        use std::io::BufRead;
+        std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+            .take(3)
+            .collect::<Vec<_>>()
+    });
     let mut up = Proc(child);
     let a = addr.clone();
     wait_until("readyz", Duration::from_secs(120), || {
@@ -137,6 +147,28 @@ async fn up_starts_the_whole_system_on_its_embedded_defaults_and_stops_cleanly()
         async move { matches!(http_get(&a, "/readyz"), Ok((200, _))) }
     })
     .await;
+    // Before a token is used: the API wants one.
+    assert_eq!(http_get(&addr, "/api/v1/trips").expect("trips").0, 401);
+    let printed = printed.join().expect("stdout lines");
+    assert!(
+        printed[0].contains(&format!("http://{addr}")),
+        "{printed:?}"
+    );
+    assert!(printed[1].contains("admin token"), "{printed:?}");
+    let shown = printed[2].trim();
+    assert!(shown.starts_with("swt_"), "{printed:?}");
+    let kept = use_admin_token_of(data.path()).await;
+    assert_eq!(kept, shown, "the printed token is the one kept");
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(data.path().join("admin-token"))
+            .expect("token file")
+            .permissions()
+            .mode();
+        assert_eq!(mode & 0o777, 0o600, "the token file is the owner's alone");
+    }
+    let (status, body) = http_get(&addr, "/api/v1/tokens").expect("tokens");
+    assert_eq!(status, 200, "the printed token is an admin's: {body}");
     assert_eq!(http_get(&addr, "/livez").expect("livez").0, 200);
     let (status, doc) = http_get(&addr, "/api/openapi.json").expect("openapi");
     assert_eq!(status, 200);
@@ -232,6 +264,7 @@ async fn up_loads_the_demo_campaign_on_the_first_start_and_not_again() {
     let addr = format!("127.0.0.1:{}", free_port());
     let started = Instant::now();
     let up = start_up(data.path(), &addr);
+    use_admin_token_of(data.path()).await;
     let a = addr.clone();
     wait_until("the demo trips", Duration::from_secs(600), || {
         let a = a.clone();
@@ -389,6 +422,7 @@ async fn the_upload_cli_killed_mid_file_resumes_where_it_stopped() {
         async move { matches!(http_get(&a, "/readyz"), Ok((200, _))) }
     })
     .await;
+    use_admin_token_of(&data.path().join("data")).await;
     // 200 s of 6 channels at 20 kHz, float32: 96 MB, sent in 1 MiB chunks.
     let src = bundle::fixture::FixtureSpec {
         sample_rate_hz: 20_000,
@@ -406,7 +440,11 @@ async fn the_upload_cli_killed_mid_file_resumes_where_it_stopped() {
     let state = data.path().join("state");
     let cli = || {
         let mut c = Command::new(BIN);
-        c.arg("upload")
+        // No token given: the CLI finds `data/admin-token`, which `up` made.
+        c.current_dir(data.path())
+            .env_remove("SQUATWATCH_TOKEN")
+            .env_remove("SQUATWATCH_TOKEN_FILE")
+            .arg("upload")
             .arg(&folder)
             .args(["--server", &format!("http://{addr}"), "--chunk-mb", "1"])
             .arg("--state-dir")

@@ -137,6 +137,8 @@ pub struct BundleRecord {
     pub finished_at: Option<DateTime<Utc>>,
     /// `None` while the bundle is open (its uploads may still grow).
     pub sealed_at: Option<DateTime<Utc>>,
+    /// The token that created it (`None` for bundles older than access control).
+    pub owner_token_id: Option<i64>,
 }
 
 impl BundleRecord {
@@ -200,7 +202,7 @@ pub fn job_args<T: serde::de::DeserializeOwned>(kind: &str, args: &Value) -> Res
 }
 
 const BUNDLE_COLUMNS: &str = "id, state, parts, job_id, digest, trip_id, errors, failure, \
-                              created_at, finished_at, sealed_at";
+                              created_at, finished_at, sealed_at, owner_token_id";
 
 pub async fn get(conn: impl PgExecutor<'_>, id: i64) -> Result<Option<BundleRecord>, DbError> {
     let sql = format!("SELECT {BUNDLE_COLUMNS} FROM bundle WHERE id = $1");
@@ -311,16 +313,18 @@ pub async fn create(
     tx: &mut PgConnection,
     parts: &[BundlePart],
     open: bool,
+    owner_token_id: i64,
 ) -> Result<Created, DbError> {
     let ids: Vec<Uuid> = parts.iter().map(|p| p.upload_id).collect();
     let parts_json =
         serde_json::to_value(parts).map_err(|e| DbError::Invalid(format!("parts: {e}")))?;
     let (bundle_id,): (i64,) = sqlx::query_as(
-        "INSERT INTO bundle (parts, sealed_at) VALUES ($1, CASE WHEN $2 THEN NULL ELSE now() END)
-         RETURNING id",
+        "INSERT INTO bundle (parts, sealed_at, owner_token_id)
+         VALUES ($1, CASE WHEN $2 THEN NULL ELSE now() END, $3) RETURNING id",
     )
     .bind(&*crate::storable_json(&parts_json))
     .bind(open)
+    .bind(owner_token_id)
     .fetch_one(&mut *tx)
     .await?;
     let bound: Vec<(Uuid, Option<String>)> = sqlx::query_as(

@@ -11,12 +11,14 @@
 //! - [`embedded`] starts a private PostgreSQL cluster when no `DATABASE_URL` is given;
 //! - [`testing`] gives each test a fresh database on a real server.
 
+pub mod audit;
 pub mod bundles;
 pub mod catalog;
 pub mod detections;
 pub mod embedded;
 pub mod models;
 pub mod queue;
+pub mod sessions;
 pub mod sites;
 pub mod testing;
 pub mod tokens;

@@ -45,6 +45,35 @@ impl Role {
     }
 }
 
+/// Longest label, characters (the schema's bound).
+pub const MAX_LABEL_CHARS: usize = 100;
+/// Longest lifetime a token may be given, days (a hundred years).
+pub const MAX_LIFETIME_DAYS: f64 = 36_500.0;
+
+/// The label to store (trimmed), or why it cannot be one.
+pub fn check_label(label: &str) -> Result<&str, String> {
+    let t = label.trim();
+    let n = t.chars().count();
+    if n == 0 || n > MAX_LABEL_CHARS || t.chars().any(char::is_control) {
+        return Err(format!(
+            "a label is 1 to {MAX_LABEL_CHARS} characters without control characters"
+        ));
+    }
+    Ok(t)
+}
+
+/// The expiry `days` from now, or why it cannot be one.
+pub fn expiry_after_days(days: f64) -> Result<DateTime<Utc>, String> {
+    if !(days.is_finite() && days > 0.0 && days <= MAX_LIFETIME_DAYS) {
+        return Err(format!(
+            "a lifetime is a number of days in (0, {MAX_LIFETIME_DAYS}], got {days}"
+        ));
+    }
+    #[allow(clippy::cast_possible_truncation)]
+    let ms = (days * 86_400_000.0).round() as i64;
+    Ok(Utc::now() + chrono::Duration::milliseconds(ms))
+}
+
 /// A token to create: its secret's SHA-256 (the caller mints the secret).
 #[derive(Debug, Clone)]
 pub struct NewToken<'a> {

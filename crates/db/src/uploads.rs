@@ -34,6 +34,8 @@ pub struct UploadRecord {
     pub expires_at: DateTime<Utc>,
     pub completed_at: Option<DateTime<Utc>>,
     pub bundle_id: Option<i64>,
+    /// The token that created it (`None` for uploads older than access control).
+    pub owner_token_id: Option<i64>,
 }
 
 /// What creating an upload needs.
@@ -46,6 +48,8 @@ pub struct NewUpload {
     pub sha256: Option<String>,
     pub metadata: Value,
     pub expires_at: DateTime<Utc>,
+    /// The token that creates it.
+    pub owner_token_id: i64,
 }
 
 /// One stored chunk of an upload: bytes `[offset, offset + length)` in blob `blob_key`.
@@ -70,13 +74,13 @@ pub fn part_key(id: Uuid, offset: i64, attempt: Uuid) -> String {
 }
 
 const UPLOAD_COLUMNS: &str = r#"id, length, "offset", filename, role, sha256, metadata,
-    created_at, expires_at, completed_at, bundle_id"#;
+    created_at, expires_at, completed_at, bundle_id, owner_token_id"#;
 
 pub async fn create_upload(pool: &PgPool, u: &NewUpload) -> Result<UploadRecord, DbError> {
     let sql = format!(
         "INSERT INTO upload (id, length, filename, role, sha256, metadata, expires_at,
-                             completed_at)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, CASE WHEN $2 = 0 THEN now() END)
+                             completed_at, owner_token_id)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, CASE WHEN $2 = 0 THEN now() END, $8)
          RETURNING {UPLOAD_COLUMNS}"
     );
     let rec = sqlx::query_as::<_, UploadRecord>(sqlx::AssertSqlSafe(sql))
@@ -87,6 +91,7 @@ pub async fn create_upload(pool: &PgPool, u: &NewUpload) -> Result<UploadRecord,
         .bind(&u.sha256)
         .bind(&*crate::storable_json(&u.metadata))
         .bind(u.expires_at)
+        .bind(u.owner_token_id)
         .fetch_one(pool)
         .await?;
     Ok(rec)

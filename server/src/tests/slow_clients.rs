@@ -1,6 +1,5 @@
 //! Small and slow requests: the minimum PATCH size, the minimum PATCH rate, the PATCH
-//! bodies received at once per client address, and the body idle time of every other
-//! request.
+//! bodies received at once per token, and the body idle time of every other request.
 
 use std::time::Duration;
 
@@ -11,8 +10,8 @@ use http_body_util::BodyExt;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tower::ServiceExt;
 
-use super::{assert_problem, create_upload_at, fixture};
-use crate::{AppState, router};
+use super::{ADMIN, app, assert_problem, create_upload_at, fixture};
+use crate::AppState;
 
 /// Creates an upload of `length` bytes; its path.
 async fn new_upload(state: &AppState, name: &str, length: u64) -> String {
@@ -46,7 +45,7 @@ async fn send(
     state: &AppState,
     req: Request<Body>,
 ) -> (StatusCode, axum::http::HeaderMap, Vec<u8>) {
-    let resp = router(state.clone()).oneshot(req).await.expect("response");
+    let resp = app(state).oneshot(req).await.expect("response");
     let (status, headers) = (resp.status(), resp.headers().clone());
     let body = resp.into_body().collect().await.expect("body").to_bytes();
     (status, headers, body.to_vec())
@@ -164,24 +163,45 @@ async fn read_response(s: &mut tokio::net::TcpStream) -> String {
     }
 }
 
-fn patch_head(at: &str, len: usize) -> String {
+fn patch_head(at: &str, len: usize, token: &str) -> String {
     format!(
         "PATCH {at} HTTP/1.1\r\nHost: x\r\nTus-Resumable: 1.0.0\r\nUpload-Offset: 0\r\n\
+         Authorization: Bearer {token}\r\n\
          Content-Type: application/offset+octet-stream\r\nContent-Length: {len}\r\n\r\n"
     )
 }
 
-/// One client address sends at most its PATCH bodies at once: the next is answered
-/// 429 with Retry-After while the first streams, and admitted once it ended.
+/// One token sends at most its PATCH bodies at once: the next is answered 429 with
+/// Retry-After while the first streams, and admitted once it ended; another token's
+/// PATCH is not held back meanwhile.
 #[tokio::test]
-async fn a_client_past_its_patches_in_flight_is_answered_429_until_one_ends() {
+async fn a_token_past_its_patches_in_flight_is_answered_429_until_one_ends() {
     let mut f = fixture().await;
     f.state.limits.min_patch_bytes = 0;
-    f.state.limits.max_patches_per_client = 1;
+    f.state.limits.max_patches_per_token = 1;
     let (a, b) = (
         new_upload(&f.state, "aba.wav", 1000).await,
         new_upload(&f.state, "aba2.wav", 1000).await,
     );
+    const DEPOT: &str = "swt_test-depot";
+    super::token_with(&f.db.pool, DEPOT, db::tokens::Role::Uploader, "depot").await;
+    let created = app(&f.state)
+        .oneshot(
+            Request::post("/api/v1/uploads")
+                .header("authorization", format!("Bearer {DEPOT}"))
+                .header("tus-resumable", "1.0.0")
+                .header("upload-length", "1000")
+                .header("upload-metadata", "filename YWJhMy53YXY=")
+                .body(Body::empty())
+                .expect("request"),
+        )
+        .await
+        .expect("response");
+    assert_eq!(created.status(), StatusCode::CREATED);
+    let c = created.headers()["location"]
+        .to_str()
+        .expect("location")
+        .to_owned();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .expect("bind");
@@ -191,7 +211,7 @@ async fn a_client_past_its_patches_in_flight_is_answered_429_until_one_ends() {
         let _ = stopped.await;
     }));
     let mut slow = tokio::net::TcpStream::connect(addr).await.expect("connect");
-    slow.write_all(patch_head(&a, 1000).as_bytes())
+    slow.write_all(patch_head(&a, 1000, ADMIN).as_bytes())
         .await
         .expect("write");
     slow.write_all(&[b'x'; 10]).await.expect("write");
@@ -203,9 +223,17 @@ async fn a_client_past_its_patches_in_flight_is_answered_429_until_one_ends() {
         );
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
+    let mut depot = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    depot
+        .write_all(patch_head(&c, 1000, DEPOT).as_bytes())
+        .await
+        .expect("write");
+    depot.write_all(&[b'z'; 1000]).await.expect("write");
+    let taken = read_response(&mut depot).await;
+    assert!(taken.starts_with("HTTP/1.1 204"), "another token: {taken}");
     let mut other = tokio::net::TcpStream::connect(addr).await.expect("connect");
     other
-        .write_all(patch_head(&b, 1000).as_bytes())
+        .write_all(patch_head(&b, 1000, ADMIN).as_bytes())
         .await
         .expect("write");
     other.write_all(&[b'y'; 1000]).await.expect("write");
@@ -221,7 +249,7 @@ async fn a_client_past_its_patches_in_flight_is_answered_429_until_one_ends() {
     assert!(done.starts_with("HTTP/1.1 204"), "{done}");
     let mut again = tokio::net::TcpStream::connect(addr).await.expect("connect");
     again
-        .write_all(patch_head(&b, 1000).as_bytes())
+        .write_all(patch_head(&b, 1000, ADMIN).as_bytes())
         .await
         .expect("write");
     again.write_all(&[b'y'; 1000]).await.expect("write");
@@ -229,7 +257,7 @@ async fn a_client_past_its_patches_in_flight_is_answered_429_until_one_ends() {
     assert!(taken.starts_with("HTTP/1.1 204"), "{taken}");
     assert_eq!(f.state.patches.in_flight(), 0);
     let _ = stop.send(());
-    drop((slow, other, again));
+    drop((slow, depot, other, again));
     let _ = tokio::time::timeout(Duration::from_secs(10), server).await;
 }
 

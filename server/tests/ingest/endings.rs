@@ -269,7 +269,7 @@ async fn an_ingest_rescued_on_its_last_attempt_or_ending_without_a_verdict_fails
 async fn the_cli_exits_with_the_reason_of_every_ending() {
     use crate::support::{get_json, post_json_to, serve, squatwatch, work};
     let bin = squatwatch();
-    let db = db::testing::TestDb::new().await.expect("test database");
+    let db = crate::support::test_db().await;
     let dir = tempfile::tempdir().expect("tempdir");
     let (_server, port) = serve(&bin, &db.url, dir.path());
     let blobs = dir.path().join("blobs");
@@ -288,7 +288,8 @@ async fn the_cli_exits_with_the_reason_of_every_ending() {
     };
     let command = |bundle: &std::path::Path, extra: &[&str]| {
         let mut c = std::process::Command::new(&bin);
-        c.arg("upload")
+        c.env("SQUATWATCH_TOKEN", crate::support::ADMIN)
+            .arg("upload")
             .arg(bundle)
             .args(["--server", &format!("http://127.0.0.1:{port}")])
             .arg("--state-dir")

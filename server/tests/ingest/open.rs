@@ -506,8 +506,13 @@ async fn expire_and_sweep(db: &db::testing::TestDb, port: u16, bundle_id: i64) {
     let mut http = std::net::TcpStream::connect(("127.0.0.1", port)).expect("connect");
     std::io::Write::write_all(
         &mut http,
-        b"POST /api/v1/uploads HTTP/1.1\r\nHost: x\r\nTus-Resumable: 1.0.0\r\nUpload-Length: 1\r\n\
-          Upload-Metadata: filename dHJpcC5qc29u\r\nContent-Length: 0\r\nConnection: close\r\n\r\n",
+        format!(
+            "POST /api/v1/uploads HTTP/1.1\r\nHost: x\r\nTus-Resumable: 1.0.0\r\nUpload-Length: 1\r\n\
+             Upload-Metadata: filename dHJpcC5qc29u\r\nAuthorization: {}\r\nContent-Length: 0\r\n\
+             Connection: close\r\n\r\n",
+            crate::support::admin_bearer()
+        )
+        .as_bytes(),
     )
     .expect("request");
     let mut answer = String::new();
@@ -561,7 +566,7 @@ async fn opened_and_sending(
 #[tokio::test]
 async fn the_cli_reports_an_open_bundle_decided_under_it() {
     let bin = crate::support::squatwatch();
-    let db = db::testing::TestDb::new().await.expect("test database");
+    let db = crate::support::test_db().await;
     let dir = tempfile::tempdir().expect("tempdir");
     let (_server, port) = crate::support::serve(&bin, &db.url, dir.path());
     // 300 s: 96 MB of WAV, long enough to be caught mid-way.
@@ -574,7 +579,8 @@ async fn the_cli_reports_an_open_bundle_decided_under_it() {
     let state = dir.path().join("state");
     let cli = || {
         let mut c = std::process::Command::new(&bin);
-        c.arg("upload")
+        c.env("SQUATWATCH_TOKEN", crate::support::ADMIN)
+            .arg("upload")
             .arg(&folder)
             .args([
                 "--server",

@@ -106,6 +106,7 @@ async fn postgres_restarted_mid_ingest_and_mid_follow_loses_and_duplicates_nothi
         .expect("database");
     let url = pg.url("outages");
     let pool = db::connect(&url, 10).await.expect("migrated");
+    crate::support::add_admin(&pool).await;
     let db = db::testing::TestDb {
         pool,
         url: url.clone(),
@@ -323,7 +324,7 @@ async fn s3_faults_while_a_bundle_is_read_cost_retries_not_the_bundle() {
         allow_http: true,
     };
     let blobs = blob::BlobStore::open(&s3(&endpoint)).expect("s3");
-    let db = db::testing::TestDb::new().await.expect("test database");
+    let db = crate::support::test_db().await;
     let url = db.url.clone();
     let app = App::on(db, tempfile::tempdir().expect("tempdir"), blobs.clone());
     let proxy = FaultyS3::start(addr, 4 << 20).await;

@@ -89,7 +89,7 @@ async fn server_digest(db: &db::testing::TestDb, path: &str) -> Option<String> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn racing_patches_at_one_offset_keep_every_byte_and_one_is_refused() {
     let bin = squatwatch();
-    let db = db::testing::TestDb::new().await.expect("test database");
+    let db = crate::support::test_db().await;
     let dir = tempfile::tempdir().expect("tempdir");
     let (_server, port) = serve(&bin, &db.url, dir.path());
     let blob_dir = dir.path().join("blobs");
@@ -129,7 +129,7 @@ async fn racing_patches_at_one_offset_keep_every_byte_and_one_is_refused() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bundles_sent_with_racing_patches_are_accepted_whole() {
     let bin = squatwatch();
-    let db = db::testing::TestDb::new().await.expect("test database");
+    let db = crate::support::test_db().await;
     let dir = tempfile::tempdir().expect("tempdir");
     let (_server, port) = serve(&bin, &db.url, dir.path());
     let blob_dir = dir.path().join("blobs");
@@ -191,7 +191,7 @@ async fn bundles_sent_with_racing_patches_are_accepted_whole() {
 async fn a_patch_in_flight_holds_its_upload_until_its_client_goes() {
     use std::io::Write;
     let bin = squatwatch();
-    let db = db::testing::TestDb::new().await.expect("test database");
+    let db = crate::support::test_db().await;
     let dir = tempfile::tempdir().expect("tempdir");
     let (_server, port) = serve(&bin, &db.url, dir.path());
     let blob_dir = dir.path().join("blobs");
@@ -205,7 +205,9 @@ async fn a_patch_in_flight_holds_its_upload_until_its_client_goes() {
     write!(
         first,
         "PATCH {path} HTTP/1.1\r\nHost: x\r\nTus-Resumable: 1.0.0\r\nUpload-Offset: 0\r\n\
+         Authorization: {}\r\n\
          Content-Type: application/offset+octet-stream\r\nContent-Length: {}\r\n\r\n",
+        crate::support::admin_bearer(),
         file.len()
     )
     .expect("head");

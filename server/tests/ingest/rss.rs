@@ -75,7 +75,7 @@ fn wav_header(data_len: u64) -> Vec<u8> {
 #[tokio::test]
 async fn two_gigabyte_upload_keeps_the_server_under_200_mb() {
     let bin = squatwatch();
-    let db = db::testing::TestDb::new().await.expect("test database");
+    let db = crate::support::test_db().await;
     let dir = tempfile::tempdir().expect("tempdir");
     let (server, port) = serve(&bin, &db.url, dir.path());
     let start = Instant::now();

@@ -96,6 +96,25 @@ where
     }
 }
 
+/// The API token the HTTP helpers send (`Authorization: Bearer`), once set.
+static TOKEN: std::sync::Mutex<Option<String>> = std::sync::Mutex::new(None);
+
+/// Once `up` on `data` has written its local admin token, the helpers send it; the
+/// token.
+pub async fn use_admin_token_of(data: &Path) -> String {
+    let file = data.join("admin-token");
+    let f = file.clone();
+    wait_until("the admin token file", Duration::from_secs(120), || {
+        let f = f.clone();
+        async move { f.is_file() }
+    })
+    .await;
+    let t = std::fs::read_to_string(&file).expect("the admin token file");
+    let t = t.trim().to_owned();
+    *TOKEN.lock().expect("lock") = Some(t.clone());
+    t
+}
+
 /// A minimal HTTP/1.1 GET (the tests need no client library): status and body.
 pub fn http_get(addr: &str, path: &str) -> std::io::Result<(u16, String)> {
     http(addr, "GET", path)
@@ -115,6 +134,14 @@ pub fn http_with(
     headers: &str,
     body: &str,
 ) -> std::io::Result<(u16, String)> {
+    let token = TOKEN.lock().expect("lock").clone();
+    let auth = match token {
+        Some(t) if !headers.to_ascii_lowercase().contains("authorization:") => {
+            format!("Authorization: Bearer {t}\r\n")
+        }
+        _ => String::new(),
+    };
+    let headers = format!("{auth}{headers}");
     let mut s = TcpStream::connect(addr)?;
     s.set_read_timeout(Some(Duration::from_secs(10)))?;
     write!(
