@@ -33,3 +33,42 @@ ensure_lint_tools() {
     echo "cargo fmt and cargo clippy are missing: install the rustfmt and clippy components." >&2
     return 1
 }
+
+# Debian's chromium for the browser tests (downloading a browser is not needed).
+ensure_chromium() {
+    command -v chromium >/dev/null 2>&1 && return 0
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+        say "installing chromium (apt)"
+        apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+    else
+        echo "chromium is missing: install it (Debian/Ubuntu: sudo apt-get install chromium)." >&2
+        return 1
+    fi
+}
+
+# Starts `squatwatch up` (binary $1) on a fresh data folder $2/data at 127.0.0.1:$3,
+# without the demo or the default model, its log in $2/up.log; sets up_pid and waits
+# until it is ready. Extra environment for it comes from the caller's `env` prefix.
+start_test_up() {
+    local bin=$1 work=$2 port=$3
+    SQUATWATCH_NO_DEMO=true SQUATWATCH_NO_DEFAULT_MODEL=true \
+        "$bin" up --data-dir "$work/data" --bind "127.0.0.1:$port" --workers 1 >"$work/up.log" 2>&1 &
+    up_pid=$!
+    for _ in $(seq 1 240); do
+        curl -fs "http://127.0.0.1:$port/readyz" >/dev/null 2>&1 && return 0
+        kill -0 "$up_pid" 2>/dev/null || { cat "$work/up.log" >&2; return 1; }
+        sleep 0.5
+    done
+    echo "squatwatch up did not become ready; its log:" >&2
+    tail -30 "$work/up.log" >&2
+    return 1
+}
+
+# Stops what start_test_up started and removes $1 (and a cluster kept outside it).
+stop_test_up() {
+    local work=$1
+    if [ -n "${up_pid:-}" ]; then kill "$up_pid" 2>/dev/null && wait "$up_pid" 2>/dev/null || true; fi
+    if [ -f "$work/data/pg/LOCATION" ]; then rm -rf "$(cat "$work/data/pg/LOCATION")"; fi
+    rm -rf "$work"
+}

@@ -831,3 +831,44 @@ async fn secrets_never_reach_the_log_or_an_error_answer() {
         }
     }
 }
+
+/// A session stops working when its lifetime is over, whatever its cookie says.
+#[tokio::test]
+async fn a_session_expires_after_its_lifetime() {
+    let mut f = fixture().await;
+    f.state.access.session_lifetime = Duration::from_secs(1);
+    let (s, h, _) = log_in(&f.state, ADMIN, &[]).await;
+    assert_eq!(s, StatusCode::CREATED);
+    let cookies = set_cookies(&h);
+    assert!(
+        cookies.iter().all(|(_, v)| v.contains("Max-Age=1;")),
+        "{cookies:?}"
+    );
+    let sv = cookie_value(&cookies[0].1).to_owned();
+    let whoami = || {
+        Request::get("/api/v1/session")
+            .header("cookie", format!("sw_session={sv}"))
+            .body(Body::empty())
+            .expect("request")
+    };
+    assert_eq!(send(&f.state, whoami()).await.0, StatusCode::OK);
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    assert_eq!(send(&f.state, whoami()).await.0, StatusCode::UNAUTHORIZED);
+}
+
+/// `/metrics` as configured: any token by default, anyone when open, nobody (404) when
+/// off.
+#[tokio::test]
+async fn metrics_are_served_as_the_switch_says() {
+    use crate::access::MetricsAccess;
+    let mut f = fixture().await;
+    let get = |bearer: Option<&str>| request(&Method::GET, "/metrics", bearer);
+    assert_eq!(send(&f.state, get(None)).await.0, StatusCode::UNAUTHORIZED);
+    assert_eq!(send(&f.state, get(Some(ADMIN))).await.0, StatusCode::OK);
+    f.state.access.metrics = MetricsAccess::Open;
+    assert_eq!(send(&f.state, get(None)).await.0, StatusCode::OK);
+    f.state.access.metrics = MetricsAccess::Off;
+    for bearer in [None, Some(ADMIN)] {
+        assert_eq!(send(&f.state, get(bearer)).await.0, StatusCode::NOT_FOUND);
+    }
+}
