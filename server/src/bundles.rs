@@ -86,7 +86,7 @@ pub struct BundleView {
     pub trip_id: Option<i64>,
     /// Content digest (bundle crate docs), once validated.
     pub digest: Option<String>,
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub progress: Option<Value>,
     /// When rejected: problem+json with every error; when failed: why (a fault of
     /// the server's, not of the bundle: nothing was kept, upload it again).

@@ -92,14 +92,14 @@ pub struct ProcessingView {
     pub requested_model_id: Option<i64>,
     pub requested_at: Option<DateTime<Utc>>,
     /// While running: the job's phase and fraction done.
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub progress: Option<Value>,
     pub failure: Option<String>,
     /// The model of the detections below, and when they were made.
     pub model_id: Option<i64>,
     pub processed_at: Option<DateTime<Utc>>,
     /// Counts by kind, coverage (stretches without positions, not processed), timing.
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub summary: Option<Value>,
 }
 
@@ -219,8 +219,8 @@ pub(crate) fn csv_field(s: &str) -> String {
 /// A trip's processing state and detections (JSON or CSV).
 #[utoipa::path(get, path = "/api/v1/trips/{trip}/detections",
     params(("trip" = i64, Path, minimum = 1, maximum = 9.0e18), ("format" = Option<String>, Query, pattern = "^(csv|json)$", description = "else by Accept; default json")),
-    responses((status = 200, body = TripDetections),
-              (status = 200, content_type = "text/csv", description = "trip_id,channel,t_s,line,track,km,rail,kind,probability,peak_aba_m_per_s2,site_id"),
+    responses((status = 200, description = "JSON, or CSV: trip_id,channel,t_s,line,track,km,rail,kind,probability,peak_aba_m_per_s2,site_id",
+                content((TripDetections = "application/json"), (String = "text/csv"))),
               (status = 404, body = crate::Problem, content_type = "application/problem+json"),
               (status = 422, body = crate::Problem, content_type = "application/problem+json")))]
 pub async fn trip_detections(

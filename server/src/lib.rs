@@ -21,6 +21,7 @@ mod openapi;
 mod request_deadline;
 mod routes;
 mod sessions;
+mod simulations;
 mod sites;
 mod tiles;
 mod tokens;

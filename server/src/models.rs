@@ -46,7 +46,7 @@ pub struct ModelView {
     pub activate_when_ready: bool,
     pub job_id: Option<i64>,
     /// While training: the job's phase and counts.
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub progress: Option<Value>,
     /// Why training failed.
     pub failure: Option<String>,
@@ -54,11 +54,11 @@ pub struct ModelView {
     #[schema(value_type = Object)]
     pub dataset: Value,
     /// Trips and campaigns read, patches per class.
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub provenance: Option<Value>,
     /// The training report: penalty search, threshold, out-of-fold confusion and
     /// false alarms per channel-km.
-    #[schema(value_type = Object)]
+    #[schema(value_type = Option<Object>)]
     pub report: Option<Value>,
     pub created_at: DateTime<Utc>,
     pub finished_at: Option<DateTime<Utc>>,

@@ -9,7 +9,8 @@ use axum::routing::{MethodFilter, MethodRouter};
 use db::tokens::Role::{Admin, Engineer, Uploader, Viewer};
 
 use crate::access::Access::{self, Metrics, Open, Role};
-use crate::{AppState, audit, bundles, detections, jobs, metrics, models, sessions, sites};
+use crate::sites;
+use crate::{AppState, audit, bundles, detections, jobs, metrics, models, sessions, simulations};
 use crate::{tiles, tokens, trips, tus};
 
 /// One method on one route template.
@@ -173,6 +174,31 @@ pub(crate) fn operations() -> Vec<Operation> {
             "/api/v1/sites/{id}/verdict",
             Role(Engineer),
             sites::put_verdict,
+        ),
+        // WERAN simulations.
+        op(
+            M::POST,
+            "/api/v1/simulations",
+            Role(Engineer),
+            simulations::create_simulation,
+        ),
+        op(
+            M::GET,
+            "/api/v1/simulations/{id}",
+            Role(Viewer),
+            simulations::get_simulation,
+        ),
+        op(
+            M::GET,
+            "/api/v1/simulations/{id}/series",
+            Role(Viewer),
+            simulations::get_series,
+        ),
+        op(
+            M::GET,
+            "/api/v1/simulations/{id}/spectrum",
+            Role(Viewer),
+            simulations::get_spectrum,
         ),
         // Administration.
         op(M::GET, "/api/v1/tokens", Role(Admin), tokens::list_tokens),

@@ -337,9 +337,8 @@ const CHUNK_BYTES: usize = 64 * 1024;
            ("verdict" = Option<String>, Query, pattern = "^(confirmed|rejected|none)$"),
            ("limit" = Option<i64>, Query, minimum = 1, maximum = 100000, description = "default 10 000"),
            ("format" = Option<String>, Query, pattern = "^(json|csv|geojson)$", description = "else by Accept; default json")),
-    responses((status = 200, body = SiteMap),
-              (status = 200, content_type = "text/csv"),
-              (status = 200, content_type = "application/geo+json"),
+    responses((status = 200, description = "JSON, CSV or GeoJSON (points where lat/lon are known)",
+                content((SiteMap = "application/json"), (String = "text/csv"), (Object = "application/geo+json"))),
               (status = 404, body = crate::Problem, content_type = "application/problem+json"),
               (status = 422, body = crate::Problem, content_type = "application/problem+json")))]
 pub async fn line_sites(

@@ -1,5 +1,5 @@
-//! Trip ingest through the real HTTP API (in-process router), a real Postgres and a
-//! real worker: tus uploads, bundle verdicts, tiles and traces.
+//! The HTTP API end to end (in-process router), a real Postgres and a real worker: tus
+//! uploads, bundle verdicts, tiles and traces of trip ingest, and WERAN simulations.
 
 mod support {
     use std::io::{Read, Write};
@@ -734,6 +734,8 @@ mod outages;
 mod patches;
 #[path = "ingest/rss.rs"]
 mod rss;
+#[path = "ingest/simulations.rs"]
+mod simulations;
 #[path = "ingest/tiles.rs"]
 mod tiles;
 #[path = "ingest/tus.rs"]

@@ -14,6 +14,7 @@ use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler, Regis
 pub fn register_all(r: &mut Registry, detection: crate::detection::Settings) {
     r.register("noop", Noop).register("sleep", Sleep);
     crate::ingest::register(r);
+    crate::simulation::register(r, detection.green.clone());
     crate::detection::register(r, detection);
 }
 

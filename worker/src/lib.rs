@@ -13,6 +13,7 @@
 pub mod detection;
 pub mod ingest;
 pub mod jobs;
+pub mod simulation;
 
 use std::collections::HashMap;
 use std::panic::AssertUnwindSafe;

@@ -19,6 +19,7 @@ pub mod embedded;
 pub mod models;
 pub mod queue;
 pub mod sessions;
+pub mod simulations;
 pub mod sites;
 pub mod testing;
 pub mod tokens;

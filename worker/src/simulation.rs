@@ -1,0 +1,170 @@
+//! The `simulate` job: one WERAN passage of a scenario submitted through the API. The
+//! results go to the blob store under the simulation's prefix (the CSVs exactly as
+//! `squatwatch simulate` writes them, and the same series and spectrum as JSON
+//! columns), the summary to the database in the completion transaction.
+
+use std::ops::ControlFlow;
+use std::sync::Arc;
+
+use db::simulations::{
+    self, SERIES_CSV, SERIES_JSON, SIMULATE_KIND, SPECTRUM_CSV, SPECTRUM_JSON, SimulateJob,
+};
+use db::{DbError, PgConnection};
+use futures_util::future::BoxFuture;
+use serde_json::{Value, json};
+
+use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler, Registry};
+
+/// Runs simulations with Green's functions from `green`.
+#[derive(Clone)]
+pub struct Simulate {
+    pub green: Arc<dyn synth::GreenSource + Send + Sync>,
+}
+
+impl std::fmt::Debug for Simulate {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Simulate").finish_non_exhaustive()
+    }
+}
+
+pub fn register(r: &mut Registry, green: Arc<dyn synth::GreenSource + Send + Sync>) {
+    r.register(SIMULATE_KIND, Simulate { green });
+}
+
+struct Done {
+    id: i64,
+    summary: Value,
+}
+
+impl CommitResults for Done {
+    fn commit<'c>(
+        self: Box<Self>,
+        tx: &'c mut PgConnection,
+    ) -> BoxFuture<'c, Result<Option<Value>, DbError>> {
+        Box::pin(async move {
+            let prefix = simulations::results_prefix(self.id);
+            simulations::complete(tx, self.id, &self.summary, &prefix).await?;
+            Ok(Some(json!({ "simulation_id": self.id })))
+        })
+    }
+}
+
+/// A store out of reach is retried; anything else about this simulation is final.
+fn transient(e: impl std::fmt::Display) -> JobFailure {
+    JobFailure::Retryable(format!("{SIMULATE_KIND}: {e}"))
+}
+
+fn permanent(e: impl std::fmt::Display) -> JobFailure {
+    JobFailure::Permanent(format!("{SIMULATE_KIND}: {e}"))
+}
+
+impl JobHandler for Simulate {
+    fn run(&self, ctx: Arc<JobContext>) -> BoxFuture<'static, Result<Completion, JobFailure>> {
+        let green_source = self.green.clone();
+        Box::pin(async move {
+            let args: SimulateJob =
+                db::bundles::job_args(SIMULATE_KIND, &ctx.job.args).map_err(permanent)?;
+            let blobs = ctx
+                .blobs
+                .clone()
+                .ok_or_else(|| permanent("worker has no blob store"))?;
+            let Some(rec) = simulations::get(&ctx.pool, args.simulation_id)
+                .await
+                .map_err(transient)?
+            else {
+                return Ok(Completion::Done);
+            };
+            // Checked when it was submitted; checked again, as the solver may have
+            // changed since.
+            let scenario: weran::Scenario =
+                serde_json::from_value(rec.scenario).map_err(permanent)?;
+            let valid = scenario
+                .validate(&weran::RunLimits::default())
+                .map_err(permanent)?;
+            let ctx2 = ctx.clone();
+            let outputs = tokio::task::spawn_blocking(move || -> Result<_, JobFailure> {
+                ctx2.set_progress(json!({ "phase": "green_functions", "fraction": 0.0 }));
+                let green = green_source
+                    .green(&valid.green_inputs())
+                    .map_err(permanent)?;
+                let progress = |f: f64| {
+                    if ctx2.cancel.is_set() {
+                        return ControlFlow::Break(());
+                    }
+                    ctx2.set_progress(json!({ "phase": "simulating", "fraction": f }));
+                    ControlFlow::Continue(())
+                };
+                let sim = weran::simulate_with(&valid, &green, &progress).map_err(|e| {
+                    if ctx2.cancel.is_set() {
+                        JobFailure::Stopped
+                    } else {
+                        permanent(e)
+                    }
+                })?;
+                Outputs::of(&sim).map_err(permanent)
+            })
+            .await
+            .map_err(transient)??;
+            let prefix = simulations::results_prefix(args.simulation_id);
+            for (name, bytes) in [
+                (SERIES_CSV, outputs.series_csv),
+                (SERIES_JSON, outputs.series_json),
+                (SPECTRUM_CSV, outputs.spectrum_csv),
+                (SPECTRUM_JSON, outputs.spectrum_json),
+            ] {
+                blobs
+                    .put(&format!("{prefix}/{name}"), bytes.into())
+                    .await
+                    .map_err(transient)?;
+            }
+            Ok(Completion::Commit(Box::new(Done {
+                id: args.simulation_id,
+                summary: outputs.summary,
+            })))
+        })
+    }
+}
+
+/// What a simulation stores.
+struct Outputs {
+    summary: Value,
+    series_csv: Vec<u8>,
+    series_json: Vec<u8>,
+    spectrum_csv: Vec<u8>,
+    spectrum_json: Vec<u8>,
+}
+
+impl Outputs {
+    fn of(sim: &weran::Simulation) -> Result<Self, String> {
+        let mut series_csv = Vec::new();
+        sim.write_series_csv(&mut series_csv)
+            .map_err(|e| e.to_string())?;
+        let mut spectrum_csv = Vec::new();
+        sim.write_spectrum_csv(&mut spectrum_csv)
+            .map_err(|e| e.to_string())?;
+        let r = &sim.recorded;
+        // SI inside and here too, the unit in every name.
+        let series = json!({
+            "sample_rate_hz": r.sample_rate_hz,
+            "t_s": r.t_s,
+            "x_m": r.x_m,
+            "contact_force_n": r.force_n,
+            "wheel_displacement_m": r.wheel_displacement_m,
+            "rail_displacement_m": r.rail_displacement_m,
+            "aba_m_per_s2": r.aba_m_per_s2,
+        });
+        let s = &sim.spectrum;
+        let spectrum = json!({
+            "frequency_hz": (0..s.values.len()).map(|k| s.bin_hz(k)).collect::<Vec<_>>(),
+            "psd_m2_per_s4_per_hz": s.values,
+        });
+        let to_vec = |v: &Value| serde_json::to_vec(v).map_err(|e| e.to_string());
+        Ok(Outputs {
+            summary: serde_json::to_value(sim.summary()).map_err(|e| e.to_string())?,
+            series_json: to_vec(&series)?,
+            spectrum_json: to_vec(&spectrum)?,
+            series_csv,
+            spectrum_csv,
+        })
+    }
+}
