@@ -23,6 +23,7 @@ mod routes;
 mod sessions;
 mod simulations;
 mod sites;
+mod studies;
 mod tiles;
 mod tokens;
 mod trips;
@@ -103,6 +104,8 @@ pub struct Limits {
     /// pause at most `request_body_idle` between bytes.
     pub request_deadline: Duration,
     pub request_body_idle: Duration,
+    /// Cases a study may have.
+    pub max_study_cases: usize,
 }
 
 impl Default for Limits {
@@ -111,7 +114,7 @@ impl Default for Limits {
     /// least 16 KiB/s after their first minute (a GSM link does 30 KiB/s); 64 PATCH
     /// bodies at once (each holds up to ~6 MiB: two 1 MiB write buffers and the hash
     /// batches), 16 with one token (the CLI sends one at a time); 30 s per other
-    /// request, its body pausing at most 10 s.
+    /// request, its body pausing at most 10 s; 10 000 cases per study.
     fn default() -> Self {
         Self {
             max_parts_per_upload: 100_000,
@@ -124,6 +127,7 @@ impl Default for Limits {
             max_patches_per_token: 16,
             request_deadline: Duration::from_secs(30),
             request_body_idle: Duration::from_secs(10),
+            max_study_cases: 10_000,
         }
     }
 }

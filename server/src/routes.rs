@@ -9,8 +9,8 @@ use axum::routing::{MethodFilter, MethodRouter};
 use db::tokens::Role::{Admin, Engineer, Uploader, Viewer};
 
 use crate::access::Access::{self, Metrics, Open, Role};
-use crate::sites;
 use crate::{AppState, audit, bundles, detections, jobs, metrics, models, sessions, simulations};
+use crate::{sites, studies};
 use crate::{tiles, tokens, trips, tus};
 
 /// One method on one route template.
@@ -199,6 +199,37 @@ pub(crate) fn operations() -> Vec<Operation> {
             "/api/v1/simulations/{id}/spectrum",
             Role(Viewer),
             simulations::get_spectrum,
+        ),
+        // Parameter studies.
+        op(
+            M::POST,
+            "/api/v1/studies",
+            Role(Engineer),
+            studies::create_study,
+        ),
+        op(
+            M::GET,
+            "/api/v1/studies/{id}",
+            Role(Viewer),
+            studies::get_study,
+        ),
+        op(
+            M::POST,
+            "/api/v1/studies/{id}/cancel",
+            Role(Engineer),
+            studies::cancel_study,
+        ),
+        op(
+            M::GET,
+            "/api/v1/studies/{id}/table",
+            Role(Viewer),
+            studies::get_table,
+        ),
+        op(
+            M::GET,
+            "/api/v1/studies/{id}/plots",
+            Role(Viewer),
+            studies::get_plots,
         ),
         // Administration.
         op(M::GET, "/api/v1/tokens", Role(Admin), tokens::list_tokens),

@@ -191,7 +191,8 @@ pub struct SpectrumQuery {
     pub format: Option<String>,
 }
 
-fn wants_csv(format: Option<&str>) -> Result<bool, ApiError> {
+/// Whether `format` (a `csv` or `json` query parameter) asks for CSV.
+pub(crate) fn wants_csv(format: Option<&str>) -> Result<bool, ApiError> {
     match format {
         None | Some("json") => Ok(false),
         Some("csv") => Ok(true),
@@ -218,7 +219,8 @@ async fn results_of(state: &AppState, raw: &str) -> Result<String, ApiError> {
     }
 }
 
-fn stored(content_type: &'static str, bytes: bytes::Bytes) -> Response {
+/// A stored result as the answer, with its content type.
+pub(crate) fn stored(content_type: &'static str, bytes: bytes::Bytes) -> Response {
     let mut r = bytes.into_response();
     r.headers_mut()
         .insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));

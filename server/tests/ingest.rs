@@ -736,6 +736,8 @@ mod patches;
 mod rss;
 #[path = "ingest/simulations.rs"]
 mod simulations;
+#[path = "ingest/studies.rs"]
+mod studies;
 #[path = "ingest/tiles.rs"]
 mod tiles;
 #[path = "ingest/tus.rs"]

@@ -348,6 +348,9 @@ pub struct ServeArgs {
     /// Upload PATCH bodies received at once with one API token.
     #[arg(long, env = "SQUATWATCH_MAX_PATCHES_PER_TOKEN", default_value_t = 16)]
     pub max_patches_per_token: usize,
+    /// Cases a parameter study may have; a larger one is refused with 422.
+    #[arg(long, env = "SQUATWATCH_MAX_STUDY_CASES", default_value_t = 10_000)]
+    pub max_study_cases: usize,
 }
 
 impl ServeArgs {
@@ -369,6 +372,7 @@ impl ServeArgs {
             min_free_bytes: bytes("min-free-gib", self.min_free_gib)?,
             max_patches_in_flight: self.max_patches_in_flight,
             max_patches_per_token: self.max_patches_per_token,
+            max_study_cases: self.max_study_cases,
             ..server::Limits::default()
         })
     }

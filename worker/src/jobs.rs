@@ -15,6 +15,7 @@ pub fn register_all(r: &mut Registry, detection: crate::detection::Settings) {
     r.register("noop", Noop).register("sleep", Sleep);
     crate::ingest::register(r);
     crate::simulation::register(r, detection.green.clone());
+    crate::study::register(r);
     crate::detection::register(r, detection);
 }
 

@@ -14,6 +14,7 @@ pub mod detection;
 pub mod ingest;
 pub mod jobs;
 pub mod simulation;
+pub mod study;
 
 use std::collections::HashMap;
 use std::panic::AssertUnwindSafe;

@@ -21,6 +21,7 @@ pub mod queue;
 pub mod sessions;
 pub mod simulations;
 pub mod sites;
+pub mod studies;
 pub mod testing;
 pub mod tokens;
 pub mod trips;

@@ -547,6 +547,42 @@ pub async fn cancel(pool: &PgPool, job_id: i64) -> Result<CancelOutcome, DbError
     })
 }
 
+/// Cancels a batch: its reduce job first (so that the members' ends do not release
+/// it), then every member not final yet: waiting ones at once, running ones at their
+/// next heartbeat. How many members were cancelled or asked to stop.
+pub async fn cancel_batch(pool: &PgPool, batch_id: i64) -> Result<u64, DbError> {
+    let mut tx = pool.begin().await?;
+    sqlx::query(
+        "UPDATE job SET state = 'cancelled', finalized_at = now()
+          WHERE id = (SELECT reduce_job_id FROM job_batch WHERE id = $1)
+            AND state IN ('available', 'blocked')",
+    )
+    .bind(batch_id)
+    .execute(&mut *tx)
+    .await?;
+    sqlx::query(
+        "UPDATE job SET cancel_requested = true
+          WHERE id = (SELECT reduce_job_id FROM job_batch WHERE id = $1) AND state = 'running'",
+    )
+    .bind(batch_id)
+    .execute(&mut *tx)
+    .await?;
+    let members = sqlx::query(
+        "UPDATE job SET
+             state = CASE WHEN state IN ('available', 'blocked') THEN 'cancelled'::job_state
+                          ELSE state END,
+             finalized_at = CASE WHEN state IN ('available', 'blocked') THEN now()
+                                 ELSE finalized_at END,
+             cancel_requested = cancel_requested OR state = 'running'
+          WHERE batch_id = $1 AND state IN ('available', 'blocked', 'running')",
+    )
+    .bind(batch_id)
+    .execute(&mut *tx)
+    .await?;
+    tx.commit().await?;
+    Ok(members.rows_affected())
+}
+
 /// A running job that saw its cancel flag stops and is marked cancelled.
 pub async fn acknowledge_cancel(pool: &PgPool, lease: Lease) -> Result<bool, DbError> {
     let done = sqlx::query(
