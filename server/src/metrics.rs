@@ -105,6 +105,16 @@ pub async fn render(State(state): State<AppState>) -> Result<impl IntoResponse, 
             .unwrap_or_default();
         let _ = writeln!(out, "squatwatch_jobs{{state=\"{name}\"}} {n}");
     }
+    out.push_str(
+        "# HELP squatwatch_green_functions_total Simulations by where their Green's functions came from: computed, a worker's disk cache (local), the store the workers share (shared).\n# TYPE squatwatch_green_functions_total counter\n",
+    );
+    for (origin, n) in db::simulations::green_origin_counts(&state.pool).await? {
+        let _ = writeln!(
+            out,
+            "squatwatch_green_functions_total{{origin=\"{}\"}} {n}",
+            escape(&origin)
+        );
+    }
     state.metrics.render_into(&mut out);
     Ok((
         [(

@@ -1,6 +1,6 @@
 //! The subcommands, thin shells over the library crates.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::Context;
 use db::embedded::{Durability, EmbeddedPostgres};
@@ -136,7 +136,14 @@ async fn work(a: WorkArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| a.store.data_dir.join("green-cache"));
     let registry = worker::Registry::standard_with(worker::detection::Settings {
-        green: std::sync::Arc::new(crate::synth::DiskGreen(green)),
+        // Green's functions from this machine's disk cache, then the store every
+        // worker shares through the blob store.
+        green: std::sync::Arc::new(worker::green::GreenStore::shared(
+            Some(green),
+            blobs.clone(),
+            pool.clone(),
+            tokio::runtime::Handle::current(),
+        )),
         sites: detect::sites::SiteParams {
             tolerance_m: a.site_tolerance_m,
         }
@@ -258,71 +265,14 @@ pub(crate) fn write_file(
     Ok(())
 }
 
-/// Green's functions from the cache folder, keyed by the hash of exactly the
-/// parameters they depend on; computed and stored on a miss. A corrupt cache entry
-/// is recomputed, never trusted.
+/// The Green's functions of `inputs` from this machine's cache in `cache_dir`, computed
+/// and stored there on a miss (`worker::green`).
 pub fn cached_green_functions(
     cache_dir: &Path,
     inputs: &weran::GreenInputs,
 ) -> anyhow::Result<weran::GreenFunctions> {
-    let key = weran::GreenFunctions::cache_key(inputs);
-    let path: PathBuf = cache_dir.join(format!("{key}.green"));
-    if let Ok(bytes) = std::fs::read(&path) {
-        match weran::GreenFunctions::from_bytes(&bytes) {
-            Ok(g) if weran::GreenFunctions::cache_key(g.inputs()) == key => return Ok(g),
-            Ok(_) | Err(_) => {
-                tracing::warn!(path = %path.display(), "ignoring a corrupt Green's function cache entry")
-            }
-        }
-    }
-    let green = weran::GreenFunctions::compute(inputs).context("computing Green's functions")?;
-    if std::fs::create_dir_all(cache_dir).is_ok() {
-        let tmp = path.with_extension("partial");
-        if std::fs::write(&tmp, green.to_bytes()).is_ok() {
-            let _ = std::fs::rename(&tmp, &path);
-        }
-    }
-    Ok(green)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::cached_green_functions;
-
-    #[test]
-    fn green_functions_are_cached_by_their_inputs_and_corrupt_entries_recomputed() {
-        let dir = tempfile::tempdir().expect("tmp");
-        let sc = weran::Scenario::default()
-            .validate(&weran::RunLimits::default())
-            .expect("default scenario is valid");
-        let inputs = sc.green_inputs();
-        let key = weran::GreenFunctions::cache_key(&inputs);
-        let path = dir.path().join(format!("{key}.green"));
-
-        let first = cached_green_functions(dir.path(), &inputs).expect("computed");
-        assert!(path.is_file(), "a miss stores the entry");
-        let stored = std::fs::read(&path).expect("read");
-        let written = std::fs::metadata(&path)
-            .and_then(|m| m.modified())
-            .expect("mtime");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-        // A hit reads the entry and writes nothing.
-        let second = cached_green_functions(dir.path(), &inputs).expect("hit");
-        assert_eq!(second.to_bytes(), first.to_bytes());
-        let after = std::fs::metadata(&path)
-            .and_then(|m| m.modified())
-            .expect("mtime");
-        assert_eq!(after, written, "a hit must not rewrite the entry");
-
-        // A corrupt entry is not trusted: recomputed and rewritten.
-        std::fs::write(&path, &stored[..stored.len() / 2]).expect("truncate");
-        let third = cached_green_functions(dir.path(), &inputs).expect("recomputed");
-        assert_eq!(third.to_bytes(), first.to_bytes());
-        assert_eq!(std::fs::read(&path).expect("read"), stored);
-
-        // Different inputs have a different key (the speed enters the moving kernels).
-        let mut other = inputs.clone();
-        other.speed_m_per_s *= 1.5;
-        assert_ne!(weran::GreenFunctions::cache_key(&other), key);
-    }
+    use synth::GreenSource;
+    worker::green::GreenStore::disk(cache_dir)
+        .green(inputs)
+        .map_err(|e| anyhow::anyhow!("computing Green's functions: {e}"))
 }

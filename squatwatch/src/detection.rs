@@ -15,7 +15,7 @@ use detect::layout::TripLayout;
 
 use crate::commands::write_file;
 use crate::config::{DetectArgs, EvaluateArgs, TrainArgs, read_text};
-use crate::synth::DiskGreen;
+use worker::green::GreenStore;
 
 /// The columns of a detections CSV (`GET /api/v1/trips/{trip}/detections`).
 pub const DETECTIONS_CSV_HEADER: &str =
@@ -45,7 +45,7 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
     }
     let screen = ScreenParams::default();
     let params = def.channel_params();
-    let green = DiskGreen(a.green.cache_dir.clone());
+    let green = GreenStore::disk(a.green.cache_dir.clone());
     let mut set = TrainingSet::new();
     for (ci, c) in def.campaigns.iter().enumerate() {
         let g = synth::Generator::new(c.clone())

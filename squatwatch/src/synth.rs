@@ -6,24 +6,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 
-use crate::commands::cached_green_functions;
 use crate::config::{SynthArgs, read_text};
 
 /// The demo campaign (`docs/examples/demo-campaign.json`).
 pub const DEMO_CAMPAIGN: &str = include_str!("../../docs/examples/demo-campaign.json");
-
-/// Green's functions from the on-disk cache shared with `simulate` (this folder).
-#[derive(Debug, Clone)]
-pub struct DiskGreen(pub PathBuf);
-
-impl synth::GreenSource for DiskGreen {
-    fn green(
-        &self,
-        inputs: &weran::GreenInputs,
-    ) -> Result<weran::GreenFunctions, synth::GreenSourceError> {
-        cached_green_functions(&self.0, inputs).map_err(Into::into)
-    }
-}
 
 fn parse(text: &str, origin: &str) -> anyhow::Result<synth::Generator> {
     let campaign = synth::Campaign::from_json_str(text)
@@ -41,7 +27,7 @@ fn write_run(
     cache_dir: &Path,
 ) -> anyhow::Result<(PathBuf, synth::RunBundle)> {
     let b = g
-        .generate_run(k, &DiskGreen(cache_dir.to_path_buf()), &|| false)
+        .generate_run(k, &worker::green::GreenStore::disk(cache_dir), &|| false)
         .with_context(|| format!("generating run {}", k + 1))?;
     let (tmp, done) = if tar {
         (

@@ -11,6 +11,7 @@
 //! River); jobs with results complete in the transaction that writes them.
 
 pub mod detection;
+pub mod green;
 pub mod ingest;
 pub mod jobs;
 pub mod simulation;

@@ -34,6 +34,7 @@ pub fn register(r: &mut Registry, green: Arc<dyn synth::GreenSource + Send + Syn
 struct Done {
     id: i64,
     summary: Value,
+    green_origin: synth::GreenOrigin,
 }
 
 impl CommitResults for Done {
@@ -43,8 +44,11 @@ impl CommitResults for Done {
     ) -> BoxFuture<'c, Result<Option<Value>, DbError>> {
         Box::pin(async move {
             let prefix = simulations::results_prefix(self.id);
-            simulations::complete(tx, self.id, &self.summary, &prefix).await?;
-            Ok(Some(json!({ "simulation_id": self.id })))
+            let origin = self.green_origin.as_str();
+            simulations::complete(tx, self.id, &self.summary, &prefix, origin).await?;
+            Ok(Some(
+                json!({ "simulation_id": self.id, "green_origin": origin }),
+            ))
         })
     }
 }
@@ -82,29 +86,31 @@ impl JobHandler for Simulate {
                 .validate(&weran::RunLimits::default())
                 .map_err(permanent)?;
             let ctx2 = ctx.clone();
-            let outputs = tokio::task::spawn_blocking(move || -> Result<_, JobFailure> {
-                ctx2.set_progress(json!({ "phase": "green_functions", "fraction": 0.0 }));
-                let green = green_source
-                    .green(&valid.green_inputs())
-                    .map_err(permanent)?;
-                let progress = |f: f64| {
-                    if ctx2.cancel.is_set() {
-                        return ControlFlow::Break(());
-                    }
-                    ctx2.set_progress(json!({ "phase": "simulating", "fraction": f }));
-                    ControlFlow::Continue(())
-                };
-                let sim = weran::simulate_with(&valid, &green, &progress).map_err(|e| {
-                    if ctx2.cancel.is_set() {
-                        JobFailure::Stopped
-                    } else {
-                        permanent(e)
-                    }
-                })?;
-                Outputs::of(&sim).map_err(permanent)
-            })
-            .await
-            .map_err(transient)??;
+            let (outputs, green_origin) =
+                tokio::task::spawn_blocking(move || -> Result<_, JobFailure> {
+                    ctx2.set_progress(json!({ "phase": "green_functions", "fraction": 0.0 }));
+                    // A store out of reach is retried; a solver failure is the scenario's.
+                    let (green, origin) = green_source
+                        .green_from(&valid.green_inputs())
+                        .map_err(transient)?;
+                    let progress = |f: f64| {
+                        if ctx2.cancel.is_set() {
+                            return ControlFlow::Break(());
+                        }
+                        ctx2.set_progress(json!({ "phase": "simulating", "fraction": f }));
+                        ControlFlow::Continue(())
+                    };
+                    let sim = weran::simulate_with(&valid, &green, &progress).map_err(|e| {
+                        if ctx2.cancel.is_set() {
+                            JobFailure::Stopped
+                        } else {
+                            permanent(e)
+                        }
+                    })?;
+                    Ok((Outputs::of(&sim).map_err(permanent)?, origin))
+                })
+                .await
+                .map_err(transient)??;
             let prefix = simulations::results_prefix(args.simulation_id);
             for (name, bytes) in [
                 (SERIES_CSV, outputs.series_csv),
@@ -120,6 +126,7 @@ impl JobHandler for Simulate {
             Ok(Completion::Commit(Box::new(Done {
                 id: args.simulation_id,
                 summary: outputs.summary,
+                green_origin,
             })))
         })
     }

@@ -16,6 +16,7 @@ pub mod bundles;
 pub mod catalog;
 pub mod detections;
 pub mod embedded;
+pub mod green_locks;
 pub mod models;
 pub mod queue;
 pub mod sessions;

@@ -87,6 +87,16 @@ pub async fn get(db: impl PgExecutor<'_>, id: i64) -> Result<Option<SimulationRe
     .await?)
 }
 
+/// How many simulations had their Green's functions from each origin.
+pub async fn green_origin_counts(db: impl PgExecutor<'_>) -> Result<Vec<(String, i64)>, DbError> {
+    Ok(sqlx::query_as(
+        "SELECT green_origin, count(*) FROM simulation WHERE green_origin IS NOT NULL \
+          GROUP BY green_origin ORDER BY green_origin",
+    )
+    .fetch_all(db)
+    .await?)
+}
+
 /// Records a simulation's results, in its job's completion transaction (a re-run
 /// after a crash writes the same, once).
 pub async fn complete(
@@ -94,14 +104,16 @@ pub async fn complete(
     id: i64,
     summary: &Value,
     prefix: &str,
+    green_origin: &str,
 ) -> Result<(), DbError> {
     sqlx::query(
-        "UPDATE simulation SET summary = $2, results_prefix = $3, finished_at = now() \
-          WHERE id = $1",
+        "UPDATE simulation SET summary = $2, results_prefix = $3, finished_at = now(), \
+                green_origin = $4 WHERE id = $1",
     )
     .bind(id)
     .bind(crate::storable_json(summary).as_ref())
     .bind(prefix)
+    .bind(green_origin)
     .execute(&mut *tx)
     .await?;
     Ok(())

@@ -62,10 +62,40 @@ pub enum SynthError {
 /// An error of a [`GreenSource`] (a cache may fail in its own ways).
 pub type GreenSourceError = Box<dyn std::error::Error + Send + Sync>;
 
-/// Where Green's functions come from (the CLI's disk cache, or a plain computation).
+/// Which tier of a cache gave a set of Green's functions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum GreenOrigin {
+    /// Computed for this request.
+    Computed,
+    /// Read from this machine's disk cache.
+    LocalCache,
+    /// Read from the store shared by every worker.
+    SharedStore,
+}
+
+impl GreenOrigin {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            GreenOrigin::Computed => "computed",
+            GreenOrigin::LocalCache => "local",
+            GreenOrigin::SharedStore => "shared",
+        }
+    }
+}
+
+/// Where Green's functions come from (a disk cache, a store shared by the workers, or a
+/// plain computation).
 pub trait GreenSource {
     /// The Green's functions of `inputs`.
-    fn green(&self, inputs: &GreenInputs) -> Result<GreenFunctions, GreenSourceError>;
+    fn green(&self, inputs: &GreenInputs) -> Result<GreenFunctions, GreenSourceError> {
+        self.green_from(inputs).map(|(g, _)| g)
+    }
+
+    /// The Green's functions of `inputs`, and where they came from.
+    fn green_from(
+        &self,
+        inputs: &GreenInputs,
+    ) -> Result<(GreenFunctions, GreenOrigin), GreenSourceError>;
 }
 
 /// Computes every request.
@@ -73,8 +103,11 @@ pub trait GreenSource {
 pub struct ComputeGreen;
 
 impl GreenSource for ComputeGreen {
-    fn green(&self, inputs: &GreenInputs) -> Result<GreenFunctions, GreenSourceError> {
-        Ok(GreenFunctions::compute(inputs)?)
+    fn green_from(
+        &self,
+        inputs: &GreenInputs,
+    ) -> Result<(GreenFunctions, GreenOrigin), GreenSourceError> {
+        Ok((GreenFunctions::compute(inputs)?, GreenOrigin::Computed))
     }
 }
 

@@ -250,3 +250,75 @@ async fn bad_study_definitions_are_refused_and_queue_nothing() {
         .expect("count");
     assert_eq!(n, 0, "nothing queued");
 }
+
+/// The Green's functions of a track are computed once for every worker: a 4-case
+/// study on one track (the cases differ only in the squat) computes them for one case
+/// and the other three read them from the shared store; a second study on another
+/// worker, with no disk cache of its own, reads them all from there. /metrics counts
+/// both.
+#[tokio::test]
+async fn green_functions_are_computed_once_and_shared_by_every_worker() {
+    use std::sync::Arc;
+    let app = App::without_worker().await;
+    let worker_with_shared_store = || async {
+        let green = worker::green::GreenStore::shared(
+            None,
+            crate::support::blob_store(&app.dir),
+            app.db.pool.clone(),
+            tokio::runtime::Handle::current(),
+        );
+        let registry = worker::Registry::standard_with(worker::detection::Settings {
+            green: Arc::new(green),
+            ..Default::default()
+        });
+        worker::Worker::start(
+            app.db.pool.clone(),
+            Some(crate::support::blob_store(&app.dir)),
+            registry,
+            App::worker_config(),
+        )
+        .await
+        .expect("worker")
+    };
+    let def =
+        json!({"axes": [{"path": "surface.squats[0].depth_mm", "values": [0.2, 0.4, 0.6, 0.8]}]});
+    let origins = |study: i64| {
+        let pool = app.db.pool.clone();
+        async move {
+            sqlx::query_as::<_, (String, i64)>(
+                "SELECT green_origin, count(*) FROM simulation WHERE study_id = $1
+                  GROUP BY green_origin ORDER BY green_origin",
+            )
+            .bind(study)
+            .fetch_all(&pool)
+            .await
+            .expect("origins")
+        }
+    };
+    let first = worker_with_shared_store().await;
+    let (_, v) = app.post_json("/api/v1/studies", &def).await;
+    let a = v["id"].as_i64().expect("id");
+    wait_for(&app, a, "done").await;
+    assert_eq!(
+        origins(a).await,
+        [("computed".to_owned(), 1), ("shared".to_owned(), 3)]
+    );
+    first.shutdown().await;
+
+    let second = worker_with_shared_store().await;
+    let (_, v) = app.post_json("/api/v1/studies", &def).await;
+    let b = v["id"].as_i64().expect("id");
+    wait_for(&app, b, "done").await;
+    assert_eq!(origins(b).await, [("shared".to_owned(), 4)]);
+    second.shutdown().await;
+    let r = app.get("/metrics", None).await;
+    let text = String::from_utf8(bytes(r).await).expect("utf-8");
+    assert!(
+        text.contains("squatwatch_green_functions_total{origin=\"computed\"} 1"),
+        "{text}"
+    );
+    assert!(
+        text.contains("squatwatch_green_functions_total{origin=\"shared\"} 7"),
+        "{text}"
+    );
+}
