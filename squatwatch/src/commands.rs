@@ -17,6 +17,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
     match command {
         // Pure computations need no runtime.
         Command::Simulate(a) => simulate(&a),
+        Command::Study(a) => block_on(crate::study::run(a)),
         Command::Contact(a) => contact(&a),
         Command::Up(a) => block_on(crate::up::up(a)),
         Command::Serve(a) => block_on(serve(a)),

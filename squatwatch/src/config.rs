@@ -50,6 +50,9 @@ pub enum Command {
     Token(TokenArgs),
     /// Run a WERAN scenario and write its outputs.
     Simulate(SimulateArgs),
+    /// Run a parameter study (docs/simulations.md) on a server, or here with --local,
+    /// and write its table as CSV.
+    Study(StudyArgs),
     /// Solve one static 3D contact case and print the result as JSON.
     Contact(ContactArgs),
     /// Upload a trip bundle (folder or .tar) with resumable tus uploads.
@@ -133,10 +136,9 @@ pub struct SynthArgs {
     pub green: GreenCache,
 }
 
+/// Which server a client command talks to, and with which token.
 #[derive(Debug, Clone, Args)]
-pub struct UploadArgs {
-    /// Bundle folder, or an uncompressed .tar of one.
-    pub bundle: PathBuf,
+pub struct ServerArgs {
     /// Server base URL.
     #[arg(
         long,
@@ -144,7 +146,7 @@ pub struct UploadArgs {
         default_value = "http://127.0.0.1:8080"
     )]
     pub server: String,
-    /// API token (role `uploader` or above). Absent: the one in --token-file.
+    /// API token. Absent: the one in --token-file.
     #[arg(long, env = "SQUATWATCH_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
     /// File holding the API token when --token is not given: by default the local
@@ -155,6 +157,37 @@ pub struct UploadArgs {
         default_value = "data/admin-token"
     )]
     pub token_file: PathBuf,
+}
+
+impl ServerArgs {
+    /// The token to send: `--token`, else the first line of `--token-file` if it exists.
+    pub fn token(&self) -> anyhow::Result<Option<String>> {
+        if let Some(t) = &self.token {
+            return Ok(Some(t.trim().to_owned()));
+        }
+        match std::fs::read_to_string(&self.token_file) {
+            Ok(s) => Ok(s
+                .lines()
+                .next()
+                .map(|l| l.trim().to_owned())
+                .filter(|l| !l.is_empty())),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e).with_context(|| format!("--token-file {}", self.token_file.display())),
+        }
+    }
+
+    /// The base URL without a trailing slash.
+    pub fn base(&self) -> String {
+        self.server.trim_end_matches('/').to_owned()
+    }
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct UploadArgs {
+    /// Bundle folder, or an uncompressed .tar of one.
+    pub bundle: PathBuf,
+    #[command(flatten)]
+    pub client: ServerArgs,
     /// PATCH size, MiB.
     #[arg(long, default_value_t = 16)]
     pub chunk_mb: u64,
@@ -542,6 +575,23 @@ pub struct SimulateArgs {
     /// Output folder (created).
     #[arg(long)]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub green: GreenCache,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct StudyArgs {
+    /// Study file (JSON: `{base, axes}` or `{cases}`; see docs/simulations.md).
+    pub study: PathBuf,
+    /// Run it on this machine's cores instead of a server's workers.
+    #[arg(long)]
+    pub local: bool,
+    /// Where the table goes (CSV; default: the study file's name with `.table.csv`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub client: ServerArgs,
+    /// With --local: this machine's Green's function cache.
     #[command(flatten)]
     pub green: GreenCache,
 }

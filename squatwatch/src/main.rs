@@ -11,6 +11,7 @@
 mod commands;
 mod config;
 mod detection;
+mod study;
 mod synth;
 mod token;
 mod up;

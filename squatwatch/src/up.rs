@@ -125,9 +125,11 @@ async fn load_demo(addr: std::net::SocketAddr, pool: db::PgPool, data_dir: std::
     for b in &bundles {
         let args = crate::config::UploadArgs {
             bundle: b.clone(),
-            server: format!("http://{addr}"),
-            token: Some(token.clone()),
-            token_file: data_dir.join(ADMIN_TOKEN_FILE),
+            client: crate::config::ServerArgs {
+                server: format!("http://{addr}"),
+                token: Some(token.clone()),
+                token_file: data_dir.join(ADMIN_TOKEN_FILE),
+            },
             chunk_mb: 16,
             chunk_checksum: false,
             state_dir: Some(data_dir.join("demo").join("upload-state")),

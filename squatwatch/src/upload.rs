@@ -371,7 +371,8 @@ impl std::fmt::Display for Locked {
 
 impl std::error::Error for Locked {}
 
-async fn problem_text(r: reqwest::Response) -> String {
+/// A problem answer as text: status, detail, every located error.
+pub(crate) async fn problem_text(r: reqwest::Response) -> String {
     let status = r.status();
     let body: serde_json::Value = r.json().await.unwrap_or_default();
     let mut s = format!("{status}: {}", body["detail"].as_str().unwrap_or(""));
@@ -389,22 +390,6 @@ async fn problem_text(r: reqwest::Response) -> String {
         );
     }
     s
-}
-
-/// The token to send: `--token`, else the first line of `--token-file` if it exists.
-fn token_of(args: &UploadArgs) -> anyhow::Result<Option<String>> {
-    if let Some(t) = &args.token {
-        return Ok(Some(t.trim().to_owned()));
-    }
-    match std::fs::read_to_string(&args.token_file) {
-        Ok(s) => Ok(s
-            .lines()
-            .next()
-            .map(|l| l.trim().to_owned())
-            .filter(|l| !l.is_empty())),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(e).with_context(|| format!("--token-file {}", args.token_file.display())),
-    }
 }
 
 /// The wait before retry `attempt`: 2^attempt s up to 60 s, times a random factor in
@@ -592,8 +577,8 @@ async fn upload(args: &UploadArgs) -> anyhow::Result<()> {
     let total: u64 = sizes.iter().sum();
     let c = Client {
         http: reqwest::Client::new(),
-        base: args.server.trim_end_matches('/').to_owned(),
-        token: token_of(args)?,
+        base: args.client.base(),
+        token: args.client.token()?,
     };
     let state_file = state_path(args, &args.bundle)?;
     let mut state: State = std::fs::read(&state_file)
