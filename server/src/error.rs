@@ -138,6 +138,37 @@ pub fn positive_id(raw: &str, what: &str) -> Result<i64, ApiError> {
         })
 }
 
+/// `raw` as a `T`, or a 422 naming where it stopped fitting, under `at` (`body`,
+/// `body.dataset`).
+pub(crate) fn parse_at<T: serde::de::DeserializeOwned>(
+    raw: &serde_json::Value,
+    at: &str,
+) -> Result<T, ApiError> {
+    serde_path_to_error::deserialize(raw).map_err(|e| {
+        let path = e.path().to_string();
+        let location = if path == "." {
+            at.to_owned()
+        } else {
+            format!("{at}.{path}")
+        };
+        ApiError::invalid_at(location, e.into_inner().to_string())
+    })
+}
+
+/// What a resource run by one job is while it has no result: its job's state as
+/// `queued`, `running`, `failed` (discarded, or no job) or `cancelled`.
+pub(crate) fn job_phase(job: Option<&db::queue::JobRecord>) -> &'static str {
+    use db::queue::JobState;
+    match job.map(|j| j.state) {
+        Some(JobState::Running) => "running",
+        Some(JobState::Discarded) | None => "failed",
+        Some(JobState::Cancelled) => "cancelled",
+        // Available, scheduled, blocked: waiting. (Completed without a result cannot
+        // happen: both are written in one transaction.)
+        _ => "queued",
+    }
+}
+
 /// 503 with `Retry-After`: a store behind the server is out of reach for now (no
 /// internals in the answer; the log has them).
 fn unavailable(what: &str) -> Response {

@@ -26,6 +26,7 @@ mod sites;
 mod studies;
 mod tiles;
 mod tokens;
+mod track_fits;
 mod trips;
 mod tus;
 mod upload_admission;

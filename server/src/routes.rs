@@ -10,7 +10,7 @@ use db::tokens::Role::{Admin, Engineer, Uploader, Viewer};
 
 use crate::access::Access::{self, Metrics, Open, Role};
 use crate::{AppState, audit, bundles, detections, jobs, metrics, models, sessions, simulations};
-use crate::{sites, studies};
+use crate::{sites, studies, track_fits};
 use crate::{tiles, tokens, trips, tus};
 
 /// One method on one route template.
@@ -230,6 +230,19 @@ pub(crate) fn operations() -> Vec<Operation> {
             "/api/v1/studies/{id}/plots",
             Role(Viewer),
             studies::get_plots,
+        ),
+        // Track fitting.
+        op(
+            M::POST,
+            "/api/v1/tracks/fits",
+            Role(Engineer),
+            track_fits::create_fit,
+        ),
+        op(
+            M::GET,
+            "/api/v1/tracks/fits/{id}",
+            Role(Viewer),
+            track_fits::get_fit,
         ),
         // Administration.
         op(M::GET, "/api/v1/tokens", Role(Admin), tokens::list_tokens),

@@ -7,7 +7,6 @@ use axum::extract::{Path, Query, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
-use db::queue::JobState;
 use db::simulations::{
     self, SERIES_CSV, SERIES_JSON, SPECTRUM_CSV, SPECTRUM_JSON, SimulationRecord,
 };
@@ -56,14 +55,7 @@ fn state_of(rec: &SimulationRecord, job: Option<&db::queue::JobRecord>) -> &'sta
     if rec.summary.is_some() {
         return "done";
     }
-    match job.map(|j| j.state) {
-        Some(JobState::Running) => "running",
-        Some(JobState::Discarded) | None => "failed",
-        Some(JobState::Cancelled) => "cancelled",
-        // Completed without a summary cannot happen (both are written in one
-        // transaction); available, scheduled, blocked: waiting.
-        _ => "queued",
-    }
+    crate::error::job_phase(job)
 }
 
 async fn view(state: &AppState, rec: SimulationRecord) -> Result<SimulationView, ApiError> {
@@ -105,15 +97,7 @@ async fn view(state: &AppState, rec: SimulationRecord) -> Result<SimulationView,
 
 /// Every finding of a scenario, located under `body`.
 fn scenario_issues(raw: &Value) -> Result<(), ApiError> {
-    let scenario: weran::Scenario = serde_path_to_error::deserialize(raw).map_err(|e| {
-        let at = e.path().to_string();
-        let location = if at == "." {
-            "body".to_owned()
-        } else {
-            format!("body.{at}")
-        };
-        ApiError::invalid_at(location, e.into_inner().to_string())
-    })?;
+    let scenario: weran::Scenario = crate::error::parse_at(raw, "body")?;
     match scenario.validate(&weran::RunLimits::default()) {
         Ok(_) => Ok(()),
         Err(weran::ScenarioError::Invalid(fields)) => Err(ApiError::invalid(
@@ -138,10 +122,11 @@ pub async fn create_simulation(
     caller: Caller,
     body: Result<Json<Value>, axum::extract::rejection::JsonRejection>,
 ) -> Result<(StatusCode, Json<SimulationView>), ApiError> {
-    let Json(raw) = body.map_err(|e| ApiError::invalid_at("body", e.body_text()))?;
+    let Json(mut raw) = body.map_err(|e| ApiError::invalid_at("body", e.body_text()))?;
     if !raw.is_object() {
         return Err(ApiError::invalid_at("body", "a scenario is a JSON object"));
     }
+    crate::track_fits::resolve_fitted_track(&state, &mut raw, "body").await?;
     scenario_issues(&raw)?;
     let mut tx = state.pool.begin().await.map_err(db::DbError::from)?;
     let (id, _job) = simulations::create(&mut tx, &raw, caller.token_id).await?;

@@ -102,15 +102,17 @@ pub async fn create_study(
     body: Result<Json<Value>, axum::extract::rejection::JsonRejection>,
 ) -> Result<(StatusCode, Json<StudyView>), ApiError> {
     let Json(raw) = body.map_err(|e| ApiError::invalid_at("body", e.body_text()))?;
-    let spec: weran::grid::GridSpec = serde_path_to_error::deserialize(&raw).map_err(|e| {
-        let at = e.path().to_string();
-        let location = if at == "." {
-            "body".to_owned()
-        } else {
-            format!("body.{at}")
-        };
-        ApiError::invalid_at(location, e.into_inner().to_string())
-    })?;
+    let mut resolved = raw.clone();
+    if let Some(base) = resolved.get_mut("base") {
+        crate::track_fits::resolve_fitted_track(&state, base, "body.base").await?;
+    }
+    if let Some(cases) = resolved.get_mut("cases").and_then(Value::as_array_mut) {
+        for (i, c) in cases.iter_mut().enumerate() {
+            crate::track_fits::resolve_fitted_track(&state, c, &format!("body.cases[{i}]")).await?;
+        }
+    }
+    let raw = resolved;
+    let spec: weran::grid::GridSpec = crate::error::parse_at(&raw, "body")?;
     let cases = weran::grid::expand(
         &spec,
         &weran::RunLimits::default(),

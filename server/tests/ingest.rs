@@ -740,5 +740,7 @@ mod simulations;
 mod studies;
 #[path = "ingest/tiles.rs"]
 mod tiles;
+#[path = "ingest/track_fits.rs"]
+mod track_fits;
 #[path = "ingest/tus.rs"]
 mod tus;

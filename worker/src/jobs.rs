@@ -16,6 +16,7 @@ pub fn register_all(r: &mut Registry, detection: crate::detection::Settings) {
     crate::ingest::register(r);
     crate::simulation::register(r, detection.green.clone());
     crate::study::register(r);
+    crate::track_fit::register(r);
     crate::detection::register(r, detection);
 }
 

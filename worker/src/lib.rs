@@ -16,6 +16,7 @@ pub mod ingest;
 pub mod jobs;
 pub mod simulation;
 pub mod study;
+pub mod track_fit;
 
 use std::collections::HashMap;
 use std::panic::AssertUnwindSafe;

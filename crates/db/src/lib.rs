@@ -25,6 +25,7 @@ pub mod sites;
 pub mod studies;
 pub mod testing;
 pub mod tokens;
+pub mod track_fits;
 pub mod trips;
 pub mod uploads;
 

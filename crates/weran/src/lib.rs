@@ -48,6 +48,7 @@ pub mod contact3d;
 pub mod contact_law;
 pub mod error;
 pub mod fe;
+pub mod fit;
 pub mod green;
 pub mod grid;
 pub mod scenario;
