@@ -27,6 +27,8 @@ pub struct StudyView {
     /// The axes' paths, in the order of the table's columns.
     pub axes: Vec<String>,
     pub n_cases: i32,
+    /// The job that builds the table once every case ended.
+    pub reduce_job_id: Option<i64>,
     /// Cases by state: total, done, failed, cancelled, running, queued.
     #[schema(value_type = Object)]
     pub cases: CaseCounts,
@@ -78,6 +80,7 @@ async fn view(state: &AppState, s: StudyRecord) -> Result<StudyView, ApiError> {
         state: st.into(),
         axes: s.axis_names(),
         n_cases: s.n_cases,
+        reduce_job_id: s.reduce_job_id,
         cases,
         fraction,
         created_at: s.created_at,
