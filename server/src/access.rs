@@ -5,6 +5,7 @@
 //! handler its [`Caller`], and appends every state-changing request of a known caller,
 //! and every login, to the audit log.
 
+pub(crate) mod remembered;
 pub(crate) mod throttle;
 
 use std::collections::HashMap;
@@ -21,6 +22,7 @@ use db::tokens::{Role, TokenRecord};
 
 use crate::error::problem_response;
 use crate::{AppState, auth};
+use remembered::Remembered;
 pub use throttle::ThrottlePolicy;
 
 /// Who may call an operation.
@@ -360,25 +362,55 @@ async fn identify(
         else {
             return Err(fail("Authorization must be `Bearer <token>`"));
         };
-        return match db::tokens::authenticate(&state.pool, &auth::secret_sha256(secret)).await {
-            Ok(Some(t)) => Ok(Caller::of(&t)),
+        let digest = auth::secret_sha256(secret);
+        if let Some(r) = state.remembered.get(&digest) {
+            return Ok(r.caller);
+        }
+        return match db::tokens::authenticate(&state.pool, &digest).await {
+            Ok(Some(t)) => {
+                let caller = Caller::of(&t);
+                let r = Remembered {
+                    caller: caller.clone(),
+                    csrf_sha256: None,
+                };
+                state.remembered.put(digest, r, t.expires_at);
+                Ok(caller)
+            }
             Ok(None) => Err(fail("the token is unknown, revoked or expired")),
             Err(e) => Err(Refused::Other(crate::ApiError::Db(e).into_response())),
         };
     }
-    let secret = session.unwrap_or_default();
-    let s = match db::sessions::authenticate(&state.pool, &auth::secret_sha256(secret)).await {
-        Ok(Some(s)) => s,
-        Ok(None) => return Err(fail("the session has ended or expired: log in again")),
-        Err(e) => return Err(Refused::Other(crate::ApiError::Db(e).into_response())),
+    let digest = auth::secret_sha256(session.unwrap_or_default());
+    let (caller, csrf) = match state.remembered.get(&digest) {
+        Some(Remembered {
+            caller,
+            csrf_sha256: Some(csrf),
+        }) => (caller, csrf),
+        _ => {
+            let s = match db::sessions::authenticate(&state.pool, &digest).await {
+                Ok(Some(s)) => s,
+                Ok(None) => return Err(fail("the session has ended or expired: log in again")),
+                Err(e) => return Err(Refused::Other(crate::ApiError::Db(e).into_response())),
+            };
+            let mut c = Caller::of(&s.token);
+            c.session_id = Some(s.id);
+            c.session_expires_at = Some(s.expires_at);
+            let until = match s.token.expires_at {
+                Some(t) if t < s.expires_at => t,
+                _ => s.expires_at,
+            };
+            let r = Remembered {
+                caller: c.clone(),
+                csrf_sha256: Some(s.csrf_sha256),
+            };
+            state.remembered.put(digest, r, Some(until));
+            (c, s.csrf_sha256)
+        }
     };
     if changes_state(method) {
-        csrf_check(h, &s.csrf_sha256).map_err(Refused::Other)?;
+        csrf_check(h, &csrf).map_err(Refused::Other)?;
     }
-    let mut c = Caller::of(&s.token);
-    c.session_id = Some(s.id);
-    c.session_expires_at = Some(s.expires_at);
-    Ok(c)
+    Ok(caller)
 }
 
 /// A session's state-changing request: `X-CSRF-Token` is the session's, and `Origin`,

@@ -60,6 +60,7 @@ pub struct AppState {
     pub access: access::AccessPolicy,
     metrics: Arc<metrics::HttpMetrics>,
     failed_auth: Arc<access::throttle::FailedAuth>,
+    remembered: Arc<access::remembered::RememberedCredentials>,
     tiles: Arc<tiles::TileCaches>,
     patches: Arc<upload_admission::PatchAdmission>,
 }
@@ -73,6 +74,7 @@ impl AppState {
             access: access::AccessPolicy::default(),
             metrics: Arc::new(metrics::HttpMetrics::default()),
             failed_auth: Arc::default(),
+            remembered: Arc::default(),
             tiles: Arc::default(),
             patches: Arc::default(),
         }

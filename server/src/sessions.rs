@@ -141,6 +141,7 @@ pub async fn log_out(
 ) -> Result<Response, ApiError> {
     if let Some(id) = caller.session_id {
         db::sessions::end(&state.pool, id).await?;
+        state.remembered.forget_session(id);
     }
     let secure = access::over_tls(&state.access, &headers);
     let mut r = StatusCode::NO_CONTENT.into_response();

@@ -147,5 +147,6 @@ pub async fn revoke_token(
     let t = tokens::revoke(&state.pool, id)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("token {id}")))?;
+    state.remembered.forget_token(id);
     Ok(Json(t.into()))
 }

@@ -1,7 +1,7 @@
 //! Browser sessions (`migrations/0011_access.sql`): opened by logging in with a token,
 //! found by the SHA-256 of the cookie's secret. A session is usable while it has not
 //! ended or expired and its token is neither revoked nor expired; a lookup records
-//! that it was seen.
+//! that it was seen (at most once a minute).
 
 use chrono::{DateTime, Utc};
 use sqlx::PgExecutor;
@@ -56,18 +56,22 @@ pub async fn authenticate(
     db: impl PgExecutor<'_>,
     secret_sha256: &[u8; 32],
 ) -> Result<Option<SessionRecord>, DbError> {
+    // Seen and used are recorded at most once a minute (see `tokens::authenticate`).
     let row: Option<Row> = sqlx::query_as(
         "WITH s AS ( \
-           UPDATE browser_session s SET last_seen_at = now() \
-             FROM api_token t \
+           SELECT s.id, s.expires_at, s.csrf_sha256, s.token_id, s.last_seen_at \
+             FROM browser_session s JOIN api_token t ON t.id = s.token_id \
             WHERE s.secret_sha256 = $1 AND s.ended_at IS NULL AND s.expires_at > now() \
-              AND t.id = s.token_id AND t.revoked_at IS NULL \
-              AND (t.expires_at IS NULL OR t.expires_at > now()) \
-           RETURNING s.id, s.expires_at, s.csrf_sha256, s.token_id) \
-         UPDATE api_token t SET last_used_at = now() FROM s WHERE t.id = s.token_id \
-         RETURNING s.id AS session_id, s.expires_at AS session_expires_at, s.csrf_sha256, \
+              AND t.revoked_at IS NULL AND (t.expires_at IS NULL OR t.expires_at > now())), \
+         seen AS (UPDATE browser_session SET last_seen_at = now() \
+            WHERE id = (SELECT id FROM s) AND last_seen_at < now() - interval '1 minute'), \
+         used AS (UPDATE api_token SET last_used_at = now() \
+            WHERE id = (SELECT token_id FROM s) \
+              AND (last_used_at IS NULL OR last_used_at < now() - interval '1 minute')) \
+         SELECT s.id AS session_id, s.expires_at AS session_expires_at, s.csrf_sha256, \
            t.id, t.label, t.role, t.created_at, t.created_by, t.expires_at, \
-           t.last_used_at, t.revoked_at",
+           t.last_used_at, t.revoked_at \
+           FROM s JOIN api_token t ON t.id = s.token_id",
     )
     .bind(&secret_sha256[..])
     .fetch_optional(db)

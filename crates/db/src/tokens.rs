@@ -1,6 +1,7 @@
 //! API tokens (`migrations/0010_api_tokens.sql`): created with a role and a label,
 //! looked up by the SHA-256 of their secret (the secret itself is never stored),
-//! revoked, or past their expiry. A lookup that finds a usable token records its use.
+//! revoked, or past their expiry. A lookup that finds a usable token records its use
+//! (at most once a minute).
 
 use chrono::{DateTime, Utc};
 use serde::Serialize;
@@ -145,17 +146,24 @@ pub async fn revoke(db: impl PgExecutor<'_>, id: i64) -> Result<Option<TokenReco
 }
 
 /// The token whose secret hashes to `secret_sha256`, if it is neither revoked nor
-/// expired; its use is recorded.
+/// expired. Its use is recorded at most once a minute: a write per request would
+/// serialise every request of a token (a page's tile requests) on its row.
 pub async fn authenticate(
     db: impl PgExecutor<'_>,
     secret_sha256: &[u8; 32],
 ) -> Result<Option<TokenRecord>, DbError> {
     Ok(sqlx::query_as::<_, TokenRecord>(concat!(
-        "UPDATE api_token SET last_used_at = now() \
-         WHERE secret_sha256 = $1 AND revoked_at IS NULL \
-           AND (expires_at IS NULL OR expires_at > now()) \
-         RETURNING ",
-        columns!()
+        "WITH t AS (SELECT ",
+        columns!(),
+        " FROM api_token WHERE secret_sha256 = $1 AND revoked_at IS NULL \
+           AND (expires_at IS NULL OR expires_at > now())), \
+         used AS (UPDATE api_token SET last_used_at = now() \
+           WHERE id = (SELECT id FROM t) \
+             AND (last_used_at IS NULL OR last_used_at < now() - interval '1 minute') \
+           RETURNING last_used_at) \
+         SELECT id, label, role, created_at, created_by, expires_at, \
+                coalesce((SELECT last_used_at FROM used), t.last_used_at) AS last_used_at, \
+                revoked_at FROM t"
     ))
     .bind(&secret_sha256[..])
     .fetch_optional(db)

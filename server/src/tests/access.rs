@@ -232,6 +232,18 @@ async fn revoked_and_expired_tokens_are_refused_and_use_is_recorded() {
         used.last_used_at
             .is_some_and(|t| t >= before - chrono::Duration::seconds(1))
     );
+    // Revoked elsewhere (the CLI, another server) after use: refused within the time a
+    // success is remembered.
+    db::tokens::revoke(&f.db.pool, live.id)
+        .await
+        .expect("revoke");
+    tokio::time::sleep(crate::access::remembered::REMEMBER + Duration::from_millis(100)).await;
+    let (s, _, _) = send(
+        &f.state,
+        request(&Method::GET, "/api/v1/trips", Some(&live_secret)),
+    )
+    .await;
+    assert_eq!(s, StatusCode::UNAUTHORIZED, "revoked elsewhere");
     // A malformed Authorization is refused as such.
     let req = Request::get("/api/v1/trips")
         .header("authorization", format!("Basic {live_secret}"))
