@@ -6,19 +6,25 @@ have_pg_binaries() {
     command -v initdb >/dev/null 2>&1 || ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1
 }
 
+# Installs Debian package $1 with apt when running as root, else explains how ($2: what
+# it is for).
+apt_install() {
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+        say "installing $1 (apt)"
+        apt-get update -qq
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$1" >/dev/null
+    else
+        echo "$2 missing: install it (Debian/Ubuntu: sudo apt-get install $1)." >&2
+        return 1
+    fi
+}
+
 # PostgreSQL server binaries for the embedded cluster (not needed with DATABASE_URL).
 ensure_postgres() {
     [ -n "${DATABASE_URL:-}" ] && return 0
     have_pg_binaries && return 0
-    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
-        say "installing PostgreSQL server binaries (apt)"
-        apt-get update -qq
-        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null
-    else
-        echo "PostgreSQL server binaries (initdb, pg_ctl) are missing." >&2
-        echo "Install them (Debian/Ubuntu: sudo apt-get install postgresql) or set DATABASE_URL." >&2
-        return 1
-    fi
+    apt_install postgresql "PostgreSQL server binaries (initdb, pg_ctl) are" ||
+        { echo "Or set DATABASE_URL." >&2; return 1; }
 }
 
 # rustfmt and clippy for the test command's checks (rustup's default profile has both).
@@ -37,14 +43,7 @@ ensure_lint_tools() {
 # Debian's chromium for the browser tests (downloading a browser is not needed).
 ensure_chromium() {
     command -v chromium >/dev/null 2>&1 && return 0
-    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
-        say "installing chromium (apt)"
-        apt-get update -qq
-        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
-    else
-        echo "chromium is missing: install it (Debian/Ubuntu: sudo apt-get install chromium)." >&2
-        return 1
-    fi
+    apt_install chromium "chromium is"
 }
 
 # Starts `squatwatch up` (binary $1) on a fresh data folder $2/data at 127.0.0.1:$3,

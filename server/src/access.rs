@@ -176,8 +176,8 @@ fn changes_state(m: &Method) -> bool {
     !matches!(*m, Method::GET | Method::HEAD | Method::OPTIONS)
 }
 
-/// Each operation's access, by method and route template.
-pub(crate) type AccessTable = HashMap<(Method, &'static str), Access>;
+/// Each operation's access: by route template, then method.
+pub(crate) type AccessTable = HashMap<&'static str, HashMap<Method, Access>>;
 
 /// What [`gate`] needs: the application and the route table.
 #[derive(Clone)]
@@ -196,13 +196,12 @@ pub(crate) async fn gate(State(gate): State<Gate>, mut req: Request, next: Next)
     let Some(route) = req.extensions().get::<MatchedPath>().map(|p| p.as_str()) else {
         return next.run(req).await;
     };
-    let route: &'static str = match gate.table.keys().find(|(_, p)| *p == route) {
-        Some((_, p)) => p,
-        None => return next.run(req).await,
+    let Some((&route, methods)) = gate.table.get_key_value(route) else {
+        return next.run(req).await;
     };
     let method = req.method().clone();
     let state = &gate.state;
-    let access = match access_of(&gate.table, &method, route) {
+    let access = match access_of(methods, &method) {
         Some(Access::Metrics) => match state.access.metrics {
             MetricsAccess::Open => Access::Open,
             MetricsAccess::Token => Access::Role(Role::Viewer),
@@ -211,16 +210,20 @@ pub(crate) async fn gate(State(gate): State<Gate>, mut req: Request, next: Next)
             }
         },
         Some(a) => a,
-        None => return method_not_allowed(&gate.table, route),
+        None => return method_not_allowed(methods, route),
     };
     let client = client_addr(&state.access, &req);
     req.extensions_mut().insert(ClientAddr(client));
-    let target = req.uri().path().to_owned();
-    let request_id = req
-        .headers()
-        .get("x-request-id")
-        .and_then(|v| v.to_str().ok())
-        .map(str::to_owned);
+    // What an audit event names, kept only for a request that may be one (reads, most
+    // requests, are never audited).
+    let audit = changes_state(&method).then(|| {
+        let request_id = req
+            .headers()
+            .get("x-request-id")
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_owned);
+        (req.uri().path().to_owned(), request_id)
+    });
     let presented = has_credentials(req.headers());
     // Who the caller is, and the answer when it may not go on.
     let (caller, refusal) = match access {
@@ -256,7 +259,10 @@ pub(crate) async fn gate(State(gate): State<Gate>, mut req: Request, next: Next)
     // did not hold, and every login; not one without any credentials (nobody to name)
     // nor a throttled one (a flood would write a row each).
     let throttled = actor.is_none() && resp.status() == StatusCode::TOO_MANY_REQUESTS;
-    if !changes_state(&method) || throttled || !(actor.is_some() || presented || is_login) {
+    let Some((target, request_id)) = audit else {
+        return resp;
+    };
+    if throttled || !(actor.is_some() || presented || is_login) {
         return resp;
     }
     let event = db::audit::NewEvent {
@@ -279,29 +285,25 @@ pub(crate) async fn gate(State(gate): State<Gate>, mut req: Request, next: Next)
     resp
 }
 
-fn access_of(table: &AccessTable, method: &Method, route: &'static str) -> Option<Access> {
-    table.get(&(method.clone(), route)).copied().or_else(|| {
+fn access_of(methods: &HashMap<Method, Access>, method: &Method) -> Option<Access> {
+    methods.get(method).copied().or_else(|| {
         // axum answers HEAD with the GET handler.
         (*method == Method::HEAD)
-            .then(|| table.get(&(Method::GET, route)).copied())
+            .then(|| methods.get(&Method::GET).copied())
             .flatten()
     })
 }
 
-fn method_not_allowed(table: &AccessTable, route: &str) -> Response {
-    let mut methods: Vec<&str> = table
-        .keys()
-        .filter(|(_, p)| *p == route)
-        .map(|(m, _)| m.as_str())
-        .collect();
-    methods.sort_unstable();
+fn method_not_allowed(methods: &HashMap<Method, Access>, route: &str) -> Response {
+    let mut names: Vec<&str> = methods.keys().map(Method::as_str).collect();
+    names.sort_unstable();
     let mut r = problem_response(
         StatusCode::METHOD_NOT_ALLOWED,
         "method-not-allowed",
-        Some(format!("{route} takes {}", methods.join(", "))),
+        Some(format!("{route} takes {}", names.join(", "))),
         vec![],
     );
-    if let Ok(v) = HeaderValue::from_str(&methods.join(", ")) {
+    if let Ok(v) = HeaderValue::from_str(&names.join(", ")) {
         r.headers_mut().insert(header::ALLOW, v);
     }
     r

@@ -142,10 +142,13 @@ static REQUEST_ID: HeaderName = HeaderName::from_static("x-request-id");
 /// browser.
 pub fn router(state: AppState) -> Router {
     let ops = routes::operations();
-    let table: access::AccessTable = ops
-        .iter()
-        .map(|o| ((o.method.clone(), o.path), o.access))
-        .collect();
+    let mut table = access::AccessTable::new();
+    for o in &ops {
+        table
+            .entry(o.path)
+            .or_default()
+            .insert(o.method.clone(), o.access);
+    }
     let (bounded, unbounded): (Vec<_>, Vec<_>) = ops.into_iter().partition(|o| o.has_deadline());
     let mut routed = Router::new();
     for o in bounded {
