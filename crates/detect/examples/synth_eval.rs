@@ -25,6 +25,7 @@ fn main() {
     }
     // TRAIN may name several campaign files, comma-separated.
     let train_trips: Vec<support::Trip> = args[0].split(',').flat_map(support::runs).collect();
+    let first_campaign_runs = support::runs_in(args[0].split(',').next().expect("a campaign"));
     let (patches, groups, none_channel_km) =
         support::labelled(&train_trips, screen_params, &params);
     let (features, labels, peaks) = support::columns(&patches);
@@ -37,12 +38,8 @@ fn main() {
         none_channel_km,
     };
     let t = Instant::now();
-    let (model, report) = train(
-        &data,
-        &TrainParams::default().validate().expect("valid"),
-        &|_| true,
-    )
-    .expect("trains");
+    let train_params = TrainParams::default().validate().expect("valid");
+    let (model, report) = train(&data, &train_params, &|_| true).expect("trains");
     eprintln!(
         "trained in {:.1} s: λ = {}, threshold {:.3}, search {:?}",
         t.elapsed().as_secs_f64(),
@@ -58,6 +55,14 @@ fn main() {
         "out-of-fold confusion {:?}, false alarms {:.2} per channel-km; final fit {:?}",
         report.out_of_fold.counts, report.out_of_fold_false_alarms_per_channel_km, report.fit
     );
+    if std::env::var_os("LOO").is_some() {
+        leave_one_out(
+            &data,
+            &train_params,
+            &model,
+            &train_trips[..first_campaign_runs],
+        );
+    }
     let detector = Detector {
         model,
         screen: screen_params,
@@ -133,21 +138,29 @@ fn main() {
             }
         }
         if std::env::var_os("WELDS").is_some() {
-            // Weld passages by the sign of the weld's height: what they were called.
-            let campaign: serde_json::Value =
-                serde_json::from_str(&std::fs::read_to_string(test).expect("campaign"))
-                    .expect("json");
-            let mut calls = std::collections::BTreeMap::<(bool, String), usize>::new();
+            // Weld passages by crown or dip and by length (100 mm bins): what they were
+            // called. The shapes come from the campaign's line, by defect id.
+            let campaign =
+                synth::Campaign::from_json_str(&std::fs::read_to_string(test).expect("campaign"))
+                    .expect("campaign");
+            let generator = synth::Generator::new(campaign).expect("valid campaign");
+            let shape_of = |id: &str| {
+                generator
+                    .line()
+                    .defects
+                    .iter()
+                    .find(|d| d.id == id)
+                    .map(|d| d.shape)
+            };
+            let mut calls = std::collections::BTreeMap::<(bool, u32, String), usize>::new();
             for r in &results {
                 for ch in r.layout.vertical_channels() {
                     for p in r.layout.passages(ch, r.defects) {
                         let d = &r.defects[p.defect];
-                        if d.kind != bundle::DefectKind::Weld {
+                        let Some(synth::line::Shape::Weld { height_m, length_m }) = shape_of(&d.id)
+                        else {
                             continue;
-                        }
-                        let i: usize = d.id[1..].parse().expect("W<n>");
-                        let crown =
-                            campaign["welds"][i - 1]["height_mm"].as_f64().expect("h") > 0.0;
+                        };
                         let call = r
                             .detections
                             .iter()
@@ -157,13 +170,64 @@ fn main() {
                             .map(|x| format!("{:?}", x.class))
                             .next()
                             .unwrap_or_else(|| "None".into());
-                        *calls.entry((crown, call)).or_default() += 1;
+                        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+                        let bin = (length_m * 10.0).floor() as u32 * 100;
+                        *calls.entry((height_m > 0.0, bin, call)).or_default() += 1;
                     }
                 }
             }
-            eprintln!("weld passages (crown?, called): {calls:?}");
+            eprintln!("weld passages (crown?, length from mm, called): {calls:?}");
         }
         let ev = evaluate(&results, EvalParams::default()).expect("evaluates");
         println!("== {test}\n{}", ev.table());
+    }
+}
+
+/// Leave-one-defect-out over every defect of `trips` (the first training campaign's
+/// runs): each defect's passages called by a model trained without them.
+fn leave_one_out(
+    data: &Dataset<'_>,
+    params: &detect::train::ValidTrainParams,
+    model: &detect::logistic::Model,
+    trips: &[support::Trip],
+) {
+    let mut target = std::collections::BTreeMap::<u64, String>::new();
+    for t in trips {
+        for d in &t.defects {
+            let name = match d.severity {
+                Some(s) => format!("squat {}", s.name()),
+                None => format!("{:?}", d.kind),
+            };
+            target
+                .entry(detect::dataset::defect_group(d))
+                .or_insert(name);
+        }
+    }
+    let groups: Vec<u64> = target.keys().copied().collect();
+    let t = Instant::now();
+    let held = detect::leave_out::leave_one_defect_out(data, params, model, &groups, &|done| {
+        if done % 20 == 0 {
+            eprintln!("left out {done} of {} defects", groups.len());
+        }
+        true
+    })
+    .expect("leave-one-out");
+    let mut by = std::collections::BTreeMap::<&str, (usize, usize, usize)>::new();
+    for h in &held {
+        let (hits, all) = h.hits();
+        let e = by.entry(target[&h.group].as_str()).or_default();
+        e.0 += hits;
+        e.1 += all;
+        e.2 += 1;
+    }
+    println!(
+        "== leave-one-defect-out: {} defects in {:.0} s (passages called their own class by a model trained without them)",
+        held.len(),
+        t.elapsed().as_secs_f64()
+    );
+    for (name, (hits, all, defects)) in by {
+        #[allow(clippy::cast_precision_loss)]
+        let pct = 100.0 * hits as f64 / all.max(1) as f64;
+        println!("  {name:<16} {hits:>4} / {all:<4} {pct:5.1} %  ({defects} defects)");
     }
 }

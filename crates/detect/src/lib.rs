@@ -34,6 +34,7 @@ pub mod evaluate;
 pub mod features;
 pub mod layout;
 pub mod lbfgs;
+pub mod leave_out;
 pub mod logistic;
 pub mod sites;
 pub mod size;

@@ -104,8 +104,8 @@ pub struct ValidTrainParams {
     lambdas: Vec<f64>,
     folds: usize,
     search_optimiser: ValidLbfgsParams,
-    optimiser: ValidLbfgsParams,
-    max_none_patches: usize,
+    pub(crate) optimiser: ValidLbfgsParams,
+    pub(crate) max_none_patches: usize,
     max_search_none_patches: usize,
     floors: PeakFloors,
     max_false_alarms_per_channel_km: f64,
@@ -325,14 +325,14 @@ fn check(data: &Dataset<'_>, folds: usize) -> Result<Vec<Class>, DetectError> {
 
 /// Rows ready for fitting: the classes present in them, their standardisation and
 /// design, built once and fitted at every penalty.
-struct Prepared {
-    classes: Vec<Class>,
-    standardiser: Standardiser,
+pub(crate) struct Prepared {
+    pub(crate) classes: Vec<Class>,
+    pub(crate) standardiser: Standardiser,
     design: Design,
 }
 
 impl Prepared {
-    fn new(data: &Dataset<'_>, rows: &[usize]) -> Self {
+    pub(crate) fn new(data: &Dataset<'_>, rows: &[usize]) -> Self {
         let d = data.feature.len();
         let mut present = [false; Class::COUNT];
         for &r in rows {
@@ -364,17 +364,17 @@ impl Prepared {
     }
 
     /// `θ` at penalty `lambda`, from `warm` when it has this model's classes.
-    fn fit(
+    pub(crate) fn fit(
         &self,
         d: usize,
         lambda: f64,
-        warm: Option<&Fit>,
+        warm: Option<(&[Class], &[f64])>,
         optimiser: ValidLbfgsParams,
         keep_going: &dyn Fn(usize) -> bool,
     ) -> Result<Fit, DetectError> {
         let k = self.classes.len();
         let mut theta = match warm {
-            Some(w) if w.classes == self.classes => w.theta.clone(),
+            Some((classes, theta)) if classes == self.classes => theta.to_vec(),
             _ => vec![0.0; (d + 1) * k],
         };
         let mut loss = Loss {
@@ -413,14 +413,21 @@ fn model_of(
 
 /// A fit's classes and `θ`.
 #[derive(Debug, Clone)]
-struct Fit {
-    classes: Vec<Class>,
-    theta: Vec<f64>,
-    report: LbfgsReport,
+pub(crate) struct Fit {
+    pub(crate) classes: Vec<Class>,
+    pub(crate) theta: Vec<f64>,
+    pub(crate) report: LbfgsReport,
+}
+
+impl Fit {
+    /// A warm start from this fit.
+    fn warm(&self) -> (&[Class], &[f64]) {
+        (&self.classes, &self.theta)
+    }
 }
 
 /// Probabilities over [`Class::ALL`] of `rows` under `fit` (0 for classes it lacks).
-fn predict_rows(
+pub(crate) fn predict_rows(
     data: &Dataset<'_>,
     rows: &[usize],
     standardiser: &Standardiser,
@@ -506,7 +513,7 @@ pub fn fit_penalty(
 /// The rows training uses: every defect row and at most `max_none` `none` rows, taken
 /// in an order mixed from (group, row) so the choice is reproducible and spread over
 /// the groups. Returns the rows and the fraction of `none` rows kept.
-fn selected_rows(data: &Dataset<'_>, max_none: usize) -> (Vec<usize>, f64) {
+pub(crate) fn selected_rows(data: &Dataset<'_>, max_none: usize) -> (Vec<usize>, f64) {
     let all: Vec<usize> = (0..data.labels.len()).collect();
     let rows = thinned(data, &all, max_none);
     let n_none = data.labels.iter().filter(|c| **c == Class::None).count();
@@ -592,7 +599,10 @@ pub fn train(
             };
             // Fold 0 walks down the penalties; later folds start where the previous
             // fold ended at the same penalty (closer than the next penalty's solution).
-            let warm = previous_fold[li].as_ref().or(previous_lambda.as_ref());
+            let warm = previous_fold[li]
+                .as_ref()
+                .or(previous_lambda.as_ref())
+                .map(Fit::warm);
             // ‖θ − θ*‖ ≤ ‖∇L‖/λ (the loss is λ-strongly convex in W): a gradient
             // tolerance of 1 % of λ keeps every fit of the search as close to its optimum,
             // so a weak penalty is not scored on a fit stopped early.
@@ -664,7 +674,7 @@ pub fn train(
     let fit = prepared.fit(
         d,
         lambda,
-        previous_fold[best].as_ref(),
+        previous_fold[best].as_ref().map(Fit::warm),
         params.optimiser,
         &hook,
     )?;

@@ -5,7 +5,7 @@
 use bundle::{Orientation, Rail};
 use serde::{Deserialize, Serialize};
 use weran::FieldError;
-use weran::scenario::{BandSpec, ContactModelKind};
+use weran::scenario::{BandSpec, ContactModelKind, RunLimits, Scenario, WheelsetSpec};
 
 use crate::SynthError;
 
@@ -57,8 +57,15 @@ pub struct Campaign {
     pub random_squats: Option<RandomSquats>,
     /// Insulated rail joints (in both rails).
     pub joints: Vec<JointPlacement>,
+    /// Insulated rail joints placed at random (seeded), each in both rails.
+    pub random_joints: Option<RandomJoints>,
     /// Welds.
     pub welds: Vec<WeldPlacement>,
+    /// Welds placed at random (seeded).
+    pub random_welds: Option<RandomWelds>,
+    /// The wheelset under every axle (a WERAN scenario's `wheelset`: the SMW-like table by
+    /// default, or a mode table of its own).
+    pub wheelset: WheelsetSpec,
     /// Simple straight line geometry for `lat`/`lon`; `null` = no coordinates.
     pub geometry: Option<GeometrySpec>,
     /// The runs, in date order (squats grow from one to the next).
@@ -88,7 +95,10 @@ impl Default for Campaign {
             squats: Vec::new(),
             random_squats: None,
             joints: Vec::new(),
+            random_joints: None,
             welds: Vec::new(),
+            random_welds: None,
+            wheelset: WheelsetSpec::default(),
             geometry: None,
             runs: vec![RunSpec::default()],
         }
@@ -247,6 +257,73 @@ impl Default for RandomSquats {
             width_ratio: [0.6, 1.0],
             depth_growth_mm_per_run: [0.0, 0.05],
             min_spacing_m: 5.0,
+        }
+    }
+}
+
+/// Insulated joints scattered at random along the section (each in both rails), with
+/// their geometry drawn uniformly from the ranges.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RandomJoints {
+    /// How many.
+    pub count: usize,
+    /// Gap width range, mm.
+    pub gap_mm: [f64; 2],
+    /// Dip angle range of each rail end, mrad.
+    pub dip_angle_mrad: [f64; 2],
+    /// Dip length range on each side, m.
+    pub dip_length_m: [f64; 2],
+    /// Smallest distance to any other defect on either rail, m.
+    pub min_spacing_m: f64,
+}
+
+impl Default for RandomJoints {
+    fn default() -> Self {
+        Self {
+            count: 4,
+            gap_mm: [4.0, 8.0],
+            dip_angle_mrad: [1.0, 3.0],
+            dip_length_m: [0.2, 0.3],
+            min_spacing_m: 25.0,
+        }
+    }
+}
+
+/// Welds scattered at random along the section and over the rails: a crown (the harder
+/// weld metal standing proud) or a dip (the softer heat-affected zone worn down), a
+/// raised cosine in either case.
+///
+/// A dip shorter than about 100 mm along the running band is a squat's signature: a
+/// point contact on the wheel's path cannot tell the two apart, so by default dips are
+/// drawn longer than that and crowns, which the sign of the response tells apart, from
+/// 20 mm.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RandomWelds {
+    /// How many.
+    pub count: usize,
+    /// Fraction of the welds that are dips (the rest are crowns).
+    pub dip_fraction: f64,
+    /// Height range of a crown, and depth range of a dip, mm.
+    pub height_mm: [f64; 2],
+    /// Length range of a crown, mm.
+    pub crown_length_mm: [f64; 2],
+    /// Length range of a dip, mm.
+    pub dip_length_mm: [f64; 2],
+    /// Smallest distance to any other defect on the rail, m.
+    pub min_spacing_m: f64,
+}
+
+impl Default for RandomWelds {
+    fn default() -> Self {
+        Self {
+            count: 8,
+            dip_fraction: 0.5,
+            height_mm: [0.1, 0.4],
+            crown_length_mm: [20.0, 300.0],
+            dip_length_mm: [100.0, 400.0],
+            min_spacing_m: 25.0,
         }
     }
 }
@@ -687,6 +764,59 @@ impl Campaign {
             }
             c.range(format!("{p}.length_mm"), w.length_mm, 5.0, 500.0);
         }
+        let fits = |c: &mut Checker, path: &str, count: usize, spacing_m: f64, rails: f64| {
+            if count > 10_000 {
+                c.push(
+                    format!("{path}.count"),
+                    format!("{count} is more than 10000"),
+                );
+            } else if length_ok
+                && spacing_m.is_finite()
+                && spacing_m > 0.0
+                && count as f64 * spacing_m > rails * self.length_m
+            {
+                c.push(
+                    format!("{path}.count"),
+                    format!(
+                        "{count} defects {spacing_m} m apart do not fit in {} m of rail",
+                        rails * self.length_m
+                    ),
+                );
+            }
+        };
+        if let Some(rj) = &self.random_joints {
+            fits(&mut c, "random_joints", rj.count, rj.min_spacing_m, 1.0);
+            c.pair("random_joints.gap_mm", rj.gap_mm, 0.0, 20.0);
+            c.pair("random_joints.dip_angle_mrad", rj.dip_angle_mrad, 0.0, 20.0);
+            c.pair("random_joints.dip_length_m", rj.dip_length_m, 0.01, 1.0);
+            c.range("random_joints.min_spacing_m", rj.min_spacing_m, 2.0, 1e4);
+        }
+        if let Some(rw) = &self.random_welds {
+            fits(&mut c, "random_welds", rw.count, rw.min_spacing_m, 2.0);
+            c.range("random_welds.dip_fraction", rw.dip_fraction, 0.0, 1.0);
+            c.pair("random_welds.height_mm", rw.height_mm, 0.01, 2.0);
+            c.pair(
+                "random_welds.crown_length_mm",
+                rw.crown_length_mm,
+                5.0,
+                500.0,
+            );
+            c.pair("random_welds.dip_length_mm", rw.dip_length_mm, 5.0, 500.0);
+            c.range("random_welds.min_spacing_m", rw.min_spacing_m, 2.0, 1e4);
+        }
+        // The wheelset as WERAN checks it, its fields named as in the campaign.
+        let probe = Scenario {
+            wheelset: self.wheelset.clone(),
+            ..Scenario::default()
+        };
+        if let Err(weran::ScenarioError::Invalid(errors)) = probe.validate(&RunLimits::default()) {
+            for e in errors
+                .into_iter()
+                .filter(|e| e.path.starts_with("wheelset"))
+            {
+                c.push(e.path, e.message);
+            }
+        }
         if let Some(g) = &self.geometry {
             c.range("geometry.start_lat_deg", g.start_lat_deg, -85.0, 85.0);
             c.range("geometry.start_lon_deg", g.start_lon_deg, -180.0, 180.0);
@@ -789,6 +919,16 @@ mod tests {
             position_m: 5000.0,
             ..WeldPlacement::default()
         });
+        c.random_joints = Some(RandomJoints {
+            dip_angle_mrad: [3.0, 1.0],
+            ..RandomJoints::default()
+        });
+        c.random_welds = Some(RandomWelds {
+            dip_fraction: 1.5,
+            crown_length_mm: [20.0, 900.0],
+            ..RandomWelds::default()
+        });
+        c.wheelset.model = weran::scenario::WheelsetModel::Table;
         let Err(SynthError::Invalid(errors)) = c.validate() else {
             panic!("accepted a bad campaign");
         };
@@ -799,16 +939,29 @@ mod tests {
             "recorder.noise_rms_m_per_s2",
             "squats[0].depth_mm",
             "track_sections[1].start_m",
+            "random_joints.dip_angle_mrad",
+            "random_welds.dip_fraction",
+            "random_welds.crown_length_mm[1]",
+            "wheelset.table",
         ] {
             assert!(paths.contains(&p), "{p} not named in {paths:?}");
         }
-        // With a valid length, a weld beyond it is named.
+        // With a valid length, a weld beyond it is named, and random defects that
+        // cannot fit.
         c.length_m = 1000.0;
+        c.random_joints = Some(RandomJoints {
+            count: 41,
+            ..RandomJoints::default()
+        });
         let Err(SynthError::Invalid(errors)) = c.validate() else {
             panic!("accepted a bad campaign");
         };
         let paths: Vec<&str> = errors.iter().map(|e| e.path.as_str()).collect();
-        for p in ["welds[0].position_m", "runs[0].cruise_speed_kmh"] {
+        for p in [
+            "welds[0].position_m",
+            "runs[0].cruise_speed_kmh",
+            "random_joints.count",
+        ] {
             assert!(paths.contains(&p), "{p} not named in {paths:?}");
         }
     }

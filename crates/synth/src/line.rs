@@ -204,7 +204,7 @@ impl Line {
                 Some(&env),
             )
         });
-        let radius = weran::scenario::WheelsetSpec::default().radius_m;
+        let radius = c.wheelset.radius_m;
         let contact_semi_axis_m = contact_semi_axis_m(c.static_load_kn)?;
         let contact_roughness =
             [0, 1].map(|r: usize| contact_filter(&roughness[r], contact_semi_axis_m));
@@ -312,63 +312,239 @@ fn place_defects(c: &Campaign) -> Result<Vec<Defect>, SynthError> {
             length_growth_m: 0.0,
         });
     }
+    // Random defects: joints first (they cut both rails), then welds, then squats, each
+    // from its own seeded stream, so adding one kind leaves the others' draws alone.
+    if let Some(rj) = &c.random_joints {
+        place_random(
+            &mut out,
+            c,
+            "random_joints",
+            rj.count,
+            rj.min_spacing_m,
+            |rng, pos, n| {
+                let (gap, angle, dip) = (
+                    uniform(rng, rj.gap_mm) * 1e-3,
+                    uniform(rng, rj.dip_angle_mrad) * 1e-3,
+                    uniform(rng, rj.dip_length_m),
+                );
+                [(Rail::Left, "L"), (Rail::Right, "R")]
+                    .map(|(rail, suffix)| Defect {
+                        id: format!("RJ{n:03}{suffix}"),
+                        position_m: pos,
+                        rail,
+                        shape: Shape::Joint {
+                            gap_m: gap,
+                            dip_angle_rad: angle,
+                            dip_length_m: dip,
+                        },
+                        depth_growth_m: 0.0,
+                        length_growth_m: 0.0,
+                    })
+                    .to_vec()
+            },
+        )?;
+    }
+    if let Some(rw) = &c.random_welds {
+        place_random(
+            &mut out,
+            c,
+            "random_welds",
+            rw.count,
+            rw.min_spacing_m,
+            |rng, pos, n| {
+                let rail = random_rail(rng);
+                let dip = rng.random_bool(rw.dip_fraction);
+                let height = uniform(rng, rw.height_mm) * 1e-3;
+                let length = if dip {
+                    uniform(rng, rw.dip_length_mm)
+                } else {
+                    uniform(rng, rw.crown_length_mm)
+                } * 1e-3;
+                vec![Defect {
+                    id: format!("RW{n:03}"),
+                    position_m: pos,
+                    rail,
+                    shape: Shape::Weld {
+                        height_m: if dip { -height } else { height },
+                        length_m: length,
+                    },
+                    depth_growth_m: 0.0,
+                    length_growth_m: 0.0,
+                }]
+            },
+        )?;
+    }
     if let Some(rq) = &c.random_squats {
-        let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(c.seed, "random-squats", 0));
-        let mut placed = 0;
-        let mut tries = 0;
-        let uniform = |rng: &mut ChaCha8Rng, r: [f64; 2]| {
-            if r[1] > r[0] {
-                rng.random_range(r[0]..=r[1])
-            } else {
-                r[0]
-            }
-        };
-        // Kept clear of the section ends by one spacing, and of other defects on the rail.
-        while placed < rq.count && tries < 100 * rq.count + 100 {
-            tries += 1;
-            let pos = rng.random_range(
-                rq.min_spacing_m..=(c.length_m - rq.min_spacing_m).max(rq.min_spacing_m),
-            );
-            let rail = if rng.random_bool(0.5) {
-                Rail::Left
-            } else {
-                Rail::Right
-            };
-            let depth = uniform(&mut rng, rq.depth_mm) * 1e-3;
-            let length = uniform(&mut rng, rq.length_mm) * 1e-3;
-            let width = (length * uniform(&mut rng, rq.width_ratio)).clamp(5e-3, 80e-3);
-            let growth = uniform(&mut rng, rq.depth_growth_mm_per_run) * 1e-3;
-            if out
-                .iter()
-                .any(|d| d.rail == rail && (d.position_m - pos).abs() < rq.min_spacing_m)
-            {
-                continue;
-            }
-            placed += 1;
-            out.push(Defect {
-                id: format!("R{placed:03}"),
-                position_m: pos,
-                rail,
-                shape: Shape::Squat {
-                    depth_m: depth,
-                    length_m: length,
-                    width_m: width,
-                    lateral_m: 0.0,
-                },
-                depth_growth_m: growth,
-                length_growth_m: 0.0,
-            });
-        }
-        if placed < rq.count {
-            return Err(SynthError::Invalid(vec![crate::FieldError {
-                path: "random_squats.count".into(),
-                message: format!(
-                    "only {placed} of {} squats fit {} m apart between the other defects",
-                    rq.count, rq.min_spacing_m
-                ),
-            }]));
-        }
+        place_random(
+            &mut out,
+            c,
+            "random_squats",
+            rq.count,
+            rq.min_spacing_m,
+            |rng, pos, n| {
+                let rail = random_rail(rng);
+                let depth = uniform(rng, rq.depth_mm) * 1e-3;
+                let length = uniform(rng, rq.length_mm) * 1e-3;
+                let width = (length * uniform(rng, rq.width_ratio)).clamp(5e-3, 80e-3);
+                let growth = uniform(rng, rq.depth_growth_mm_per_run) * 1e-3;
+                vec![Defect {
+                    id: format!("R{n:03}"),
+                    position_m: pos,
+                    rail,
+                    shape: Shape::Squat {
+                        depth_m: depth,
+                        length_m: length,
+                        width_m: width,
+                        lateral_m: 0.0,
+                    },
+                    depth_growth_m: growth,
+                    length_growth_m: 0.0,
+                }]
+            },
+        )?;
     }
     out.sort_by(|a, b| a.position_m.total_cmp(&b.position_m).then(a.id.cmp(&b.id)));
     Ok(out)
+}
+
+/// A draw from `[r[0], r[1]]` (`r[0]` when the range is empty).
+fn uniform(rng: &mut ChaCha8Rng, r: [f64; 2]) -> f64 {
+    if r[1] > r[0] {
+        rng.random_range(r[0]..=r[1])
+    } else {
+        r[0]
+    }
+}
+
+fn random_rail(rng: &mut ChaCha8Rng) -> Rail {
+    if rng.random_bool(0.5) {
+        Rail::Left
+    } else {
+        Rail::Right
+    }
+}
+
+/// Places `count` defects made by `make(rng, position, number)` at uniform random
+/// positions, kept clear of the section ends by one spacing and of the defects already
+/// in `out` on the same rails by `min_spacing_m`. The draws come from the stream named
+/// after `path` (`random_welds` → `random-welds`); `path.count` is named when they do
+/// not fit in `100·count + 100` draws.
+fn place_random(
+    out: &mut Vec<Defect>,
+    c: &Campaign,
+    path: &str,
+    count: usize,
+    min_spacing_m: f64,
+    mut make: impl FnMut(&mut ChaCha8Rng, f64, usize) -> Vec<Defect>,
+) -> Result<(), SynthError> {
+    let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(c.seed, &path.replace('_', "-"), 0));
+    let mut placed = 0;
+    let mut tries = 0;
+    while placed < count && tries < 100 * count + 100 {
+        tries += 1;
+        let pos = rng.random_range(min_spacing_m..=(c.length_m - min_spacing_m).max(min_spacing_m));
+        let candidate = make(&mut rng, pos, placed + 1);
+        let clear = candidate.iter().all(|d| {
+            !out.iter()
+                .any(|o| o.rail == d.rail && (o.position_m - pos).abs() < min_spacing_m)
+        });
+        if clear {
+            placed += 1;
+            out.extend(candidate);
+        }
+    }
+    if placed < count {
+        return Err(SynthError::Invalid(vec![crate::FieldError {
+            path: format!("{path}.count"),
+            message: format!(
+                "only {placed} of {count} {} fit {min_spacing_m} m apart between the other defects",
+                path.trim_start_matches("random_")
+            ),
+        }]));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::campaign::{RandomJoints, RandomSquats, RandomWelds};
+
+    /// Property: random defects come in the numbers asked, inside their ranges, a joint
+    /// in both rails at one place, every pair on a rail at least its spacing apart, and
+    /// the same draws from the same seed.
+    #[test]
+    fn random_defects_keep_their_ranges_and_spacing() {
+        let c = Campaign {
+            length_m: 2000.0,
+            random_joints: Some(RandomJoints {
+                count: 6,
+                ..RandomJoints::default()
+            }),
+            random_welds: Some(RandomWelds {
+                count: 20,
+                ..RandomWelds::default()
+            }),
+            random_squats: Some(RandomSquats {
+                count: 30,
+                min_spacing_m: 20.0,
+                ..RandomSquats::default()
+            }),
+            ..Campaign::default()
+        };
+        c.validate().expect("valid");
+        let d = place_defects(&c).expect("placed");
+        assert_eq!(d, place_defects(&c).expect("placed"), "not reproducible");
+        let rj = c.random_joints.as_ref().expect("joints");
+        let rw = c.random_welds.as_ref().expect("welds");
+        let inside = |v: f64, r: [f64; 2]| v >= r[0] - 1e-12 && v <= r[1] + 1e-12;
+        let (mut joints, mut welds, mut squats, mut dips) = (0, 0, 0, 0);
+        for x in &d {
+            match x.shape {
+                Shape::Joint {
+                    gap_m,
+                    dip_angle_rad,
+                    dip_length_m,
+                } => {
+                    joints += 1;
+                    assert!(inside(gap_m * 1e3, rj.gap_mm));
+                    assert!(inside(dip_angle_rad * 1e3, rj.dip_angle_mrad));
+                    assert!(inside(dip_length_m, rj.dip_length_m));
+                    let other = d
+                        .iter()
+                        .filter(|o| (o.position_m - x.position_m).abs() < 1e-12 && o.rail != x.rail)
+                        .count();
+                    assert_eq!(other, 1, "joint {} not in both rails", x.id);
+                }
+                Shape::Weld { height_m, length_m } => {
+                    welds += 1;
+                    assert!(inside(height_m.abs() * 1e3, rw.height_mm));
+                    let lengths = if height_m < 0.0 {
+                        dips += 1;
+                        rw.dip_length_mm
+                    } else {
+                        rw.crown_length_mm
+                    };
+                    assert!(inside(length_m * 1e3, lengths), "{}", x.id);
+                }
+                Shape::Squat { .. } => squats += 1,
+            }
+        }
+        assert_eq!((joints, welds, squats), (12, 20, 30));
+        assert!(
+            (3..=17).contains(&dips),
+            "{dips} dips of 20 at a fraction of 0.5"
+        );
+        for (i, a) in d.iter().enumerate() {
+            for b in &d[i + 1..] {
+                let gap = (a.position_m - b.position_m).abs();
+                assert!(
+                    a.rail != b.rail || gap >= 20.0,
+                    "{} and {} {gap:.1} m apart",
+                    a.id,
+                    b.id
+                );
+            }
+        }
+    }
 }

@@ -18,7 +18,7 @@ use crate::line::{Line, Shape, gauss, rail_index};
 use crate::linear::LinearResponse;
 use crate::motion::{Motion, position_csv};
 use crate::windows::{
-    Placed, Window, blend, frame, plan_windows, simulate_window, window_scenario,
+    Placed, Vehicle, Window, blend, frame, plan_windows, simulate_window, window_scenario,
 };
 use crate::{GreenSource, SynthError, stream_seed};
 
@@ -251,8 +251,7 @@ pub fn generate_run(
                 return Err(SynthError::Cancelled);
             }
             let fr = frame(line, &motion, w, k, fs);
-            let mut sc =
-                window_scenario(line, w, c.static_load_kn, c.contact, fr.x_out_m, fr.x_end_m)?;
+            let mut sc = window_scenario(line, w, &Vehicle::of(c), fr.x_out_m, fr.x_end_m)?;
             let g = &green[&(w.section, w.speed_kmh.to_bits())];
             simulate_window(line, &motion, w, &fr, &mut sc, g, k, cancel)
         })
@@ -342,7 +341,7 @@ fn track_scenario(
         section: s,
         speed_kmh,
     };
-    window_scenario(line, &probe, c.static_load_kn, c.contact, -0.6, 0.9)
+    window_scenario(line, &probe, &Vehicle::of(c), -0.6, 0.9)
 }
 
 /// Smooth step from 0 at `u = −1` to 1 at `u = 1`.

@@ -13,7 +13,9 @@
 use std::ops::ControlFlow;
 
 use weran::GreenFunctions;
-use weran::scenario::{ContactModelKind, RunLimits, Scenario, SurfaceSpec, ValidScenario};
+use weran::scenario::{
+    ContactModelKind, RunLimits, Scenario, SurfaceSpec, ValidScenario, WheelsetSpec,
+};
 use weran::surface::{InsulatedJoint, MeasuredLines, Squat, Surface, Weld};
 
 use crate::SynthError;
@@ -90,25 +92,51 @@ pub fn plan_windows(
     out
 }
 
-/// The WERAN scenario of a window (surface set separately): the campaign's load and
-/// contact, the section's track, the class speed; the run covers `[x_out, x_end]`.
+/// Longest wheel flight a passage may have, ms.
+const MAX_FLIGHT_MS: f64 = 30.0;
+
+/// What a window takes from the campaign's vehicle.
+#[derive(Debug, Clone)]
+pub struct Vehicle {
+    /// Static wheel load, kN.
+    pub static_load_kn: f64,
+    /// Contact model of the passages.
+    pub contact: ContactModelKind,
+    /// The wheelset.
+    pub wheelset: WheelsetSpec,
+}
+
+impl Vehicle {
+    /// The campaign's.
+    pub fn of(c: &crate::campaign::Campaign) -> Self {
+        Self {
+            static_load_kn: c.static_load_kn,
+            contact: c.contact,
+            wheelset: c.wheelset.clone(),
+        }
+    }
+}
+
+/// The WERAN scenario of a window (surface set separately): the campaign's load,
+/// contact and wheelset, the section's track, the class speed; the run covers
+/// `[x_out, x_end]`.
 pub fn window_scenario(
     line: &Line,
     w: &Window,
-    static_load_kn: f64,
-    contact: ContactModelKind,
+    vehicle: &Vehicle,
     x_out_m: f64,
     x_end_m: f64,
 ) -> Result<ValidScenario, SynthError> {
     let t = &line.sections[w.section].track;
     let mut sc = Scenario {
         speed_kmh: w.speed_kmh,
-        static_load_kn,
+        static_load_kn: vehicle.static_load_kn,
+        wheelset: vehicle.wheelset.clone(),
         ..Scenario::default()
     };
     sc.track.pad_stiffness_mn_per_m = t.pad_stiffness_n_per_m / 1e6;
     sc.track.sleeper_spacing_m = t.sleeper_spacing_m;
-    sc.contact.model = contact;
+    sc.contact.model = vehicle.contact;
     sc.surface = SurfaceSpec {
         squats: Vec::new(),
         ..SurfaceSpec::default()
@@ -116,6 +144,9 @@ pub fn window_scenario(
     sc.run.start_m = x_out_m;
     sc.run.end_m = x_end_m;
     sc.run.run_in_m = RUN_IN_M;
+    // A wheel can fly over a dipped joint at speed (a 3 mrad dip at 124 km/h: 5 ms);
+    // the solver models the flight, and a campaign is not a place to refuse it.
+    sc.run.max_loss_of_contact_ms = MAX_FLIGHT_MS;
     sc.validate(&RunLimits::default())
         .map_err(|e| SynthError::Model(format!("window scenario: {e}")))
 }

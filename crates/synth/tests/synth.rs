@@ -517,6 +517,51 @@ fn the_3d_contact_can_be_selected_for_the_passages() {
     );
 }
 
+/// Property: the campaign's wheelset is the one under the axles. The shipped table named
+/// as a table of its own gives the same bytes as the default; the same table with its
+/// axle-box modes 15 % lower (another wheelset) changes the impacts' ABA.
+#[test]
+fn the_campaign_wheelset_is_the_one_simulated() {
+    use weran::scenario::WheelsetModel;
+    use weran::wheelset::ModeTable;
+    let mut c = impact_campaign();
+    c.length_m = 80.0;
+    c.squats.truncate(1);
+    c.joints.clear();
+    c.runs.truncate(1);
+    let base = generate(&c, 0);
+    let shipped: ModeTable =
+        serde_json::from_str(weran::wheelset::DEFAULT_TABLE_JSON).expect("shipped table");
+    c.wheelset.model = WheelsetModel::Table;
+    c.wheelset.table = Some(shipped.clone());
+    assert_eq!(
+        generate(&c, 0).channels,
+        base.channels,
+        "same table, other ABA"
+    );
+    let mut other = shipped;
+    for m in other.modes.iter_mut().filter(|m| m.frequency_hz < 2000.0) {
+        m.frequency_hz *= 0.85;
+    }
+    c.wheelset.table = Some(other);
+    let changed = generate(&c, 0);
+    validated(&changed);
+    let rms = |a: &[f32], b: &[f32]| {
+        (a.iter()
+            .zip(b)
+            .map(|(x, y)| f64::from(x - y).powi(2))
+            .sum::<f64>()
+            / a.len() as f64)
+            .sqrt()
+    };
+    let d = rms(&changed.channels[0], &base.channels[0]);
+    let level = rms(&base.channels[0], &vec![0.0; base.channels[0].len()]);
+    assert!(
+        d > 0.1 * level,
+        "another wheelset changed the ABA by {d} of {level} rms"
+    );
+}
+
 /// Amplitude of the `cos`/`sin` pair at wavenumber `k` in `z` sampled at `x`.
 fn amplitude_at(x: &[f64], z: &[f64], k: f64) -> f64 {
     let n = x.len() as f64;

@@ -27,6 +27,17 @@ pub struct Trip {
 }
 
 /// Every run of the campaign file at `path`.
+/// How many runs the campaign file at `path` has.
+// Each example compiles its own copy of this module.
+#[allow(dead_code)]
+pub fn runs_in(path: &str) -> usize {
+    let text = std::fs::read_to_string(path).expect("campaign file");
+    Campaign::from_json_str(&text)
+        .expect("valid campaign")
+        .runs
+        .len()
+}
+
 pub fn runs(path: &str) -> Vec<Trip> {
     let text = std::fs::read_to_string(path).expect("campaign file");
     let campaign = Campaign::from_json_str(&text).expect("valid campaign");

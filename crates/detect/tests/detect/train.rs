@@ -260,3 +260,87 @@ fn training_is_reproducible_and_caps_the_none_rows() {
     assert_eq!(a, b, "the same data and settings give the same model");
     assert_eq!(ra, rb);
 }
+
+/// Truth: a model fitted from zero (`fit_penalty`) on the rows without the defect, at
+/// the trained penalty, calls the defect's passages as leave-one-defect-out does. A
+/// mislabelled defect (copies of plain-track rows labelled squat) is found out: left
+/// out, it is called `none`.
+#[test]
+fn leave_one_defect_out_is_a_fit_without_the_defect() {
+    use detect::leave_out::leave_one_defect_out;
+    use detect::train::fit_penalty;
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let d = 10;
+    let sizes = [
+        (Class::None, 300),
+        (Class::Squat, 60),
+        (Class::InsulatedJoint, 40),
+        (Class::Weld, 40),
+    ];
+    let (mut x, mut y) = clusters(&mut rng, d, &sizes, 1.2);
+    // Four plain-track rows again, labelled squat: a defect that is not one.
+    let twins = x[..4 * d].to_vec();
+    x.extend(twins);
+    y.extend([Class::Squat; 4]);
+    let groups: Vec<u64> = (0..y.len() as u64).map(|i| i / 4).collect();
+    let mislabelled = groups[y.len() - 1];
+    let peaks = vec![90.0f32; y.len()];
+    let data = Dataset {
+        feature: feature(d),
+        features: &x,
+        labels: &y,
+        groups: &groups,
+        peaks_m_per_s2: &peaks,
+        none_channel_km: 30.0,
+    };
+    let params = TrainParams::default().validate().expect("valid");
+    let (model, _) = train(&data, &params, &|_| true).expect("trains");
+    // A squat, a joint, a weld and the mislabelled defect.
+    let chosen = [groups[300], groups[360], groups[400], mislabelled];
+    let held = leave_one_defect_out(&data, &params, &model, &chosen, &|_| true).expect("runs");
+    assert_eq!(held.len(), 4);
+    let mut work = Vec::new();
+    for h in &held {
+        let rows: Vec<usize> = (0..y.len()).filter(|&r| groups[r] == h.group).collect();
+        let keep: Vec<usize> = (0..y.len()).filter(|&r| groups[r] != h.group).collect();
+        let xs: Vec<f32> = keep
+            .iter()
+            .flat_map(|&r| x[r * d..(r + 1) * d].iter().copied())
+            .collect();
+        let ys: Vec<Class> = keep.iter().map(|&r| y[r]).collect();
+        let gs: Vec<u64> = keep.iter().map(|&r| groups[r]).collect();
+        let ps: Vec<f32> = keep.iter().map(|&r| peaks[r]).collect();
+        let reduced = Dataset {
+            features: &xs,
+            labels: &ys,
+            groups: &gs,
+            peaks_m_per_s2: &ps,
+            ..data
+        };
+        let optimiser = detect::lbfgs::LbfgsParams {
+            grad_tol: 1e-9,
+            max_iter: 5000,
+            ..detect::lbfgs::LbfgsParams::default()
+        };
+        let (mut reference, _) =
+            fit_penalty(&reduced, model.lambda, optimiser, &|_| true).expect("fits");
+        reference.threshold = model.threshold;
+        let mut called = [0usize; Class::COUNT];
+        for &r in &rows {
+            called[reference
+                .decide(&x[r * d..(r + 1) * d], &mut work)
+                .class
+                .index()] += 1;
+        }
+        assert_eq!(h.called, called, "group {}", h.group);
+        assert_eq!(h.class, y[rows[0]]);
+    }
+    let wrong = held.last().expect("four");
+    assert_eq!(
+        wrong.called[Class::None.index()],
+        4,
+        "the mislabelled defect left out: {wrong:?}"
+    );
+    let (hits, all) = held[0].hits();
+    assert_eq!((hits, all), (4, 4), "a clear squat left out: {:?}", held[0]);
+}
