@@ -55,12 +55,14 @@ fn main() {
         "out-of-fold confusion {:?}, false alarms {:.2} per channel-km; final fit {:?}",
         report.out_of_fold.counts, report.out_of_fold_false_alarms_per_channel_km, report.fit
     );
-    if std::env::var_os("LOO").is_some() {
+    // LOO=N: leave out every N-th defect of the first training campaign (1: all).
+    if let Some(every) = std::env::var("LOO").ok().and_then(|v| v.parse().ok()) {
         leave_one_out(
             &data,
             &train_params,
             &model,
             &train_trips[..first_campaign_runs],
+            every,
         );
     }
     let detector = Detector {
@@ -183,13 +185,15 @@ fn main() {
     }
 }
 
-/// Leave-one-defect-out over every defect of `trips` (the first training campaign's
-/// runs): each defect's passages called by a model trained without them.
+/// Leave-one-defect-out over every `every`-th defect of `trips` (the first training
+/// campaign's runs, defects in group order): each defect's passages called by a model
+/// trained without them.
 fn leave_one_out(
     data: &Dataset<'_>,
     params: &detect::train::ValidTrainParams,
     model: &detect::logistic::Model,
     trips: &[support::Trip],
+    every: usize,
 ) {
     let mut target = std::collections::BTreeMap::<u64, String>::new();
     for t in trips {
@@ -203,7 +207,7 @@ fn leave_one_out(
                 .or_insert(name);
         }
     }
-    let groups: Vec<u64> = target.keys().copied().collect();
+    let groups: Vec<u64> = target.keys().copied().step_by(every.max(1)).collect();
     let t = Instant::now();
     let held = detect::leave_out::leave_one_defect_out(data, params, model, &groups, &|done| {
         if done % 20 == 0 {
@@ -221,8 +225,9 @@ fn leave_one_out(
         e.2 += 1;
     }
     println!(
-        "== leave-one-defect-out: {} defects in {:.0} s (passages called their own class by a model trained without them)",
+        "== leave-one-defect-out: {} of {} defects (every {every}th) in {:.0} s (passages called their own class by a model trained without them)",
         held.len(),
+        target.len(),
         t.elapsed().as_secs_f64()
     );
     for (name, (hits, all, defects)) in by {
