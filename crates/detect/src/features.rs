@@ -31,6 +31,15 @@
 //!    ≈ 0–350 Hz, where the wheel's drop and rise show) centred on `t_c`, minus
 //!    their mean and divided by their rms: the waveform's sign and shape, free of its
 //!    scale (the level is in the dB values). They follow the 2 697 dB values.
+//! 7. **Relative to the background** (version 3): [`N_BACKGROUND`] more frames, as in
+//!    steps 1–4, centred 0.1 … 1.0 s before and after `t_c` (eight on each side, evenly
+//!    spaced, on the patch's sample grid), away from the impact; each bin's
+//!    median over them is the rolling background there, and it is subtracted from
+//!    that bin of every frame. The ABA is the wheelset's transfer times the excitation,
+//!    so in dB the transfer (its resonances, another wheelset's other ones) and the
+//!    speed's overall level cancel, leaving how far the impact rises above the
+//!    track's own noise in each band. A model trained on one wheelset then reads
+//!    another's patches alike. The shape values are unchanged.
 //!
 //! The same code computes the patches of recordings, of `synth` bundles and of
 //! WERAN outputs, so simulated and measured patches are comparable by
@@ -42,7 +51,7 @@ use signal::{DbScale, Detrend, Scaling, Stft, StftParams, StftScratch, Window};
 use crate::DetectError;
 
 /// Version of the definition above; a model records the one it was trained on.
-pub const FEATURE_VERSION: u32 = 2;
+pub const FEATURE_VERSION: u32 = 3;
 /// Patch rate `f_p`, Hz: a quarter of the seed's 1 mm grid at 80 km/h.
 pub const PATCH_RATE_HZ: f64 = (80.0 / 3.6) / 4e-3;
 /// Samples per frame (46.08 ms).
@@ -63,6 +72,11 @@ pub const N_FEATURES: usize = N_FRAMES * N_BINS + N_SHAPE;
 pub const FLOOR_DB: f64 = -120.0;
 /// Resampled span of one patch, samples of the patch rate.
 const SPAN: usize = (N_FRAMES - 1) * HOP + FRAME_LEN;
+/// Background frames of step 7, half before and half after the centre.
+pub const N_BACKGROUND: usize = 16;
+/// Nearest and farthest background frame centres from the patch centre, s.
+const BACKGROUND_NEAR_S: f64 = 0.1;
+const BACKGROUND_FAR_S: f64 = 1.0;
 /// Interpolation kernel: cut-off, half width and Kaiser β.
 const CUTOFF_HZ: f64 = PATCH_RATE_HZ / 2.0;
 const KERNEL_HALF_WIDTH_S: f64 = 2e-3;
@@ -106,12 +120,32 @@ impl FeatureDef {
     }
 }
 
-/// Half the patch's time span around its centre, s, including the kernel:
-/// a candidate needs this much signal on each side.
-pub fn half_span_s() -> f64 {
+/// Half the time span of the patch's own frames around its centre, s, including the
+/// kernel: [`PatchExtractor::levels`] needs this much signal on each side.
+pub fn levels_half_span_s() -> f64 {
     #[allow(clippy::cast_precision_loss)]
     let half = SPAN as f64 / 2.0 / PATCH_RATE_HZ;
     half + KERNEL_HALF_WIDTH_S
+}
+
+/// Half the patch's time span with its background frames, s, including the kernel:
+/// a candidate needs this much signal on each side for [`PatchExtractor::patch`].
+pub fn half_span_s() -> f64 {
+    #[allow(clippy::cast_precision_loss)]
+    let frame = FRAME_LEN as f64 / 2.0 / PATCH_RATE_HZ;
+    levels_half_span_s().max(background_offset_s(N_BACKGROUND - 1) + frame + KERNEL_HALF_WIDTH_S)
+}
+
+/// Centre of background frame `i` from the patch centre, s: `i < N/2` before it,
+/// nearest first, the others after it; on the patch's sample grid.
+pub fn background_offset_s(i: usize) -> f64 {
+    let per_side = N_BACKGROUND / 2;
+    let k = i % per_side;
+    #[allow(clippy::cast_precision_loss)]
+    let u = k as f64 / (per_side - 1) as f64;
+    let s = (BACKGROUND_NEAR_S + u * (BACKGROUND_FAR_S - BACKGROUND_NEAR_S)) * PATCH_RATE_HZ;
+    let sign = if i < per_side { -1.0 } else { 1.0 };
+    sign * s.round() / PATCH_RATE_HZ
 }
 
 /// Patch computer for one input sample rate: the kernel table and the STFT plan
@@ -141,6 +175,8 @@ pub struct PatchScratch {
     resampled: Vec<f32>,
     power: Vec<f32>,
     stft: StftScratch<f32>,
+    /// Background levels of step 7, bin-major (`N_BINS × N_BACKGROUND`).
+    background: Vec<f32>,
     /// Kernels by quantised phase ([`PHASE_STEPS`] per sample), each normalised to unit
     /// sum. Candidates sit on input samples, so every patch of a recording meets the
     /// same few phases (5 at 20 kHz) and the kernels are computed once.
@@ -236,6 +272,7 @@ impl PatchExtractor {
             resampled: vec![0.0; SPAN],
             power: vec![0.0; self.stft.n_bins()],
             stft: self.stft.make_scratch(),
+            background: vec![0.0; N_BINS * N_BACKGROUND],
             kernels: Vec::new(),
         }
     }
@@ -268,9 +305,59 @@ impl PatchExtractor {
     }
 
     /// The patch around `centre_s` (seconds after `x[0]`) into `out`
-    /// ([`N_FEATURES`] values). `x` must hold [`half_span_s`] of signal on each side
-    /// of the centre; samples in m/s², finite.
+    /// ([`N_FEATURES`] values): steps 1–7. `x` must hold [`half_span_s`] of signal on
+    /// each side of the centre; samples in m/s², finite.
     pub fn patch(
+        &self,
+        x: &[f32],
+        centre_s: f64,
+        out: &mut [f32],
+        scratch: &mut PatchScratch,
+    ) -> Result<(), DetectError> {
+        let (n_lo, n_hi) = self.samples_needed(x, centre_s, half_span_s())?;
+        if let Some(i) = x[n_lo..=n_hi].iter().position(|v| !v.is_finite()) {
+            return Err(DetectError::NonFiniteSample { index: n_lo + i });
+        }
+        self.levels(x, centre_s, out, scratch)?;
+        // 7. Each bin's median over the background frames, subtracted.
+        let PatchScratch {
+            resampled,
+            kernels,
+            power,
+            stft,
+            background,
+        } = scratch;
+        #[allow(clippy::cast_precision_loss)]
+        let frame_half_s = FRAME_LEN as f64 / 2.0 / PATCH_RATE_HZ;
+        for i in 0..N_BACKGROUND {
+            let frame = &mut resampled[..FRAME_LEN];
+            let first_s = centre_s + background_offset_s(i) - frame_half_s;
+            self.resample(x, first_s, frame, kernels);
+            self.stft
+                .frame_power(frame, power, stft)
+                .map_err(|e| DetectError::Signal(e.to_string()))?;
+            for (k, &p) in power.iter().take(N_BINS).enumerate() {
+                #[allow(clippy::cast_possible_truncation)]
+                {
+                    background[k * N_BACKGROUND + i] = self.db.to_db(f64::from(p)) as f32;
+                }
+            }
+        }
+        for k in 0..N_BINS {
+            let levels = &mut background[k * N_BACKGROUND..(k + 1) * N_BACKGROUND];
+            levels.sort_unstable_by(f32::total_cmp);
+            let median = 0.5 * (levels[N_BACKGROUND / 2 - 1] + levels[N_BACKGROUND / 2]);
+            for j in 0..N_FRAMES {
+                out[j * N_BINS + k] -= median;
+            }
+        }
+        Ok(())
+    }
+
+    /// Steps 1–6 alone around `centre_s`: the absolute dB levels (re 1 (m/s²)²/Hz) and
+    /// the signed shape, in the layout of [`PatchExtractor::patch`]. `x` must hold
+    /// [`levels_half_span_s`] of signal on each side of the centre.
+    pub fn levels(
         &self,
         x: &[f32],
         centre_s: f64,
@@ -284,42 +371,83 @@ impl PatchExtractor {
                 expected: N_FEATURES,
             });
         }
-        let fs = self.sample_rate_hz;
-        #[allow(clippy::cast_precision_loss)]
-        let half = SPAN as f64 / 2.0;
-        let first_s = centre_s - half / PATCH_RATE_HZ;
-        #[allow(clippy::cast_precision_loss)]
-        let last_s = centre_s + (SPAN as f64 - 1.0 - half) / PATCH_RATE_HZ;
-        #[allow(clippy::cast_precision_loss)]
-        let (lo_s, hi_s) = (
-            first_s - self.taps as f64 / fs,
-            last_s + self.taps as f64 / fs,
-        );
-        #[allow(clippy::cast_precision_loss)]
-        let len_s = x.len() as f64 / fs;
-        if !(centre_s.is_finite() && lo_s >= 0.0 && hi_s < len_s) {
-            return Err(DetectError::OutOfRange {
-                centre_s,
-                needed_s: half_span_s(),
-            });
-        }
-        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-        let (n_lo, n_hi) = (
-            (first_s * fs).floor() as usize + 1 - self.taps,
-            (last_s * fs).floor() as usize + self.taps,
-        );
+        let (n_lo, n_hi) = self.samples_needed(x, centre_s, levels_half_span_s())?;
         if let Some(i) = x[n_lo..=n_hi].iter().position(|v| !v.is_finite()) {
             return Err(DetectError::NonFiniteSample { index: n_lo + i });
         }
-        // 1. Band-limited resampling, normalised to unit DC gain at every output:
-        // input samples n0 + 1 − taps ..= n0 + taps around t_in = n0 + frac.
+        #[allow(clippy::cast_precision_loss)]
+        let first_s = centre_s - SPAN as f64 / 2.0 / PATCH_RATE_HZ;
         let PatchScratch {
             resampled,
             kernels,
             power,
             stft,
+            ..
         } = scratch;
-        for (m, y) in resampled.iter_mut().enumerate() {
+        // 1. Band-limited resampling.
+        self.resample(x, first_s, resampled, kernels);
+        // 2.–5. Frames, PSD, dB.
+        for j in 0..N_FRAMES {
+            let frame = &resampled[j * HOP..j * HOP + FRAME_LEN];
+            self.stft
+                .frame_power(frame, power, stft)
+                .map_err(|e| DetectError::Signal(e.to_string()))?;
+            for (o, &p) in out[j * N_BINS..(j + 1) * N_BINS]
+                .iter_mut()
+                .zip(power.iter())
+            {
+                #[allow(clippy::cast_possible_truncation)]
+                {
+                    *o = self.db.to_db(f64::from(p)) as f32;
+                }
+            }
+        }
+        signed_shape(resampled, &mut out[N_FRAMES * N_BINS..]);
+        Ok(())
+    }
+
+    /// The input samples `n_lo ..= n_hi` that ±`half_s` around `centre_s` (a half
+    /// span of [`half_span_s`]'s kind, whose 2 ms kernel allowance is replaced by this
+    /// rate's `taps + 1` samples) reads, or `OutOfRange` when `x` does not hold them.
+    fn samples_needed(
+        &self,
+        x: &[f32],
+        centre_s: f64,
+        half_s: f64,
+    ) -> Result<(usize, usize), DetectError> {
+        let fs = self.sample_rate_hz;
+        #[allow(clippy::cast_precision_loss)]
+        let len_s = x.len() as f64 / fs;
+        #[allow(clippy::cast_precision_loss)]
+        let reach_s = half_s - KERNEL_HALF_WIDTH_S + (self.taps + 1) as f64 / fs;
+        let (lo_s, hi_s) = (centre_s - reach_s, centre_s + reach_s);
+        if !(centre_s.is_finite() && lo_s >= 0.0 && hi_s < len_s) {
+            return Err(DetectError::OutOfRange {
+                centre_s,
+                needed_s: half_s,
+            });
+        }
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let n = (
+            (lo_s * fs).floor() as usize,
+            ((hi_s * fs).ceil() as usize).min(x.len() - 1),
+        );
+        Ok(n)
+    }
+
+    /// `out.len()` samples at the patch rate from `first_s` (seconds after `x[0]`), by
+    /// band-limited interpolation normalised to unit DC gain at every output: input
+    /// samples `n0 + 1 − taps ..= n0 + taps` around `t_in = n0 + frac`. The caller
+    /// has checked that `x` holds them.
+    fn resample(
+        &self,
+        x: &[f32],
+        first_s: f64,
+        out: &mut [f32],
+        kernels: &mut Vec<(u32, Vec<f64>)>,
+    ) {
+        let fs = self.sample_rate_hz;
+        for (m, y) in out.iter_mut().enumerate() {
             #[allow(clippy::cast_precision_loss)]
             let t_in = (first_s + m as f64 / PATCH_RATE_HZ) * fs;
             let base = t_in.floor();
@@ -347,24 +475,6 @@ impl PatchExtractor {
                 *y = value as f32;
             }
         }
-        // 2.–5. Frames, PSD, dB.
-        for j in 0..N_FRAMES {
-            let frame = &resampled[j * HOP..j * HOP + FRAME_LEN];
-            self.stft
-                .frame_power(frame, power, stft)
-                .map_err(|e| DetectError::Signal(e.to_string()))?;
-            for (o, &p) in out[j * N_BINS..(j + 1) * N_BINS]
-                .iter_mut()
-                .zip(power.iter())
-            {
-                #[allow(clippy::cast_possible_truncation)]
-                {
-                    *o = self.db.to_db(f64::from(p)) as f32;
-                }
-            }
-        }
-        signed_shape(resampled, &mut out[N_FRAMES * N_BINS..]);
-        Ok(())
     }
 }
 

@@ -4,23 +4,37 @@
 use detect::DetectError;
 use detect::features::{
     FRAME_LEN, N_BINS, N_FEATURES, N_FRAMES, N_SHAPE, PATCH_RATE_HZ, PatchExtractor, SHAPE_BLOCK,
-    bin_hz, frame_offset_s, half_span_s,
+    bin_hz, frame_offset_s, half_span_s, levels_half_span_s,
 };
 
 /// `x(t)` sampled at `fs` for `len_s` seconds.
-fn sampled(fs: f64, len_s: f64, x: impl Fn(f64) -> f64) -> Vec<f32> {
+fn sampled(fs: f64, len_s: f64, mut x: impl FnMut(f64) -> f64) -> Vec<f32> {
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
     let n = (len_s * fs) as usize;
     #[allow(clippy::cast_precision_loss, clippy::cast_possible_truncation)]
     (0..n).map(|i| x(i as f64 / fs) as f32).collect()
 }
 
+/// Steps 1–6: the absolute levels and the shape.
 fn patch_of(x: &[f32], fs: f64, centre_s: f64) -> Vec<f32> {
+    computed(x, fs, centre_s, false)
+}
+
+/// The whole patch, relative to its background (step 7).
+fn relative_patch_of(x: &[f32], fs: f64, centre_s: f64) -> Vec<f32> {
+    computed(x, fs, centre_s, true)
+}
+
+fn computed(x: &[f32], fs: f64, centre_s: f64, relative: bool) -> Vec<f32> {
     let ex = PatchExtractor::new(fs).expect("valid rate");
     let mut out = vec![0.0; N_FEATURES];
     let mut scratch = ex.make_scratch();
-    ex.patch(x, centre_s, &mut out, &mut scratch)
-        .expect("in range");
+    if relative {
+        ex.patch(x, centre_s, &mut out, &mut scratch)
+    } else {
+        ex.levels(x, centre_s, &mut out, &mut scratch)
+    }
+    .expect("in range");
     out
 }
 
@@ -115,25 +129,44 @@ fn a_burst_lands_in_the_frame_that_covers_its_time() {
 #[test]
 fn a_patch_needs_its_span_and_finite_samples() {
     let fs = 20_000.0;
-    let x = sampled(fs, 0.4, |t| t.sin());
+    let x = sampled(fs, 2.4, |t| t.sin());
     let ex = PatchExtractor::new(fs).expect("valid");
     let mut out = vec![0.0; N_FEATURES];
     let mut s = ex.make_scratch();
-    let edge = half_span_s();
-    assert!(ex.patch(&x, edge + 1e-3, &mut out, &mut s).is_ok());
-    assert!(matches!(
-        ex.patch(&x, edge - 1e-3, &mut out, &mut s),
-        Err(DetectError::OutOfRange { .. })
-    ));
-    assert!(matches!(
-        ex.patch(&x, 0.4 - edge + 1e-3, &mut out, &mut s),
-        Err(DetectError::OutOfRange { .. })
-    ));
+    // The whole patch reaches its farthest background frame; its levels alone do not.
+    for (edge, len, whole) in [
+        (half_span_s(), 2.4, true),
+        (levels_half_span_s(), 2.4, false),
+    ] {
+        let call = |ex: &PatchExtractor, x: &[f32], c: f64, out: &mut [f32], s: &mut _| {
+            if whole {
+                ex.patch(x, c, out, s)
+            } else {
+                ex.levels(x, c, out, s)
+            }
+        };
+        assert!(call(&ex, &x, edge + 1e-3, &mut out, &mut s).is_ok());
+        assert!(matches!(
+            call(&ex, &x, edge - 1e-3, &mut out, &mut s),
+            Err(DetectError::OutOfRange { .. })
+        ));
+        assert!(matches!(
+            call(&ex, &x, len - edge + 1e-3, &mut out, &mut s),
+            Err(DetectError::OutOfRange { .. })
+        ));
+    }
+    assert!(half_span_s() > 1.0 && levels_half_span_s() < 0.06);
+    // A bad sample in a background frame's reach is found by the whole patch.
     let mut bad = x.clone();
-    bad[4000] = f32::INFINITY;
+    bad[20_000 + 18_000] = f32::INFINITY;
     assert_eq!(
-        ex.patch(&bad, 0.2, &mut out, &mut s),
-        Err(DetectError::NonFiniteSample { index: 4000 })
+        ex.patch(&bad, 1.2, &mut out, &mut s),
+        Err(DetectError::NonFiniteSample { index: 38_000 })
+    );
+    bad[24_000] = f32::NAN;
+    assert_eq!(
+        ex.levels(&bad, 1.2, &mut out, &mut s),
+        Err(DetectError::NonFiniteSample { index: 24_000 })
     );
     assert!(matches!(
         PatchExtractor::new(4000.0),
@@ -142,6 +175,116 @@ fn a_patch_needs_its_span_and_finite_samples() {
             ..
         })
     ));
+}
+
+/// Broadband rolling noise (a fixed pseudo-random sequence) plus an 800 Hz impact
+/// ring at `centre_s`, sampled at `fs`.
+fn noise_and_impact(fs: f64, len_s: f64, centre_s: f64) -> Vec<f32> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    sampled(fs, len_s, |t| {
+        let u = (t - centre_s) / 0.003;
+        let ring = if u > 0.0 {
+            200.0 * u * (-u).exp() * (2.0 * std::f64::consts::PI * 800.0 * t).sin()
+        } else {
+            0.0
+        };
+        ring + 3.0 * (rng.random_range(-1.0..1.0f64) + rng.random_range(-1.0..1.0f64))
+    })
+}
+
+/// Property (step 7): the patch is the levels minus each bin's median over the
+/// background frames, computed here from `levels` at the frames' centres; so a
+/// stationary signal reads about 0 dB, a gain (4×, +12 dB) changes nothing, and a
+/// linear filter common to impact and background (another wheelset's transfer, here a
+/// 500 Hz resonance) divides out where the signal is above the window's leakage.
+#[test]
+fn the_patch_is_relative_to_its_own_background() {
+    use detect::features::{N_BACKGROUND, background_offset_s};
+    let (fs, centre) = (20_000.0, 1.2);
+    let x = noise_and_impact(fs, 2.4, centre);
+    let rel = relative_patch_of(&x, fs, centre);
+    let abs = patch_of(&x, fs, centre);
+    // The background from the levels of frame 14 (the centre frame) of patches
+    // centred on each background frame.
+    for k in [5usize, 37, 80] {
+        let mut bg: Vec<f32> = (0..N_BACKGROUND)
+            .map(|i| patch_of(&x, fs, centre + background_offset_s(i))[14 * N_BINS + k])
+            .collect();
+        bg.sort_by(f32::total_cmp);
+        let median = 0.5 * (bg[N_BACKGROUND / 2 - 1] + bg[N_BACKGROUND / 2]);
+        for j in [0usize, 14, 28] {
+            let want = abs[j * N_BINS + k] - median;
+            let got = rel[j * N_BINS + k];
+            assert!(
+                (got - want).abs() < 1e-3,
+                "bin {k} frame {j}: {got} vs {want}"
+            );
+        }
+    }
+    // The impact rises above the background in its band; the edges of the patch,
+    // noise alone, read about 0 dB on average.
+    let k = 37; // 803 Hz
+    assert!(rel[14 * N_BINS + k] > 15.0, "{}", rel[14 * N_BINS + k]);
+    #[allow(clippy::cast_precision_loss)]
+    let edge_mean = (0..N_BINS).map(|k| f64::from(rel[k])).sum::<f64>() / N_BINS as f64;
+    assert!(
+        edge_mean.abs() < 2.0,
+        "noise frame reads {edge_mean} dB on average"
+    );
+    // A gain: the same patch.
+    let loud: Vec<f32> = x.iter().map(|v| 4.0 * v).collect();
+    let rel_loud = relative_patch_of(&loud, fs, centre);
+    let worst = rel
+        .iter()
+        .zip(&rel_loud)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-3, "a gain changed the patch by {worst} dB");
+    // A resonance at 500 Hz (ζ = 0.05, impulse response ~6 ms, short against a frame):
+    // y'' + 2ζω y' + ω² y = ω² x, by the bilinear transform.
+    let (w, zeta) = (2.0 * std::f64::consts::PI * 500.0, 0.05);
+    let c = 2.0 * fs;
+    let (a0, a1, a2) = (
+        c * c + 2.0 * zeta * w * c + w * w,
+        2.0 * w * w - 2.0 * c * c,
+        c * c - 2.0 * zeta * w * c + w * w,
+    );
+    let (b0, b1, b2) = (w * w, 2.0 * w * w, w * w);
+    let mut y = vec![0.0f32; x.len()];
+    let (mut x1, mut x2, mut y1, mut y2) = (0.0f64, 0.0, 0.0, 0.0);
+    for (o, &v) in y.iter_mut().zip(&x) {
+        let v = f64::from(v);
+        let out = (b0 * v + b1 * x1 + b2 * x2 - a1 * y1 - a2 * y2) / a0;
+        (x2, x1, y2, y1) = (x1, v, y1, out);
+        #[allow(clippy::cast_possible_truncation)]
+        {
+            *o = out as f32;
+        }
+    }
+    let abs_y = patch_of(&y, fs, centre);
+    let rel_y = relative_patch_of(&y, fs, centre);
+    // The absolute levels change by the resonance's gain (up to 20 dB); the relative
+    // ones, in the centre frames where the impact is, by little.
+    let (mut abs_change, mut rel_change, mut n) = (0.0f64, 0.0f64, 0usize);
+    for j in 12..=16 {
+        for k in 2..N_BINS {
+            let i = j * N_BINS + k;
+            abs_change += f64::from((abs_y[i] - abs[i]).abs());
+            rel_change += f64::from((rel_y[i] - rel[i]).abs());
+            n += 1;
+        }
+    }
+    #[allow(clippy::cast_precision_loss)]
+    let (abs_change, rel_change) = (abs_change / n as f64, rel_change / n as f64);
+    assert!(
+        abs_change > 4.0,
+        "the filter changed the levels by {abs_change} dB only"
+    );
+    assert!(
+        rel_change < 0.25 * abs_change && rel_change < 1.5,
+        "relative patch changed by {rel_change} dB (levels by {abs_change} dB)"
+    );
 }
 
 #[test]
