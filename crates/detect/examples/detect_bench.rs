@@ -78,9 +78,20 @@ fn main() {
     for _ in 0..repeat {
         run();
     }
-    let t = Instant::now();
-    let found = run();
-    let wall = t.elapsed().as_secs_f64();
+    // RUNS=k times the detection k times and reports the median (a noisy host).
+    let runs: usize = std::env::var("RUNS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1);
+    let mut walls = Vec::new();
+    let mut found = Vec::new();
+    for _ in 0..runs.max(1) {
+        let t = Instant::now();
+        found = run();
+        walls.push(t.elapsed().as_secs_f64());
+    }
+    walls.sort_by(f64::total_cmp);
+    let wall = walls[walls.len() / 2];
     let duration = trip.layout.duration_s();
     // Candidates that reach the floor: the ones classified.
     let speed = |t: f64| trip.layout.speed_at(t);
