@@ -56,8 +56,9 @@ pub struct ModelView {
     /// Trips and campaigns read, patches per class.
     #[schema(value_type = Option<Object>)]
     pub provenance: Option<Value>,
-    /// The training report: penalty search, threshold, out-of-fold confusion and
-    /// false alarms per channel-km.
+    /// The training report: penalty search, threshold, out-of-fold confusion, false
+    /// alarms per channel-km, and `leave_one_defect_out` (each of the trips' measured
+    /// defects held out of a refit: its passages and how they were called).
     #[schema(value_type = Option<Object>)]
     pub report: Option<Value>,
     pub created_at: DateTime<Utc>,

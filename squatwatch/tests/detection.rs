@@ -189,6 +189,33 @@ async fn a_campaign_is_uploaded_trained_on_processed_and_its_detections_served()
         "{m}"
     );
     assert!(m["report"]["threshold"].as_f64().is_some(), "{m}");
+    // Leave-one-defect-out over the trips' measured defects: every defect of the ground
+    // truth (the same in both runs' defects.csv), each passage called once, and the
+    // deep squats, left out, still called squats in most of their passages.
+    let truth = std::fs::read_to_string(dirs[0].join("defects.csv")).expect("defects.csv");
+    let truth_ids: Vec<&str> = truth
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').next())
+        .collect();
+    let loo = &m["report"]["leave_one_defect_out"];
+    assert_eq!(loo["measured_defects"], truth_ids.len(), "{loo}");
+    assert_eq!(loo["held_out"], truth_ids.len(), "{loo}");
+    for d in loo["defects"].as_array().expect("defects") {
+        assert!(truth_ids.contains(&d["id"].as_str().expect("id")), "{d}");
+        assert_eq!(d["trips"].as_array().map(Vec::len), Some(2), "{d}");
+        let called: u64 = d["called"]
+            .as_object()
+            .expect("called")
+            .values()
+            .filter_map(serde_json::Value::as_u64)
+            .sum();
+        assert_eq!(Some(called), d["passages"].as_u64(), "{d}");
+        if ["S1", "S2", "S3"].contains(&d["id"].as_str().unwrap_or("")) {
+            let (hits, passages) = (d["hits"].as_u64(), d["passages"].as_u64());
+            assert!(hits.zip(passages).is_some_and(|(h, p)| 2 * h > p), "{d}");
+        }
+    }
     eprintln!("model {model}: provenance {}", m["provenance"]);
     let (s, v) = json_of(
         &addr,

@@ -37,6 +37,18 @@ pub enum DefectKind {
     Other,
 }
 
+impl DefectKind {
+    /// The name used in `defects.csv` and the API.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Squat => "squat",
+            Self::Weld => "weld",
+            Self::InsulatedJoint => "insulated_joint",
+            Self::Other => "other",
+        }
+    }
+}
+
 /// Squat severity class.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

@@ -200,7 +200,7 @@ fn leave_one_out(
         for d in &t.defects {
             let name = match d.severity {
                 Some(s) => format!("squat {}", s.name()),
-                None => format!("{:?}", d.kind),
+                None => d.kind.name().to_owned(),
             };
             target
                 .entry(detect::dataset::defect_group(d))

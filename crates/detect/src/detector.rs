@@ -20,6 +20,7 @@ use crate::channel::{
 use crate::dataset::TrainingSet;
 use crate::features::PatchExtractor;
 use crate::layout::TripLayout;
+use crate::leave_out::{HeldOut, leave_one_defect_out};
 use crate::logistic::Model;
 use crate::size::{SizeModel, fit_size};
 use crate::train::{Progress, TrainParams, TrainReport, train};
@@ -226,5 +227,22 @@ impl Detector {
             },
             report,
         ))
+    }
+
+    /// Leave-one-defect-out (`leave_out`) over `groups` of `set`, for a detector
+    /// [`Detector::train`] made from `set` with `params`.
+    pub fn leave_one_defect_out(
+        &self,
+        set: &TrainingSet,
+        params: &TrainParams,
+        groups: &[u64],
+        keep_going: &dyn Fn(usize) -> bool,
+    ) -> Result<Vec<HeldOut>, DetectError> {
+        let params = TrainParams {
+            floors: self.channel.floors,
+            ..params.clone()
+        }
+        .validate()?;
+        leave_one_defect_out(&set.dataset(), &params, &self.model, groups, keep_going)
     }
 }

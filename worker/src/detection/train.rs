@@ -5,6 +5,8 @@
 //! reproducible from its definition (`synth` is byte-reproducible from the seed and
 //! the training deterministic). The artefact, its provenance and the training report
 //! are written in the job's completion transaction (`db::models::finish_trained`).
+//! The report holds leave-one-defect-out for the trips' measured defects (the seed's
+//! test, at most [`MAX_LEFT_OUT`] of them).
 
 use std::borrow::Cow;
 use std::sync::Arc;
@@ -23,6 +25,18 @@ use super::{load_trip, retry, sample_key};
 use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler};
 
 const KIND: &str = models::TRAIN_KIND;
+
+/// Measured defects held out one at a time after training (each costs a refit: about
+/// 4 s on 18 000 rows on a 2-core machine); beyond it, the first in group order.
+pub const MAX_LEFT_OUT: usize = 100;
+
+/// A measured defect of the dataset's trips: its group and how it is named.
+struct Measured {
+    group: u64,
+    id: String,
+    kind: &'static str,
+    trips: Vec<i64>,
+}
 
 /// Trains one model.
 pub struct TrainModel {
@@ -124,6 +138,7 @@ impl JobHandler for TrainModel {
             let channel_params = def.channel_params();
             let mut set = TrainingSet::new();
             let mut trips_read = Vec::new();
+            let mut measured: Vec<Measured> = Vec::new();
             // Uploaded trips, one channel at a time from the recording store.
             for (k, &trip_id) in def.trips.iter().enumerate() {
                 ctx.set_progress(json!({
@@ -151,6 +166,21 @@ impl JobHandler for TrainModel {
                 let verdicts = verdicts_on(&ctx.pool, trip_id).await?;
                 let applied = labelled.apply_verdicts(&verdicts, site_params.tolerance_m);
                 let n_defects = labelled.defects.len();
+                for d in &labelled.defects {
+                    let group = detect::dataset::defect_group(d);
+                    match measured
+                        .iter_mut()
+                        .find(|m: &&mut Measured| m.group == group)
+                    {
+                        Some(m) => m.trips.push(trip_id),
+                        None => measured.push(Measured {
+                            group,
+                            id: d.id.clone(),
+                            kind: d.kind.name(),
+                            trips: vec![trip_id],
+                        }),
+                    }
+                }
                 set = tokio::task::spawn_blocking(move || {
                     let mut next = |ch: usize| {
                         samples
@@ -206,7 +236,7 @@ impl JobHandler for TrainModel {
             let none_channel_km = set.none_channel_km();
             let params = def.train_params();
             let ctx2 = ctx.clone();
-            let (detector, report) = tokio::task::spawn_blocking(move || {
+            let (detector, report, left_out) = tokio::task::spawn_blocking(move || {
                 let hook = |p: detect::train::Progress| {
                     ctx2.set_progress(json!({
                         "phase": "training", "fits_done": p.fits_done,
@@ -214,7 +244,21 @@ impl JobHandler for TrainModel {
                     }));
                     !ctx2.cancel.is_set()
                 };
-                Detector::train(&set, screen, channel_params, &params, &hook)
+                let (detector, report) =
+                    Detector::train(&set, screen, channel_params, &params, &hook)?;
+                measured.sort_by_key(|m| m.group);
+                let groups: Vec<u64> = measured
+                    .iter()
+                    .take(MAX_LEFT_OUT)
+                    .map(|m| m.group)
+                    .collect();
+                let held = detector.leave_one_defect_out(&set, &params, &groups, &|done| {
+                    ctx2.set_progress(json!({
+                        "phase": "leave-one-defect-out", "done": done, "total": groups.len(),
+                    }));
+                    !ctx2.cancel.is_set()
+                })?;
+                Ok::<_, DetectError>((detector, report, leave_out_report(&measured, &held)))
             })
             .await
             .map_err(|e| retry(KIND)(&e))?
@@ -235,8 +279,12 @@ impl JobHandler for TrainModel {
                 detector: serde_json::to_value(&detector)
                     .map_err(|e| JobFailure::Permanent(format!("{KIND}: {e}")))?,
                 provenance,
-                report: serde_json::to_value(&report)
-                    .map_err(|e| JobFailure::Permanent(format!("{KIND}: {e}")))?,
+                report: {
+                    let mut r = serde_json::to_value(&report)
+                        .map_err(|e| JobFailure::Permanent(format!("{KIND}: {e}")))?;
+                    r["leave_one_defect_out"] = left_out;
+                    r
+                },
             };
             Ok(Completion::Commit(Box::new(TrainRecord {
                 model_id: args.model_id,
@@ -245,4 +293,30 @@ impl JobHandler for TrainModel {
             })))
         })
     }
+}
+
+/// The report's leave-one-defect-out: each held-out measured defect with its passages'
+/// calls, and how many of the measured defects were held out.
+fn leave_out_report(measured: &[Measured], held: &[detect::leave_out::HeldOut]) -> Value {
+    let defects: Vec<Value> = held
+        .iter()
+        .filter_map(|h| {
+            let m = measured.iter().find(|m| m.group == h.group)?;
+            let called: serde_json::Map<String, Value> = Class::ALL
+                .iter()
+                .map(|c| (c.name().to_owned(), json!(h.called[c.index()])))
+                .collect();
+            let (hits, passages) = h.hits();
+            Some(json!({
+                "id": m.id, "kind": m.kind, "trips": m.trips,
+                "passages": passages, "hits": hits, "called": called,
+            }))
+        })
+        .collect();
+    json!({
+        "measured_defects": measured.len(),
+        "held_out": defects.len(),
+        "limit": MAX_LEFT_OUT,
+        "defects": defects,
+    })
 }
