@@ -9,6 +9,8 @@
 //! test, at most [`MAX_LEFT_OUT`] of them).
 
 use std::borrow::Cow;
+use std::collections::HashMap;
+use std::collections::hash_map::Entry;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -138,7 +140,9 @@ impl JobHandler for TrainModel {
             let channel_params = def.channel_params();
             let mut set = TrainingSet::new();
             let mut trips_read = Vec::new();
+            // The same defect in several trips is one group: one entry, its trips listed.
             let mut measured: Vec<Measured> = Vec::new();
+            let mut measured_at: HashMap<u64, usize> = HashMap::new();
             // Uploaded trips, one channel at a time from the recording store.
             for (k, &trip_id) in def.trips.iter().enumerate() {
                 ctx.set_progress(json!({
@@ -168,17 +172,17 @@ impl JobHandler for TrainModel {
                 let n_defects = labelled.defects.len();
                 for d in &labelled.defects {
                     let group = detect::dataset::defect_group(d);
-                    match measured
-                        .iter_mut()
-                        .find(|m: &&mut Measured| m.group == group)
-                    {
-                        Some(m) => m.trips.push(trip_id),
-                        None => measured.push(Measured {
-                            group,
-                            id: d.id.clone(),
-                            kind: d.kind.name(),
-                            trips: vec![trip_id],
-                        }),
+                    match measured_at.entry(group) {
+                        Entry::Occupied(at) => measured[*at.get()].trips.push(trip_id),
+                        Entry::Vacant(at) => {
+                            at.insert(measured.len());
+                            measured.push(Measured {
+                                group,
+                                id: d.id.clone(),
+                                kind: d.kind.name(),
+                                trips: vec![trip_id],
+                            });
+                        }
                     }
                 }
                 set = tokio::task::spawn_blocking(move || {
@@ -298,10 +302,11 @@ impl JobHandler for TrainModel {
 /// The report's leave-one-defect-out: each held-out measured defect with its passages'
 /// calls, and how many of the measured defects were held out.
 fn leave_out_report(measured: &[Measured], held: &[detect::leave_out::HeldOut]) -> Value {
+    let by_group: HashMap<u64, &Measured> = measured.iter().map(|m| (m.group, m)).collect();
     let defects: Vec<Value> = held
         .iter()
         .filter_map(|h| {
-            let m = measured.iter().find(|m| m.group == h.group)?;
+            let m = by_group.get(&h.group)?;
             let called: serde_json::Map<String, Value> = Class::ALL
                 .iter()
                 .map(|c| (c.name().to_owned(), json!(h.called[c.index()])))
