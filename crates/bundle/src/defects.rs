@@ -38,6 +38,9 @@ pub enum DefectKind {
 }
 
 impl DefectKind {
+    /// Every kind, in `defects.csv`'s order.
+    pub const ALL: [Self; 4] = [Self::Squat, Self::Weld, Self::InsulatedJoint, Self::Other];
+
     /// The name used in `defects.csv` and the API.
     pub fn name(self) -> &'static str {
         match self {
@@ -197,15 +200,7 @@ pub fn parse_defects(
         );
         let km = parse_km(field(2));
         let rail = choice(field(3), &[("left", Rail::Left), ("right", Rail::Right)]);
-        let kind = choice(
-            field(4),
-            &[
-                ("squat", DefectKind::Squat),
-                ("weld", DefectKind::Weld),
-                ("insulated_joint", DefectKind::InsulatedJoint),
-                ("other", DefectKind::Other),
-            ],
-        );
+        let kind = choice(field(4), &DefectKind::ALL.map(|k| (k.name(), k)));
         let sev_text = field(5);
         let severity = if sev_text.is_empty() {
             Ok(None)

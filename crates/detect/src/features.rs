@@ -314,11 +314,9 @@ impl PatchExtractor {
         out: &mut [f32],
         scratch: &mut PatchScratch,
     ) -> Result<(), DetectError> {
-        let (n_lo, n_hi) = self.samples_needed(x, centre_s, half_span_s())?;
-        if let Some(i) = x[n_lo..=n_hi].iter().position(|v| !v.is_finite()) {
-            return Err(DetectError::NonFiniteSample { index: n_lo + i });
-        }
-        self.levels(x, centre_s, out, scratch)?;
+        // The whole reach is checked: the levels' own span lies inside it.
+        self.check_reach(x, centre_s, half_span_s())?;
+        self.compute_levels(x, centre_s, out, scratch)?;
         // 7. Each bin's median over the background frames, subtracted.
         let PatchScratch {
             resampled,
@@ -364,16 +362,24 @@ impl PatchExtractor {
         out: &mut [f32],
         scratch: &mut PatchScratch,
     ) -> Result<(), DetectError> {
+        self.check_reach(x, centre_s, levels_half_span_s())?;
+        self.compute_levels(x, centre_s, out, scratch)
+    }
+
+    /// Steps 1–6 into `out` ([`N_FEATURES`] values), `x` checked by the caller.
+    fn compute_levels(
+        &self,
+        x: &[f32],
+        centre_s: f64,
+        out: &mut [f32],
+        scratch: &mut PatchScratch,
+    ) -> Result<(), DetectError> {
         if out.len() != N_FEATURES {
             return Err(DetectError::Dimension {
                 what: "patch",
                 got: out.len(),
                 expected: N_FEATURES,
             });
-        }
-        let (n_lo, n_hi) = self.samples_needed(x, centre_s, levels_half_span_s())?;
-        if let Some(i) = x[n_lo..=n_hi].iter().position(|v| !v.is_finite()) {
-            return Err(DetectError::NonFiniteSample { index: n_lo + i });
         }
         #[allow(clippy::cast_precision_loss)]
         let first_s = centre_s - SPAN as f64 / 2.0 / PATCH_RATE_HZ;
@@ -406,15 +412,11 @@ impl PatchExtractor {
         Ok(())
     }
 
-    /// The input samples `n_lo ..= n_hi` that ±`half_s` around `centre_s` (a half
-    /// span of [`half_span_s`]'s kind, whose 2 ms kernel allowance is replaced by this
-    /// rate's `taps + 1` samples) reads, or `OutOfRange` when `x` does not hold them.
-    fn samples_needed(
-        &self,
-        x: &[f32],
-        centre_s: f64,
-        half_s: f64,
-    ) -> Result<(usize, usize), DetectError> {
+    /// `OutOfRange` when `x` does not hold the input samples that ±`half_s` around
+    /// `centre_s` reads (a half span of [`half_span_s`]'s kind, whose 2 ms kernel
+    /// allowance is replaced by this rate's `taps + 1` samples), `NonFiniteSample` when
+    /// one of them is not finite.
+    fn check_reach(&self, x: &[f32], centre_s: f64, half_s: f64) -> Result<(), DetectError> {
         let fs = self.sample_rate_hz;
         #[allow(clippy::cast_precision_loss)]
         let len_s = x.len() as f64 / fs;
@@ -428,11 +430,14 @@ impl PatchExtractor {
             });
         }
         #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-        let n = (
+        let (n_lo, n_hi) = (
             (lo_s * fs).floor() as usize,
             ((hi_s * fs).ceil() as usize).min(x.len() - 1),
         );
-        Ok(n)
+        match x[n_lo..=n_hi].iter().position(|v| !v.is_finite()) {
+            Some(i) => Err(DetectError::NonFiniteSample { index: n_lo + i }),
+            None => Ok(()),
+        }
     }
 
     /// `out.len()` samples at the patch rate from `first_s` (seconds after `x[0]`), by

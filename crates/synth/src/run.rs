@@ -7,7 +7,7 @@ use std::io::{self, Write};
 
 use bundle::fixture::{SMW_CHANNELS, SmwTrip, smw_trip_json, write_wav};
 use bundle::trajectory::rail_side;
-use bundle::{Rail, SampleFormat, Side};
+use bundle::{DefectKind, Rail, SampleFormat, Side};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -244,6 +244,7 @@ pub fn generate_run(
 
     let green_s = clock.elapsed().as_secs_f64();
     // Non-linear passages, in parallel.
+    let vehicle = Vehicle::of(c);
     let placed: Vec<Placed> = windows
         .par_iter()
         .map(|w| {
@@ -251,7 +252,7 @@ pub fn generate_run(
                 return Err(SynthError::Cancelled);
             }
             let fr = frame(line, &motion, w, k, fs);
-            let mut sc = window_scenario(line, w, &Vehicle::of(c), fr.x_out_m, fr.x_end_m)?;
+            let mut sc = window_scenario(line, w, &vehicle, fr.x_out_m, fr.x_end_m)?;
             let g = &green[&(w.section, w.speed_kmh.to_bits())];
             simulate_window(line, &motion, w, &fr, &mut sc, g, k, cancel)
         })
@@ -451,21 +452,21 @@ fn defects_csv(c: &Campaign, line: &Line, k: usize) -> String {
                 width_m,
                 ..
             } => (
-                "squat",
+                DefectKind::Squat.name(),
                 bundle::Severity::of_squat(depth_m, length_m).name(),
                 format!("{:.3}", depth_m * 1e3),
                 format!("{:.1}", length_m * 1e3),
                 format!("{:.1}", width_m * 1e3),
             ),
             Shape::Joint { .. } => (
-                "insulated_joint",
+                DefectKind::InsulatedJoint.name(),
                 "",
                 String::new(),
                 String::new(),
                 String::new(),
             ),
             Shape::Weld { length_m, .. } => (
-                "weld",
+                DefectKind::Weld.name(),
                 "",
                 String::new(),
                 format!("{:.1}", length_m * 1e3),
