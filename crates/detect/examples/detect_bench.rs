@@ -1,6 +1,6 @@
 //! `cargo run --release -p detect --example detect_bench -- CAMPAIGN.json [RUN]`: the
 //! detector's pure part on a `synth` run, as `process_trip` streams it: every vertical
-//! channel in 10 s chunks with the screen's margins, on the rayon pool (the channels in
+//! channel in `detector::WINDOW_S` windows with the screen's margins, on the rayon pool (the channels in
 //! parallel). A model is fitted on the run's own patches first (its values do not change
 //! the cost). Prints the real-time factor beside the 1 000× (which also counts
 //! reading the recording store) and where the time goes.
@@ -49,7 +49,7 @@ fn main() {
     let prepared = detector.prepare(trip.fs).expect("prepared");
     let screen = Screen::new(trip.fs, screen_params).expect("screen");
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-    let chunk = 10 * trip.fs as u64;
+    let chunk = (detect::detector::WINDOW_S * trip.fs) as u64;
     let channels = trip.layout.vertical_channels();
     // Every channel in windows, as `process_trip` reads them: the detections found.
     let run = || -> Vec<usize> {
@@ -85,11 +85,14 @@ fn main() {
         .unwrap_or(1);
     let mut walls = Vec::new();
     let mut found = Vec::new();
+    let cpu_before = support::cpu_seconds();
     for _ in 0..runs.max(1) {
         let t = Instant::now();
         found = run();
         walls.push(t.elapsed().as_secs_f64());
     }
+    #[allow(clippy::cast_precision_loss)]
+    let cpu_per_run = (support::cpu_seconds() - cpu_before) / walls.len() as f64;
     walls.sort_by(f64::total_cmp);
     let wall = walls[walls.len() / 2];
     let duration = trip.layout.duration_s();
@@ -116,6 +119,10 @@ fn main() {
         channels.len(),
         trip.fs,
         duration / wall
+    );
+    println!(
+        "CPU per detection {cpu_per_run:.2} s = {:.0}× real time per core",
+        duration / cpu_per_run
     );
     #[allow(clippy::cast_precision_loss)]
     let per_patch_us = wall * 2.0 / classified.max(1) as f64 * 1e6;

@@ -217,7 +217,7 @@ impl Screen {
         own: Range<u64>,
         speed_at: &dyn Fn(f64) -> Option<f64>,
     ) -> Vec<Candidate> {
-        let e = self.high_passed_magnitude(x);
+        let e = self.high_passed_magnitude(x, x_start);
         let len = e.len();
         let to_rel = |abs: u64| usize::try_from(abs.saturating_sub(x_start)).unwrap_or(usize::MAX);
         let lo = to_rel(own.start.max(x_start)).min(len);
@@ -230,28 +230,35 @@ impl Screen {
         let first_block_abs = x_start / BLOCK as u64;
         let offset = usize::try_from(x_start - first_block_abs * BLOCK as u64).unwrap_or(0);
         let n_blocks = (offset + len).div_ceil(BLOCK);
-        let mut block_max = vec![f32::NEG_INFINITY; n_blocks];
-        let mut block_arg = vec![0usize; n_blocks];
-        for (i, &v) in e.iter().enumerate() {
-            let b = (i + offset) / BLOCK;
-            if v > block_max[b] {
-                block_max[b] = v;
-                block_arg[b] = i;
-            }
-        }
-        let squares = SquareSums::new(&e, offset);
         let block_range = |b: usize| {
             let start = (b * BLOCK).saturating_sub(offset);
             let end = ((b + 1) * BLOCK - offset).min(len);
             (start, end)
         };
+        let block_max: Vec<f32> = (0..n_blocks)
+            .map(|b| {
+                let (start, end) = block_range(b);
+                block_maximum(&e[start..end])
+            })
+            .collect();
+        let squares = SquareSums::new(&e, offset);
         #[allow(clippy::cast_possible_truncation)]
         let lowest = self.params.lowest_peak_m_per_s2() as f32;
         let mut out = Vec::new();
         for b in (lo + offset) / BLOCK..(hi + offset).div_ceil(BLOCK) {
-            let n = block_arg[b];
             let peak = block_max[b];
-            if peak < lowest || n < lo || n >= hi {
+            if peak < lowest {
+                continue;
+            }
+            // The block's first maximum (the maximum is one of its values, never NaN:
+            // compared exactly, by bits).
+            let (start, end) = block_range(b);
+            let n = start
+                + e[start..end]
+                    .iter()
+                    .position(|v| v.to_bits() == peak.to_bits())
+                    .unwrap_or(0);
+            if n < lo || n >= hi {
                 continue;
             }
             let abs = x_start + n as u64;
@@ -347,7 +354,7 @@ impl Screen {
         range: Range<u64>,
         speed_m_per_s: f64,
     ) -> Option<Candidate> {
-        let e = self.high_passed_magnitude(x);
+        let e = self.high_passed_magnitude(x, x_start);
         let to_rel = |abs: u64| usize::try_from(abs.saturating_sub(x_start)).unwrap_or(usize::MAX);
         let (lo, hi) = (
             to_rel(range.start).min(e.len()),
@@ -380,71 +387,145 @@ impl Screen {
         })
     }
 
-    /// `e[n]` of step 1 over `x`, the moving mean clipped at `x`'s ends.
-    fn high_passed_magnitude(&self, x: &[f32]) -> Vec<f32> {
+    /// `e[n]` of step 1 over `x` (whose first sample is `x_start` of the channel), the
+    /// moving mean clipped at `x`'s ends.
+    ///
+    /// A window's sum is a difference of prefix sums that restart at every absolute
+    /// multiple of a segment (at least the window's length, so a window meets two
+    /// segments at most): `Σ_[a,b) = E[b] − E[a]` within one segment, else
+    /// `T − E[a] + E[b]`, `E` the sum from the segment's start, `T` the whole of `a`'s
+    /// segment. The sums depend on absolute positions alone, so a window gives the same
+    /// `e` in any chunk whose segment it lies in whole, and one add per sample builds
+    /// them. They are built a cache-sized block of outputs at a time.
+    fn high_passed_magnitude(&self, x: &[f32], x_start: u64) -> Vec<f32> {
         let h = self.half_window;
         let n = x.len();
-        let mut out = vec![0.0f32; n];
-        let clipped = |i: usize| -> f32 {
-            let (a, b) = (i.saturating_sub(h), (i + h + 1).min(n));
-            let sum: f64 = x[a..b].iter().map(|&v| f64::from(v)).sum();
-            #[allow(clippy::cast_precision_loss, clippy::cast_possible_truncation)]
-            let d = (f64::from(x[i]) - sum / (b - a) as f64) as f32;
-            d.abs()
-        };
-        let w = 2 * h + 1;
-        if n < w + LANES {
-            for (i, o) in out.iter_mut().enumerate() {
-                *o = clipped(i);
-            }
-            return out;
-        }
-        // Where the window is whole, its sum slides in f64 along LANES interleaved
-        // chains (independent additions, so they pipeline): chain k holds the sum
-        // around i ≡ k, and steps by LANES samples entering and leaving. Exact enough
-        // for any recording chunk (the candidates' ties are decided on f32 values).
-        let first = h;
-        let last = n - h - 1; // the last i with a whole window
-        let mut sums = [0.0f64; LANES];
-        for (k, s) in sums.iter_mut().enumerate() {
-            let i = first + k;
-            *s = x[i - h..=i + h].iter().map(|&v| f64::from(v)).sum();
-        }
+        let seg = (2 * h + 1).next_power_of_two().max(1024);
+        let mask = seg - 1;
+        let off = usize::try_from(x_start % seg as u64).unwrap_or(0);
+        // First sample of the segment holding relative index i (0 for the partial first).
+        let seg_start = |i: usize| ((i + off) & !mask).saturating_sub(off);
+        let block = 16 * seg;
+        let mut out = Vec::with_capacity(n);
+        let mut partial: Vec<f64> = Vec::with_capacity(block + 2 * seg + 2);
+        // (relative index where a segment ends, its total).
+        let mut totals: Vec<(usize, f64)> = Vec::new();
         #[allow(clippy::cast_precision_loss)]
-        let inv = 1.0 / w as f64;
-        let mut i = first;
-        while i + LANES - 1 <= last {
-            for k in 0..LANES {
+        let inv = 1.0 / (2 * h + 1) as f64;
+        let mut lo = 0;
+        while lo < n {
+            let hi = (lo + block).min(n);
+            // E over [p0, p1]: from the start of the segment of the first window.
+            let p0 = seg_start(lo.saturating_sub(h));
+            let p1 = (hi + h).min(n);
+            partial.clear();
+            partial.resize(p1 - p0 + 1, 0.0);
+            totals.clear();
+            // Segment by segment, so the running sum stays in a register.
+            let mut i = p0;
+            let mut acc = 0.0f64;
+            while i < p1 {
+                if i > p0 {
+                    totals.push((i, acc));
+                    acc = 0.0;
+                }
+                let end = (((i + off) | mask) + 1 - off).min(p1);
+                for (e, &v) in partial[i - p0..end - p0].iter_mut().zip(&x[i..end]) {
+                    *e = acc;
+                    acc += f64::from(v);
+                }
+                i = end;
+            }
+            if p1 > p0 && (p1 + off) & mask == 0 {
+                totals.push((p1, acc));
+                acc = 0.0;
+            }
+            partial[p1 - p0] = acc;
+            let value = |i: usize, mean: f64| {
                 #[allow(clippy::cast_possible_truncation)]
-                let d = (f64::from(x[i + k]) - sums[k] * inv) as f32;
-                out[i + k] = d.abs();
+                let d = (f64::from(x[i]) - mean) as f32;
+                d.abs()
+            };
+            // Any window: clipped at x's ends, or crossing into the next segment (then
+            // the total of a's segment enters).
+            let general = |i: usize| {
+                let (a, b) = (i.saturating_sub(h), (i + h + 1).min(n));
+                let (ea, eb) = (partial[a - p0], partial[b - p0]);
+                let sum = if seg_start(a) == seg_start(b) {
+                    eb - ea
+                } else {
+                    let end = seg_start(b);
+                    let t = totals
+                        .iter()
+                        .find(|(e, _)| *e == end)
+                        .map_or(0.0, |(_, t)| *t);
+                    (t - ea) + eb
+                };
+                #[allow(clippy::cast_precision_loss)]
+                let mean = if b - a == 2 * h + 1 {
+                    sum * inv
+                } else {
+                    sum / (b - a) as f64
+                };
+                value(i, mean)
+            };
+            // Whole windows inside one segment: one difference each.
+            let w_lo = lo.max(h).min(hi);
+            let w_hi = hi.min(n.saturating_sub(h)).max(w_lo);
+            out.extend((lo..w_lo).map(general));
+            let first = out.len();
+            out.extend(
+                (w_lo..w_hi)
+                    .map(|i| value(i, (partial[i + h + 1 - p0] - partial[i - h - p0]) * inv)),
+            );
+            for &(next, _) in &totals {
+                let (a, b) = (
+                    (next + 1).saturating_sub(h + 2).max(w_lo),
+                    (next + h).min(w_hi),
+                );
+                for i in a..b {
+                    out[first + i - w_lo] = general(i);
+                }
             }
-            if i + 2 * LANES - 1 > last {
-                i += LANES;
-                break;
-            }
-            for (k, s) in sums.iter_mut().enumerate() {
-                let j = i + k;
-                let entering: f64 = x[j + h + 1..j + h + 1 + LANES]
-                    .iter()
-                    .map(|&v| f64::from(v))
-                    .sum();
-                let leaving: f64 = x[j - h..j - h + LANES].iter().map(|&v| f64::from(v)).sum();
-                *s += entering - leaving;
-            }
-            i += LANES;
-        }
-        for (j, o) in out.iter_mut().enumerate() {
-            if j < first || j >= i {
-                *o = clipped(j);
-            }
+            out.extend((w_hi..hi).map(general));
+            lo = hi;
         }
         out
     }
 }
 
-/// Interleaved chains of the high-pass's sliding sum.
-const LANES: usize = 4;
+/// The largest of `v` ignoring NaN (−∞ when empty), over eight independent lanes
+/// (a select per lane, which the compiler turns into vector maxima).
+fn block_maximum(v: &[f32]) -> f32 {
+    let mut lanes = [f32::NEG_INFINITY; 8];
+    let chunks = v.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for k in 0..8 {
+            lanes[k] = if c[k] > lanes[k] { c[k] } else { lanes[k] };
+        }
+    }
+    let mut m = f32::NEG_INFINITY;
+    for &x in lanes.iter().chain(tail) {
+        m = if x > m { x } else { m };
+    }
+    m
+}
+
+/// `Σ v²` in f64 over four lanes in a fixed order: a block's sum is the same
+/// whichever chunk it is computed in.
+fn sum_of_squares(v: &[f32]) -> f64 {
+    let mut lanes = [0.0f64; 4];
+    let chunks = v.chunks_exact(4);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for k in 0..4 {
+            lanes[k] += f64::from(c[k]) * f64::from(c[k]);
+        }
+    }
+    let tail: f64 = tail.iter().map(|&x| f64::from(x) * f64::from(x)).sum();
+    (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + tail
+}
 
 /// Sums of `e²` (f64) over the blocks of [`BLOCK`] samples aligned to absolute
 /// multiples of it, like the block maxima: a window's sum is then the same whichever
@@ -457,10 +538,13 @@ struct SquareSums {
 
 impl SquareSums {
     fn new(e: &[f32], offset: usize) -> Self {
-        let mut sums = vec![0.0f64; (offset + e.len()).div_ceil(BLOCK)];
-        for (i, &v) in e.iter().enumerate() {
-            sums[(i + offset) / BLOCK] += f64::from(v) * f64::from(v);
+        let first = (BLOCK - offset % BLOCK) % BLOCK; // samples before the first whole block
+        let head = &e[..first.min(e.len())];
+        let mut sums = Vec::with_capacity((offset + e.len()).div_ceil(BLOCK));
+        if !head.is_empty() {
+            sums.push(sum_of_squares(head));
         }
+        sums.extend(e[head.len()..].chunks(BLOCK).map(sum_of_squares));
         Self { sums, offset }
     }
 

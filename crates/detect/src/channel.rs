@@ -24,7 +24,7 @@ use bundle::{Defect, DefectKind};
 use serde::{Deserialize, Serialize};
 
 use crate::candidates::{Candidate, Screen};
-use crate::features::{N_FEATURES, PatchExtractor, half_span_s};
+use crate::features::{N_FEATURES, PatchExtractor, SignalPatches, half_span_s};
 use crate::layout::{Place, TripLayout};
 use crate::logistic::Model;
 use crate::size::{SizeEstimate, SizeModel};
@@ -211,18 +211,13 @@ pub struct Detection {
     pub size: Option<SizeEstimate>,
 }
 
-/// Patch at candidate `c` from the channel's samples `x` (absolute start `x_start`).
+/// Patch at candidate `c` from the signal's samples (`None` too near its ends).
 fn patch_at(
-    extractor: &PatchExtractor,
-    x: &[f32],
-    x_start: u64,
+    patches: &mut SignalPatches<'_>,
     c: &Candidate,
-    scratch: &mut crate::features::PatchScratch,
 ) -> Result<Option<Vec<f32>>, DetectError> {
-    #[allow(clippy::cast_precision_loss)]
-    let centre_s = (c.sample - x_start) as f64 / extractor.sample_rate_hz();
     let mut out = vec![0.0; N_FEATURES];
-    match extractor.patch(x, centre_s, &mut out, scratch) {
+    match patches.patch_at_sample(c.sample, &mut out) {
         Ok(()) => Ok(Some(out)),
         // Too close to the recording's ends for a patch.
         Err(DetectError::OutOfRange { .. }) => Ok(None),
@@ -262,7 +257,7 @@ pub fn labelled_patches(
     params: &ChannelParams,
 ) -> Result<Vec<LabelledPatch>, DetectError> {
     let fs = extractor.sample_rate_hz();
-    let mut scratch = extractor.make_scratch();
+    let mut patches = extractor.over(x, 0);
     let mut out = Vec::new();
     for p in layout.passages(channel, defects) {
         let Some(class) = class_of(defects[p.defect].kind) else {
@@ -288,10 +283,9 @@ pub fn labelled_patches(
         let Some(c) = screen.peak_in(&x[a..b], a as u64, lo..hi, p.speed_m_per_s) else {
             continue;
         };
-        let (Some(features), Some(place)) = (
-            patch_at(extractor, x, 0, &c, &mut scratch)?,
-            layout.place(channel, c.t_s),
-        ) else {
+        let (Some(features), Some(place)) =
+            (patch_at(&mut patches, &c)?, layout.place(channel, c.t_s))
+        else {
             continue;
         };
         out.push(LabelledPatch {
@@ -327,7 +321,7 @@ pub fn labelled_patches(
         if near_defect || !known_plain {
             continue;
         }
-        let Some(features) = patch_at(extractor, x, 0, &c, &mut scratch)? else {
+        let Some(features) = patch_at(&mut patches, &c)? else {
             continue;
         };
         out.push(LabelledPatch {
@@ -360,7 +354,7 @@ pub fn detect_chunk(
     size: Option<&SizeModel>,
     params: &ChannelParams,
 ) -> Result<Vec<Detection>, DetectError> {
-    let mut scratch = extractor.make_scratch();
+    let mut patches = extractor.over(x, x_start);
     let mut work = Vec::new();
     let speed = |t: f64| layout.speed_at(t);
     let mut out = Vec::new();
@@ -372,7 +366,7 @@ pub fn detect_chunk(
         let Some(place) = layout.place(channel, c.t_s) else {
             continue;
         };
-        let Some(features) = patch_at(extractor, x, x_start, &c, &mut scratch)? else {
+        let Some(features) = patch_at(&mut patches, &c)? else {
             continue;
         };
         let d = model.decide(&features, &mut work);

@@ -51,6 +51,11 @@ pub struct ChunkWindow {
     pub own: Range<u64>,
 }
 
+/// Samples a window owns, in seconds of recording: long against the screen's context
+/// (2.5 s on each side at its lowest speed, which the window's read repeats), short
+/// enough that a window of one channel is a few MB.
+pub const WINDOW_S: f64 = 60.0;
+
 /// The windows over `n_samples` owning `chunk` samples each (the last fewer), with
 /// `margin` samples of context on each side where the recording has them.
 pub fn chunk_windows(n_samples: u64, chunk: u64, margin: u64) -> impl Iterator<Item = ChunkWindow> {

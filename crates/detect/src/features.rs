@@ -14,9 +14,11 @@
 //!    `f_p = 80 km/h / 4 mm = 5 555.6 Hz` (spacing `Δt = 180 µs`): output sample `m`
 //!    is at `t_c + (m − M/2)·Δt`, `M = 28·13 + 256 = 620`. Band-limited
 //!    interpolation: `y(t) = Σ_n x[n]·h(t − n/f_s) / Σ_n h(t − n/f_s)` with
-//!    `h(τ) = sinc(2f_c·τ)·w(τ)`, `f_c = f_p/2`, `w` a Kaiser window (β = 8) over
-//!    `|τ| ≤ 2 ms`: flat within 0.01 dB to 2 kHz, and what would fold into
-//!    0–2 kHz (3.56 kHz and up) is attenuated by more than 60 dB (`f_s ≥ 8 kHz`).
+//!    `h(τ) = sinc(2f_c·τ)·w(τ)`, `f_c = f_p/2`, `w` a Kaiser window (β = 6.5) over
+//!    `|τ| ≤ 1.4 ms`: flat within 0.005 dB to 2 kHz, and what would fold into
+//!    0–2 kHz (3.56 kHz and up) is attenuated by more than 65 dB (`f_s ≥ 8 kHz`).
+//!    (Version 3 used β = 8 over 2 ms, 82 dB: 40 % more taps for a margin no
+//!    recording's noise floor shows.)
 //! 2. 29 frames of 256 samples (46.08 ms), hop 13 samples (2.34 ms, 94.9 % overlap:
 //!    52 mm at 80 km/h where the seed has 51), frame `j` centred at
 //!    `t_c + (j − 14)·13·Δt`.
@@ -31,11 +33,15 @@
 //!    ≈ 0–350 Hz, where the wheel's drop and rise show) centred on `t_c`, minus
 //!    their mean and divided by their rms: the waveform's sign and shape, free of its
 //!    scale (the level is in the dB values). They follow the 2 697 dB values.
-//! 7. **Relative to the background** (version 3): [`N_BACKGROUND`] more frames, as in
-//!    steps 1–4, centred 0.1 … 1.0 s before and after `t_c` (eight on each side, evenly
-//!    spaced, on the patch's sample grid), away from the impact; each bin's
-//!    median over them is the rolling background there, and it is subtracted from
-//!    that bin of every frame. The ABA is the wheelset's transfer times the excitation,
+//! 7. **Relative to the background** (version 3; on a lattice since version 4): more
+//!    frames, as in steps 1–4, centred on the recording's samples `n = i·L`,
+//!    `L = round(`[`BACKGROUND_STEP_S`]` · f_s)` (every 125 ms, counted from the
+//!    recording's first sample), for every `i` whose centre lies 0.1 … 1.0 s before or
+//!    after `t_c` ([`BACKGROUND_NEAR_S`], [`BACKGROUND_FAR_S`]): 7 or 8 on each side,
+//!    away from the impact. Each bin's median over them (of an even count, the mean of
+//!    the middle two) is the rolling background there, and it is subtracted from that
+//!    bin of every frame. Neighbouring candidates share the lattice's frames, so each
+//!    is computed once per window of the recording. The ABA is the wheelset's transfer times the excitation,
 //!    so in dB the transfer (its resonances, another wheelset's other ones) and the
 //!    speed's overall level cancel, leaving how far the impact rises above the
 //!    track's own noise in each band. A model trained on one wheelset then reads
@@ -51,7 +57,7 @@ use signal::{DbScale, Detrend, Scaling, Stft, StftParams, StftScratch, Window};
 use crate::DetectError;
 
 /// Version of the definition above; a model records the one it was trained on.
-pub const FEATURE_VERSION: u32 = 3;
+pub const FEATURE_VERSION: u32 = 4;
 /// Patch rate `f_p`, Hz: a quarter of the seed's 1 mm grid at 80 km/h.
 pub const PATCH_RATE_HZ: f64 = (80.0 / 3.6) / 4e-3;
 /// Samples per frame (46.08 ms).
@@ -72,15 +78,17 @@ pub const N_FEATURES: usize = N_FRAMES * N_BINS + N_SHAPE;
 pub const FLOOR_DB: f64 = -120.0;
 /// Resampled span of one patch, samples of the patch rate.
 const SPAN: usize = (N_FRAMES - 1) * HOP + FRAME_LEN;
-/// Background frames of step 7, half before and half after the centre.
-pub const N_BACKGROUND: usize = 16;
+/// Spacing of the background frames' lattice (step 7), s.
+pub const BACKGROUND_STEP_S: f64 = 0.125;
 /// Nearest and farthest background frame centres from the patch centre, s.
-const BACKGROUND_NEAR_S: f64 = 0.1;
-const BACKGROUND_FAR_S: f64 = 1.0;
+pub const BACKGROUND_NEAR_S: f64 = 0.1;
+pub const BACKGROUND_FAR_S: f64 = 1.0;
+/// Most background frames of one patch: `2·(⌊0.9 s / 125 ms⌋ + 1)`.
+const MAX_BACKGROUND: usize = 16;
 /// Interpolation kernel: cut-off, half width and Kaiser β.
 const CUTOFF_HZ: f64 = PATCH_RATE_HZ / 2.0;
-const KERNEL_HALF_WIDTH_S: f64 = 2e-3;
-const KAISER_BETA: f64 = 8.0;
+const KERNEL_HALF_WIDTH_S: f64 = 1.4e-3;
+const KAISER_BETA: f64 = 6.5;
 /// Lowest input rate the kernel serves: its stop band (from ~3.5 kHz) below Nyquist.
 pub const MIN_SAMPLE_RATE_HZ: f64 = 8000.0;
 /// Kernel table resolution: values per input sample spacing.
@@ -129,27 +137,15 @@ pub fn levels_half_span_s() -> f64 {
 }
 
 /// Half the patch's time span with its background frames, s, including the kernel:
-/// a candidate needs this much signal on each side for [`PatchExtractor::patch`].
+/// a candidate needs this much signal on each side for [`SignalPatches::patch`].
 pub fn half_span_s() -> f64 {
     #[allow(clippy::cast_precision_loss)]
     let frame = FRAME_LEN as f64 / 2.0 / PATCH_RATE_HZ;
-    levels_half_span_s().max(background_offset_s(N_BACKGROUND - 1) + frame + KERNEL_HALF_WIDTH_S)
-}
-
-/// Centre of background frame `i` from the patch centre, s: `i < N/2` before it,
-/// nearest first, the others after it; on the patch's sample grid.
-pub fn background_offset_s(i: usize) -> f64 {
-    let per_side = N_BACKGROUND / 2;
-    let k = i % per_side;
-    #[allow(clippy::cast_precision_loss)]
-    let u = k as f64 / (per_side - 1) as f64;
-    let s = (BACKGROUND_NEAR_S + u * (BACKGROUND_FAR_S - BACKGROUND_NEAR_S)) * PATCH_RATE_HZ;
-    let sign = if i < per_side { -1.0 } else { 1.0 };
-    sign * s.round() / PATCH_RATE_HZ
+    levels_half_span_s().max(BACKGROUND_FAR_S + frame + KERNEL_HALF_WIDTH_S)
 }
 
 /// Patch computer for one input sample rate: the kernel table and the STFT plan
-/// built once, scratch owned by the caller's thread.
+/// built once; [`PatchExtractor::over`] gives the patches of one signal.
 pub struct PatchExtractor {
     sample_rate_hz: f64,
     /// `h` sampled every `1/(TABLE_STEPS·f_s)` from `τ = 0` to the half width.
@@ -169,18 +165,31 @@ impl std::fmt::Debug for PatchExtractor {
     }
 }
 
-/// Per-thread working memory of [`PatchExtractor::patch`].
+/// Working memory of the patches of one signal.
 #[derive(Debug)]
-pub struct PatchScratch {
+struct PatchScratch {
     resampled: Vec<f32>,
     power: Vec<f32>,
     stft: StftScratch<f32>,
-    /// Background levels of step 7, bin-major (`N_BINS × N_BACKGROUND`).
-    background: Vec<f32>,
     /// Kernels by quantised phase ([`PHASE_STEPS`] per sample), each normalised to unit
     /// sum. Candidates sit on input samples, so every patch of a recording meets the
     /// same few phases (5 at 20 kHz) and the kernels are computed once.
     kernels: Vec<(u32, Vec<f64>)>,
+}
+
+/// The patches of one signal: its samples, where they start in the recording (the
+/// background lattice is on the recording's samples), and the lattice frames already
+/// computed, so candidates near each other share them.
+#[derive(Debug)]
+pub struct SignalPatches<'a> {
+    extractor: &'a PatchExtractor,
+    x: &'a [f32],
+    x_start: u64,
+    scratch: PatchScratch,
+    /// dB levels of lattice frames by lattice index, the ones near the last patch.
+    lattice: Vec<(u64, [f32; N_BINS])>,
+    /// Lattice spacing, input samples.
+    step: u64,
 }
 
 /// Resolution of a resampling phase, steps per input sample: a phase error below
@@ -212,6 +221,117 @@ fn sinc(x: f64) -> f64 {
     } else {
         let px = std::f64::consts::PI * x;
         px.sin() / px
+    }
+}
+
+impl SignalPatches<'_> {
+    /// The patch around `centre_s` (seconds after `x[0]`) into `out`
+    /// ([`N_FEATURES`] values): steps 1–7. `x` must hold [`half_span_s`] of signal on
+    /// each side of the centre; samples in m/s², finite.
+    pub fn patch(&mut self, centre_s: f64, out: &mut [f32]) -> Result<(), DetectError> {
+        let ex = self.extractor;
+        let fs = ex.sample_rate_hz;
+        // The whole reach is checked: the levels' and the lattice frames' lie inside it.
+        ex.check_reach(self.x, centre_s, half_span_s())?;
+        ex.compute_levels(self.x, centre_s, out, &mut self.scratch)?;
+        // 7. The lattice points 0.1–1.0 s away on either side, in recording samples.
+        #[allow(clippy::cast_precision_loss)]
+        let (centre, step) = (self.x_start as f64 + centre_s * fs, self.step as f64);
+        let (near, far) = (BACKGROUND_NEAR_S * fs, BACKGROUND_FAR_S * fs);
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let span = |a: f64, b: f64| (a / step).ceil().max(0.0) as u64..=(b / step).floor() as u64;
+        let (before, after) = (
+            span(centre - far, centre - near),
+            span(centre + near, centre + far),
+        );
+        let (first, last) = (*before.start(), *after.end());
+        // Frames more than a patch's reach from this one are not needed again soon.
+        self.lattice.retain(|(i, _)| {
+            *i + MAX_BACKGROUND as u64 >= first && *i <= last + MAX_BACKGROUND as u64
+        });
+        let mut levels = [[0.0f32; MAX_BACKGROUND]; N_BINS];
+        let mut n = 0;
+        for i in before.chain(after).take(MAX_BACKGROUND) {
+            let at = match self.lattice.iter().position(|(j, _)| *j == i) {
+                Some(at) => at,
+                None => {
+                    let frame = self.lattice_frame(i)?;
+                    self.lattice.push((i, frame));
+                    self.lattice.len() - 1
+                }
+            };
+            for (k, v) in self.lattice[at].1.iter().enumerate() {
+                levels[k][n] = *v;
+            }
+            n += 1;
+        }
+        if n == 0 {
+            return Err(DetectError::OutOfRange {
+                centre_s,
+                needed_s: half_span_s(),
+            });
+        }
+        for (k, bin) in levels.iter_mut().enumerate() {
+            let bin = &mut bin[..n];
+            bin.sort_unstable_by(f32::total_cmp);
+            let median = if n % 2 == 1 {
+                bin[n / 2]
+            } else {
+                0.5 * (bin[n / 2 - 1] + bin[n / 2])
+            };
+            for j in 0..N_FRAMES {
+                out[j * N_BINS + k] -= median;
+            }
+        }
+        Ok(())
+    }
+
+    /// [`SignalPatches::patch`] centred on sample `sample` of the recording.
+    pub fn patch_at_sample(&mut self, sample: u64, out: &mut [f32]) -> Result<(), DetectError> {
+        #[allow(clippy::cast_precision_loss)]
+        let centre_s = if sample >= self.x_start {
+            (sample - self.x_start) as f64 / self.extractor.sample_rate_hz
+        } else {
+            -((self.x_start - sample) as f64) / self.extractor.sample_rate_hz
+        };
+        self.patch(centre_s, out)
+    }
+
+    /// Steps 1–6 alone around `centre_s`: the absolute dB levels (re 1 (m/s²)²/Hz) and
+    /// the signed shape, in the layout of [`SignalPatches::patch`]. `x` must hold
+    /// [`levels_half_span_s`] of signal on each side of the centre.
+    pub fn levels(&mut self, centre_s: f64, out: &mut [f32]) -> Result<(), DetectError> {
+        let ex = self.extractor;
+        ex.check_reach(self.x, centre_s, levels_half_span_s())?;
+        ex.compute_levels(self.x, centre_s, out, &mut self.scratch)
+    }
+
+    /// Steps 1–4 for the frame centred on lattice point `i` (recording sample
+    /// `i·step`), inside the reach the caller checked.
+    fn lattice_frame(&mut self, i: u64) -> Result<[f32; N_BINS], DetectError> {
+        let ex = self.extractor;
+        #[allow(clippy::cast_precision_loss)]
+        let first_s = (i * self.step - self.x_start) as f64 / ex.sample_rate_hz
+            - FRAME_LEN as f64 / 2.0 / PATCH_RATE_HZ;
+        let PatchScratch {
+            resampled,
+            kernels,
+            power,
+            stft,
+        } = &mut self.scratch;
+        let frame = &mut resampled[..FRAME_LEN];
+        ex.resample(self.x, first_s, frame, kernels);
+        ex.stft
+            .frame_power(frame, power, stft)
+            .map_err(|e| DetectError::Signal(e.to_string()))?;
+        let mut out = [0.0f32; N_BINS];
+        for (o, &p) in out.iter_mut().zip(power.iter()) {
+            #[allow(clippy::cast_possible_truncation)]
+            {
+                *o = ex.db.to_db(f64::from(p)) as f32;
+            }
+        }
+        Ok(out)
     }
 }
 
@@ -266,14 +386,23 @@ impl PatchExtractor {
         self.sample_rate_hz
     }
 
-    /// Working memory for [`PatchExtractor::patch`].
-    pub fn make_scratch(&self) -> PatchScratch {
-        PatchScratch {
-            resampled: vec![0.0; SPAN],
-            power: vec![0.0; self.stft.n_bins()],
-            stft: self.stft.make_scratch(),
-            background: vec![0.0; N_BINS * N_BACKGROUND],
-            kernels: Vec::new(),
+    /// The patches of `x`, a signal whose first sample is sample `x_start` of its
+    /// recording (a window of a channel, or the whole of it with 0).
+    pub fn over<'a>(&'a self, x: &'a [f32], x_start: u64) -> SignalPatches<'a> {
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let step = ((BACKGROUND_STEP_S * self.sample_rate_hz).round() as u64).max(1);
+        SignalPatches {
+            extractor: self,
+            x,
+            x_start,
+            scratch: PatchScratch {
+                resampled: vec![0.0; SPAN],
+                power: vec![0.0; self.stft.n_bins()],
+                stft: self.stft.make_scratch(),
+                kernels: Vec::new(),
+            },
+            lattice: Vec::new(),
+            step,
         }
     }
 
@@ -302,68 +431,6 @@ impl PatchExtractor {
         #[allow(clippy::cast_precision_loss)]
         let frac = pos - i as f64;
         self.kernel[i] + frac * (self.kernel[i + 1] - self.kernel[i])
-    }
-
-    /// The patch around `centre_s` (seconds after `x[0]`) into `out`
-    /// ([`N_FEATURES`] values): steps 1–7. `x` must hold [`half_span_s`] of signal on
-    /// each side of the centre; samples in m/s², finite.
-    pub fn patch(
-        &self,
-        x: &[f32],
-        centre_s: f64,
-        out: &mut [f32],
-        scratch: &mut PatchScratch,
-    ) -> Result<(), DetectError> {
-        // The whole reach is checked: the levels' own span lies inside it.
-        self.check_reach(x, centre_s, half_span_s())?;
-        self.compute_levels(x, centre_s, out, scratch)?;
-        // 7. Each bin's median over the background frames, subtracted.
-        let PatchScratch {
-            resampled,
-            kernels,
-            power,
-            stft,
-            background,
-        } = scratch;
-        #[allow(clippy::cast_precision_loss)]
-        let frame_half_s = FRAME_LEN as f64 / 2.0 / PATCH_RATE_HZ;
-        for i in 0..N_BACKGROUND {
-            let frame = &mut resampled[..FRAME_LEN];
-            let first_s = centre_s + background_offset_s(i) - frame_half_s;
-            self.resample(x, first_s, frame, kernels);
-            self.stft
-                .frame_power(frame, power, stft)
-                .map_err(|e| DetectError::Signal(e.to_string()))?;
-            for (k, &p) in power.iter().take(N_BINS).enumerate() {
-                #[allow(clippy::cast_possible_truncation)]
-                {
-                    background[k * N_BACKGROUND + i] = self.db.to_db(f64::from(p)) as f32;
-                }
-            }
-        }
-        for k in 0..N_BINS {
-            let levels = &mut background[k * N_BACKGROUND..(k + 1) * N_BACKGROUND];
-            levels.sort_unstable_by(f32::total_cmp);
-            let median = 0.5 * (levels[N_BACKGROUND / 2 - 1] + levels[N_BACKGROUND / 2]);
-            for j in 0..N_FRAMES {
-                out[j * N_BINS + k] -= median;
-            }
-        }
-        Ok(())
-    }
-
-    /// Steps 1–6 alone around `centre_s`: the absolute dB levels (re 1 (m/s²)²/Hz) and
-    /// the signed shape, in the layout of [`PatchExtractor::patch`]. `x` must hold
-    /// [`levels_half_span_s`] of signal on each side of the centre.
-    pub fn levels(
-        &self,
-        x: &[f32],
-        centre_s: f64,
-        out: &mut [f32],
-        scratch: &mut PatchScratch,
-    ) -> Result<(), DetectError> {
-        self.check_reach(x, centre_s, levels_half_span_s())?;
-        self.compute_levels(x, centre_s, out, scratch)
     }
 
     /// Steps 1–6 into `out` ([`N_FEATURES`] values), `x` checked by the caller.
@@ -455,9 +522,16 @@ impl PatchExtractor {
         for (m, y) in out.iter_mut().enumerate() {
             #[allow(clippy::cast_precision_loss)]
             let t_in = (first_s + m as f64 / PATCH_RATE_HZ) * fs;
-            let base = t_in.floor();
+            // `t_in >= 0` (the reach is checked), so truncation is the floor and
+            // `+ 0.5` then truncation the rounding: inline, without libm's calls.
             #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-            let (mut n0, mut q) = (base as usize, ((t_in - base) * PHASE_STEPS).round() as u32);
+            let mut n0 = t_in as usize;
+            #[allow(
+                clippy::cast_possible_truncation,
+                clippy::cast_sign_loss,
+                clippy::cast_precision_loss
+            )]
+            let mut q = ((t_in - n0 as f64) * PHASE_STEPS + 0.5) as u32;
             #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
             if q == PHASE_STEPS as u32 {
                 (n0, q) = (n0 + 1, 0);

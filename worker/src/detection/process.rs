@@ -17,7 +17,7 @@ use db::sites;
 use db::trips::wire_name;
 use detect::Class;
 use detect::channel::Detection;
-use detect::detector::{ChunkWindow, Coverage, Detector, chunk_windows};
+use detect::detector::{ChunkWindow, Coverage, Detector, WINDOW_S, chunk_windows};
 use detect::sites::{KnownSite, Located, SiteOf, SiteParams, assign, site_kind};
 use futures_util::future::BoxFuture;
 use serde_json::{Value, json};
@@ -25,10 +25,6 @@ use tokio::runtime::Handle;
 
 use super::{load_trip, retry, sample_key};
 use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler};
-
-/// Samples a window owns, in seconds of recording: long against the screen's context
-/// (2.5 s at its lowest speed), short enough that a window is a few MB.
-pub const WINDOW_S: f64 = 60.0;
 
 const KIND: &str = detections::PROCESS_KIND;
 

@@ -195,3 +195,19 @@ pub fn columns(patches: &[LabelledPatch]) -> (Vec<f32>, Vec<Class>, Vec<f32>) {
         patches.iter().map(|p| p.peak_m_per_s2).collect(),
     )
 }
+
+/// CPU time this process has used so far (user + system, all threads), s, from
+/// `/proc/self/stat` (clock ticks of 10 ms): steadier than wall time on a shared host.
+#[allow(dead_code)]
+pub fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the command's closing parenthesis; utime and stime are 14 and 15.
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let ticks: Vec<f64> = rest
+        .split_whitespace()
+        .skip(11)
+        .take(2)
+        .filter_map(|v| v.parse().ok())
+        .collect();
+    ticks.iter().sum::<f64>() / 100.0
+}

@@ -28,11 +28,11 @@ fn relative_patch_of(x: &[f32], fs: f64, centre_s: f64) -> Vec<f32> {
 fn computed(x: &[f32], fs: f64, centre_s: f64, relative: bool) -> Vec<f32> {
     let ex = PatchExtractor::new(fs).expect("valid rate");
     let mut out = vec![0.0; N_FEATURES];
-    let mut scratch = ex.make_scratch();
+    let mut patches = ex.over(x, 0);
     if relative {
-        ex.patch(x, centre_s, &mut out, &mut scratch)
+        patches.patch(centre_s, &mut out)
     } else {
-        ex.levels(x, centre_s, &mut out, &mut scratch)
+        patches.levels(centre_s, &mut out)
     }
     .expect("in range");
     out
@@ -132,26 +132,26 @@ fn a_patch_needs_its_span_and_finite_samples() {
     let x = sampled(fs, 2.4, |t| t.sin());
     let ex = PatchExtractor::new(fs).expect("valid");
     let mut out = vec![0.0; N_FEATURES];
-    let mut s = ex.make_scratch();
     // The whole patch reaches its farthest background frame; its levels alone do not.
     for (edge, len, whole) in [
         (half_span_s(), 2.4, true),
         (levels_half_span_s(), 2.4, false),
     ] {
-        let call = |ex: &PatchExtractor, x: &[f32], c: f64, out: &mut [f32], s: &mut _| {
+        let call = |x: &[f32], c: f64, out: &mut [f32]| {
+            let mut patches = ex.over(x, 0);
             if whole {
-                ex.patch(x, c, out, s)
+                patches.patch(c, out)
             } else {
-                ex.levels(x, c, out, s)
+                patches.levels(c, out)
             }
         };
-        assert!(call(&ex, &x, edge + 1e-3, &mut out, &mut s).is_ok());
+        assert!(call(&x, edge + 1e-3, &mut out).is_ok());
         assert!(matches!(
-            call(&ex, &x, edge - 1e-3, &mut out, &mut s),
+            call(&x, edge - 1e-3, &mut out),
             Err(DetectError::OutOfRange { .. })
         ));
         assert!(matches!(
-            call(&ex, &x, len - edge + 1e-3, &mut out, &mut s),
+            call(&x, len - edge + 1e-3, &mut out),
             Err(DetectError::OutOfRange { .. })
         ));
     }
@@ -160,12 +160,12 @@ fn a_patch_needs_its_span_and_finite_samples() {
     let mut bad = x.clone();
     bad[20_000 + 18_000] = f32::INFINITY;
     assert_eq!(
-        ex.patch(&bad, 1.2, &mut out, &mut s),
+        ex.over(&bad, 0).patch(1.2, &mut out),
         Err(DetectError::NonFiniteSample { index: 38_000 })
     );
     bad[24_000] = f32::NAN;
     assert_eq!(
-        ex.levels(&bad, 1.2, &mut out, &mut s),
+        ex.over(&bad, 0).levels(1.2, &mut out),
         Err(DetectError::NonFiniteSample { index: 24_000 })
     );
     assert!(matches!(
@@ -193,35 +193,66 @@ fn noise_and_impact(fs: f64, len_s: f64, centre_s: f64) -> Vec<f32> {
     })
 }
 
+/// The centres (s after the recording's first sample) of the background frames of a
+/// patch centred `centre_s` after it, from the definition: the samples `i·L`,
+/// `L = round(0.125 s · f_s)`, lying 0.1–1.0 s from the centre.
+fn lattice_centres_s(fs: f64, centre_s: f64) -> Vec<f64> {
+    let step = (0.125 * fs).round();
+    (0..)
+        .map(|i| f64::from(i) * step / fs)
+        .take_while(|t| *t <= centre_s + 1.0)
+        .filter(|t| (0.1..=1.0).contains(&(t - centre_s).abs()))
+        .collect()
+}
+
+/// The median of `v` (the mean of the middle two of an even count).
+fn median(mut v: Vec<f32>) -> f32 {
+    v.sort_by(f32::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
 /// Property (step 7): the patch is the levels minus each bin's median over the
-/// background frames, computed here from `levels` at the frames' centres; so a
+/// background frames, computed here from `levels` at the lattice's centres; so a
 /// stationary signal reads about 0 dB, a gain (4×, +12 dB) changes nothing, and a
 /// linear filter common to impact and background (another wheelset's transfer, here a
 /// 500 Hz resonance) divides out where the signal is above the window's leakage.
 #[test]
 fn the_patch_is_relative_to_its_own_background() {
-    use detect::features::{N_BACKGROUND, background_offset_s};
-    let (fs, centre) = (20_000.0, 1.2);
-    let x = noise_and_impact(fs, 2.4, centre);
-    let rel = relative_patch_of(&x, fs, centre);
-    let abs = patch_of(&x, fs, centre);
-    // The background from the levels of frame 14 (the centre frame) of patches
-    // centred on each background frame.
-    for k in [5usize, 37, 80] {
-        let mut bg: Vec<f32> = (0..N_BACKGROUND)
-            .map(|i| patch_of(&x, fs, centre + background_offset_s(i))[14 * N_BINS + k])
-            .collect();
-        bg.sort_by(f32::total_cmp);
-        let median = 0.5 * (bg[N_BACKGROUND / 2 - 1] + bg[N_BACKGROUND / 2]);
-        for j in [0usize, 14, 28] {
-            let want = abs[j * N_BINS + k] - median;
-            let got = rel[j * N_BINS + k];
-            assert!(
-                (got - want).abs() < 1e-3,
-                "bin {k} frame {j}: {got} vs {want}"
+    let fs = 20_000.0;
+    let x = noise_and_impact(fs, 2.4, 1.2);
+    // On a lattice point and between two (7 + 7 and 7 + 8 frames).
+    for centre in [1.2, 1.2 + 0.07] {
+        let rel = relative_patch_of(&x, fs, centre);
+        let abs = patch_of(&x, fs, centre);
+        let centres = lattice_centres_s(fs, centre);
+        assert!((14..=16).contains(&centres.len()), "{centres:?}");
+        // The background from the levels of frame 14 (the centre frame) of patches
+        // centred on each lattice point.
+        for k in [5usize, 37, 80] {
+            let m = median(
+                centres
+                    .iter()
+                    .map(|&t| patch_of(&x, fs, t)[14 * N_BINS + k])
+                    .collect(),
             );
+            for j in [0usize, 14, 28] {
+                let want = abs[j * N_BINS + k] - m;
+                let got = rel[j * N_BINS + k];
+                assert!(
+                    (got - want).abs() < 1e-3,
+                    "centre {centre} s, bin {k} frame {j}: {got} vs {want}"
+                );
+            }
         }
     }
+    let centre = 1.2;
+    let rel = relative_patch_of(&x, fs, centre);
+    let abs = patch_of(&x, fs, centre);
     // The impact rises above the background in its band; the edges of the patch,
     // noise alone, read about 0 dB on average.
     let k = 37; // 803 Hz
@@ -287,26 +318,63 @@ fn the_patch_is_relative_to_its_own_background() {
     );
 }
 
+/// Property: a patch depends on the recording's samples around it alone. Taken from a
+/// window of the channel (which starts elsewhere on the lattice's grid), or after
+/// other patches whose background frames it shares, it is the same to the bit.
+#[test]
+fn a_patch_is_the_same_from_any_window_and_in_any_order() {
+    let fs = 20_000.0;
+    let x = noise_and_impact(fs, 6.0, 3.0);
+    let ex = PatchExtractor::new(fs).expect("valid rate");
+    // Centres 40 ms apart share most of their lattice frames.
+    let centres: Vec<u64> = (0..12).map(|i| 45_000 + 800 * i + 7 * i * i).collect();
+    let alone = |x: &[f32], start: u64, c: u64| {
+        let mut out = vec![0.0; N_FEATURES];
+        ex.over(x, start)
+            .patch_at_sample(c, &mut out)
+            .expect("in range");
+        out
+    };
+    let mut shared = ex.over(&x, 0);
+    for &c in centres.iter().chain(centres.iter().rev()) {
+        let mut out = vec![0.0; N_FEATURES];
+        shared.patch_at_sample(c, &mut out).expect("in range");
+        assert_eq!(out, alone(&x, 0, c), "patch at sample {c}, frames shared");
+        for start in [1u64, 9_999, 20_001] {
+            let window = &x[usize::try_from(start).expect("small")..];
+            assert_eq!(
+                alone(window, start, c),
+                out,
+                "patch at sample {c} from a window starting at {start}"
+            );
+        }
+    }
+}
+
 #[test]
 fn what_would_fold_into_the_patch_band_is_suppressed() {
-    // A tone at 4.5 kHz would alias to 5 555.6 − 4 500 = 1 056 Hz (bin 49) at the
-    // patch rate; the interpolation kernel must keep it 60 dB below its own level.
+    // A tone at f above 3.56 kHz would alias to 5 555.6 − f Hz (4.5 kHz: 1 056 Hz, bin
+    // 49) at the patch rate; the interpolation kernel must keep it 60 dB below its own
+    // level.
     let fs = 20_000.0;
     let amplitude = 100.0;
     #[allow(clippy::cast_precision_loss)]
     let level = 10.0 * (amplitude * amplitude * FRAME_LEN as f64 / (3.0 * PATCH_RATE_HZ)).log10();
-    let x = sampled(fs, 0.4, |t| {
-        amplitude * (2.0 * std::f64::consts::PI * 4500.0 * t).sin()
-    });
-    let p = patch_of(&x, fs, 0.2);
-    let loudest = p[..N_FRAMES * N_BINS]
-        .iter()
-        .copied()
-        .fold(f32::NEG_INFINITY, f32::max);
-    assert!(
-        f64::from(loudest) < level - 60.0,
-        "aliased tone at {loudest} dB, the tone itself {level} dB"
-    );
+    // 3.6 kHz (the stop band's edge, folding to 1 956 Hz) to well inside it.
+    for f in [3600.0, 4500.0, 7000.0] {
+        let x = sampled(fs, 0.4, |t| {
+            amplitude * (2.0 * std::f64::consts::PI * f * t).sin()
+        });
+        let p = patch_of(&x, fs, 0.2);
+        let loudest = p[..N_FRAMES * N_BINS]
+            .iter()
+            .copied()
+            .fold(f32::NEG_INFINITY, f32::max);
+        assert!(
+            f64::from(loudest) < level - 60.0,
+            "tone at {f} Hz aliased to {loudest} dB, the tone itself {level} dB"
+        );
+    }
 }
 
 #[test]
