@@ -223,6 +223,7 @@ impl JobHandler for ProcessTrip {
             detector.validate().map_err(|e| {
                 JobFailure::Permanent(format!("model {} cannot run here: {e}", args.model_id))
             })?;
+            let loaded_s = started.elapsed().as_secs_f64();
             let fixes = trip.fixes;
             let layout = Arc::new(trip.labelled.layout);
             let fs = trip.labelled.sample_rate_hz;
@@ -271,6 +272,7 @@ impl JobHandler for ProcessTrip {
             for t in tasks {
                 all.extend(t.await.map_err(|e| retry(KIND)(&e))??);
             }
+            let detected_s = started.elapsed().as_secs_f64();
             let all = detector.finish(&layout, all);
             let mut by_kind = std::collections::BTreeMap::<&str, usize>::new();
             for d in &all {
@@ -286,6 +288,13 @@ impl JobHandler for ProcessTrip {
                 "confirmed": all.iter().filter(|d| d.confirmed).count(),
                 "coverage": coverage,
                 "seconds": seconds,
+                // Where the time went: loading the trip and the model, reading the
+                // store and detecting, fusing.
+                "phases_s": {
+                    "loading": loaded_s,
+                    "detecting": detected_s - loaded_s,
+                    "fusing": seconds - detected_s,
+                },
                 "real_time_factor": layout.duration_s() / seconds.max(1e-9),
             });
             Ok(Completion::Commit(Box::new(ProcessRecord {
