@@ -84,6 +84,9 @@ fn main() {
             }
             eprintln!("passages below the floor (below, all): {below:?}");
         }
+        if std::env::var_os("SQUATS").is_some() {
+            squat_calls(&trips, screen_params, &params, &detector.model);
+        }
         let mut all: Vec<Vec<Detection>> = Vec::new();
         for trip in &trips {
             let screen = Screen::new(trip.fs, screen_params).expect("screen");
@@ -182,6 +185,46 @@ fn main() {
         }
         let ev = evaluate(&results, EvalParams::default()).expect("evaluates");
         println!("== {test}\n{}", ev.table());
+    }
+}
+
+/// `SQUATS=1`: what the model calls each squat passage's labelled patch (its peak,
+/// wherever the screen put candidates), by severity and 20 km/h band, and how many
+/// peaks are below the floor: whether a miss is the classifier's or the signal's.
+fn squat_calls(
+    trips: &[support::Trip],
+    screen: ScreenParams,
+    params: &ChannelParams,
+    model: &detect::logistic::Model,
+) {
+    let mut calls = std::collections::BTreeMap::<(String, u32), [usize; 5]>::new();
+    let mut work = Vec::new();
+    for trip in trips {
+        let (patches, _, _) = support::labelled(std::slice::from_ref(trip), screen, params);
+        for p in patches.iter().filter(|p| p.class == detect::Class::Squat) {
+            let Some(d) = p.defect.map(|i| &trip.defects[i]) else {
+                continue;
+            };
+            let severity = match (d.depth_m, d.length_m) {
+                (Some(depth), Some(length)) => bundle::Severity::of_squat(depth, length).name(),
+                _ => "unknown",
+            };
+            #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+            let band = (p.speed_m_per_s * 3.6 / 20.0).floor() as u32 * 20;
+            let e = calls.entry((severity.to_owned(), band)).or_default();
+            if f64::from(p.peak_m_per_s2) < params.floors.of(detect::Class::Squat) {
+                e[4] += 1;
+            }
+            let call = model.decide(&p.features, &mut work).class;
+            e[detect::Class::ALL
+                .iter()
+                .position(|c| *c == call)
+                .unwrap_or(0)] += 1;
+        }
+    }
+    eprintln!("squat passages' patches called (none, squat, joint, weld; peak below the floor):");
+    for ((severity, band), c) in calls {
+        eprintln!("  {severity:9} {band:3}-{:3} km/h: {c:?}", band + 20);
     }
 }
 
