@@ -40,9 +40,11 @@
 //!    after `t_c` ([`BACKGROUND_NEAR_S`], [`BACKGROUND_FAR_S`]): 7 or 8 on each side,
 //!    away from the impact. Each bin's median over them (of an even count, the mean of
 //!    the middle two) is the rolling background there, and it is subtracted from that
-//!    bin of every frame. Neighbouring candidates share the lattice's frames, so each
-//!    is computed once per window of the recording. The ABA is the wheelset's transfer times the excitation,
-//!    so in dB the transfer (its resonances, another wheelset's other ones) and the
+//!    bin of every frame. Distances are whole samples: `round(0.1 s · f_s)` to
+//!    `round(1 s · f_s)` from the recording's sample nearest `t_c`. Neighbouring
+//!    candidates share the lattice's frames, so each is computed once per window of
+//!    the recording. The ABA is the wheelset's transfer times the excitation, so in dB
+//!    the transfer (its resonances, another wheelset's other ones) and the
 //!    speed's overall level cancel, leaving how far the impact rises above the
 //!    track's own noise in each band. A model trained on one wheelset then reads
 //!    another's patches alike. The shape values are unchanged.
@@ -129,7 +131,7 @@ impl FeatureDef {
 }
 
 /// Half the time span of the patch's own frames around its centre, s, including the
-/// kernel: [`PatchExtractor::levels`] needs this much signal on each side.
+/// kernel: [`SignalPatches::levels`] needs this much signal on each side.
 pub fn levels_half_span_s() -> f64 {
     #[allow(clippy::cast_precision_loss)]
     let half = SPAN as f64 / 2.0 / PATCH_RATE_HZ;
@@ -233,15 +235,24 @@ impl SignalPatches<'_> {
         // The whole reach is checked: the levels' and the lattice frames' lie inside it.
         ex.check_reach(self.x, centre_s, half_span_s())?;
         ex.compute_levels(self.x, centre_s, out, &mut self.scratch)?;
-        // 7. The lattice points 0.1–1.0 s away on either side, in recording samples.
-        #[allow(clippy::cast_precision_loss)]
-        let (centre, step) = (self.x_start as f64 + centre_s * fs, self.step as f64);
-        let (near, far) = (BACKGROUND_NEAR_S * fs, BACKGROUND_FAR_S * fs);
+        // 7. The lattice points 0.1–1.0 s away on either side of the recording's sample
+        // nearest the centre, in whole samples: no rounding decides a frame at the
+        // range's ends, so the set is the same from any window.
         #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-        let span = |a: f64, b: f64| (a / step).ceil().max(0.0) as u64..=(b / step).floor() as u64;
+        let (centre, near, far) = (
+            (self.x_start as f64 + centre_s * fs).round() as u64,
+            (BACKGROUND_NEAR_S * fs).round() as u64,
+            (BACKGROUND_FAR_S * fs).round() as u64,
+        );
+        let step = self.step;
+        // The reach check keeps `centre − far` above the signal's first sample.
+        let start = centre.checked_sub(far).ok_or(DetectError::OutOfRange {
+            centre_s,
+            needed_s: half_span_s(),
+        })?;
         let (before, after) = (
-            span(centre - far, centre - near),
-            span(centre + near, centre + far),
+            start.div_ceil(step)..=(centre - near) / step,
+            (centre + near).div_ceil(step)..=(centre + far) / step,
         );
         let (first, last) = (*before.start(), *after.end());
         // Frames more than a patch's reach from this one are not needed again soon.
@@ -471,8 +482,8 @@ impl PatchExtractor {
     }
 
     /// `OutOfRange` when `x` does not hold the input samples that ±`half_s` around
-    /// `centre_s` reads (a half span of [`half_span_s`]'s kind, whose 2 ms kernel
-    /// allowance is replaced by this rate's `taps + 1` samples), `NonFiniteSample` when
+    /// `centre_s` reads (a half span of [`half_span_s`]'s kind, whose kernel allowance
+    /// is replaced by this rate's `taps + 1` samples), `NonFiniteSample` when
     /// one of them is not finite.
     fn check_reach(&self, x: &[f32], centre_s: f64, half_s: f64) -> Result<(), DetectError> {
         let fs = self.sample_rate_hz;

@@ -195,13 +195,23 @@ fn noise_and_impact(fs: f64, len_s: f64, centre_s: f64) -> Vec<f32> {
 
 /// The centres (s after the recording's first sample) of the background frames of a
 /// patch centred `centre_s` after it, from the definition: the samples `i·L`,
-/// `L = round(0.125 s · f_s)`, lying 0.1–1.0 s from the centre.
+/// `L = round(0.125 s · f_s)`, lying `round(0.1 s · f_s)` to `round(1 s · f_s)`
+/// samples from the sample nearest the centre.
 fn lattice_centres_s(fs: f64, centre_s: f64) -> Vec<f64> {
-    let step = (0.125 * fs).round();
+    #[allow(clippy::cast_possible_truncation)]
+    let whole = |v: f64| v.round() as i64;
+    let (step, near, far, c) = (
+        whole(0.125 * fs),
+        whole(0.1 * fs),
+        whole(fs),
+        whole(centre_s * fs),
+    );
+    #[allow(clippy::cast_precision_loss)]
     (0..)
-        .map(|i| f64::from(i) * step / fs)
-        .take_while(|t| *t <= centre_s + 1.0)
-        .filter(|t| (0.1..=1.0).contains(&(t - centre_s).abs()))
+        .map(|i| i * step)
+        .take_while(|n| *n <= c + far)
+        .filter(|n| (near..=far).contains(&(n - c).abs()))
+        .map(|n| n as f64 / fs)
         .collect()
 }
 
@@ -223,34 +233,44 @@ fn median(mut v: Vec<f32>) -> f32 {
 /// 500 Hz resonance) divides out where the signal is above the window's leakage.
 #[test]
 fn the_patch_is_relative_to_its_own_background() {
-    let fs = 20_000.0;
-    let x = noise_and_impact(fs, 2.4, 1.2);
-    // On a lattice point and between two (7 + 7 and 7 + 8 frames).
-    for centre in [1.2, 1.2 + 0.07] {
-        let rel = relative_patch_of(&x, fs, centre);
-        let abs = patch_of(&x, fs, centre);
-        let centres = lattice_centres_s(fs, centre);
-        assert!((14..=16).contains(&centres.len()), "{centres:?}");
-        // The background from the levels of frame 14 (the centre frame) of patches
-        // centred on each lattice point.
-        for k in [5usize, 37, 80] {
-            let m = median(
-                centres
-                    .iter()
-                    .map(|&t| patch_of(&x, fs, t)[14 * N_BINS + k])
-                    .collect(),
+    for fs in [20_000.0, 8_000.0, 44_100.0, 48_000.0] {
+        let x = noise_and_impact(fs, 2.4, 1.2);
+        #[allow(clippy::cast_precision_loss)]
+        let step = (0.125 * fs).round();
+        // On a lattice point, between two, and a lattice point exactly 0.1 s and
+        // exactly 1 s away (both ends of the range are in it).
+        let centres = [
+            1.2,
+            1.27,
+            (9.0 * step + (0.1 * fs).round()) / fs,
+            (2.0 * step + fs.round()) / fs,
+        ];
+        for centre in centres {
+            let rel = relative_patch_of(&x, fs, centre);
+            let abs = patch_of(&x, fs, centre);
+            let lattice = lattice_centres_s(fs, centre);
+            assert!(
+                (14..=16).contains(&lattice.len()),
+                "{fs} Hz, {centre} s: {lattice:?}"
             );
-            for j in [0usize, 14, 28] {
-                let want = abs[j * N_BINS + k] - m;
-                let got = rel[j * N_BINS + k];
-                assert!(
-                    (got - want).abs() < 1e-3,
-                    "centre {centre} s, bin {k} frame {j}: {got} vs {want}"
-                );
+            // The background from the levels of frame 14 (the centre frame) of patches
+            // centred on each lattice point.
+            let frames: Vec<Vec<f32>> = lattice.iter().map(|&t| patch_of(&x, fs, t)).collect();
+            for k in [5usize, 37, 80] {
+                let m = median(frames.iter().map(|f| f[14 * N_BINS + k]).collect());
+                for j in [0usize, 14, 28] {
+                    let want = abs[j * N_BINS + k] - m;
+                    let got = rel[j * N_BINS + k];
+                    assert!(
+                        (got - want).abs() < 1e-3,
+                        "{fs} Hz, centre {centre} s, bin {k} frame {j}: {got} vs {want}"
+                    );
+                }
             }
         }
     }
-    let centre = 1.2;
+    let (fs, centre) = (20_000.0, 1.2);
+    let x = noise_and_impact(fs, 2.4, centre);
     let rel = relative_patch_of(&x, fs, centre);
     let abs = patch_of(&x, fs, centre);
     // The impact rises above the background in its band; the edges of the patch,
@@ -323,30 +343,48 @@ fn the_patch_is_relative_to_its_own_background() {
 /// other patches whose background frames it shares, it is the same to the bit.
 #[test]
 fn a_patch_is_the_same_from_any_window_and_in_any_order() {
-    let fs = 20_000.0;
-    let x = noise_and_impact(fs, 6.0, 3.0);
-    let ex = PatchExtractor::new(fs).expect("valid rate");
-    // Centres 40 ms apart share most of their lattice frames.
-    let centres: Vec<u64> = (0..12).map(|i| 45_000 + 800 * i + 7 * i * i).collect();
-    let alone = |x: &[f32], start: u64, c: u64| {
-        let mut out = vec![0.0; N_FEATURES];
-        ex.over(x, start)
-            .patch_at_sample(c, &mut out)
-            .expect("in range");
-        out
-    };
-    let mut shared = ex.over(&x, 0);
-    for &c in centres.iter().chain(centres.iter().rev()) {
-        let mut out = vec![0.0; N_FEATURES];
-        shared.patch_at_sample(c, &mut out).expect("in range");
-        assert_eq!(out, alone(&x, 0, c), "patch at sample {c}, frames shared");
-        for start in [1u64, 9_999, 20_001] {
-            let window = &x[usize::try_from(start).expect("small")..];
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    for fs in [20_000.0, 48_000.0] {
+        let x = noise_and_impact(fs, 6.0, 3.0);
+        let ex = PatchExtractor::new(fs).expect("valid rate");
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let (step, near, far, at) = (
+            (0.125 * fs).round() as u64,
+            (0.1 * fs).round() as u64,
+            fs.round() as u64,
+            (2.3 * fs) as u64,
+        );
+        // Centres 40 ms apart share most of their lattice frames; two have a lattice
+        // point exactly at the ends of the range.
+        let mut centres: Vec<u64> = (0..10).map(|i| at + 800 * i + 7 * i * i).collect();
+        centres.push(at.div_ceil(step) * step + near);
+        centres.push(at.div_ceil(step) * step + far);
+        let alone = |x: &[f32], start: u64, c: u64| {
+            let mut out = vec![0.0; N_FEATURES];
+            ex.over(x, start)
+                .patch_at_sample(c, &mut out)
+                .expect("in range");
+            out
+        };
+        let mut shared = ex.over(&x, 0);
+        for &c in centres.iter().chain(centres.iter().rev()) {
+            let mut out = vec![0.0; N_FEATURES];
+            shared.patch_at_sample(c, &mut out).expect("in range");
             assert_eq!(
-                alone(window, start, c),
                 out,
-                "patch at sample {c} from a window starting at {start}"
+                alone(&x, 0, c),
+                "{fs} Hz, patch at sample {c}, frames shared"
             );
+            let random: u64 = rng.random_range(1..20_000);
+            for start in [1u64, 17, 9_999, 20_001, random] {
+                let window = &x[usize::try_from(start).expect("small")..];
+                assert_eq!(
+                    alone(window, start, c),
+                    out,
+                    "{fs} Hz, patch at sample {c} from a window starting at {start}"
+                );
+            }
         }
     }
 }
