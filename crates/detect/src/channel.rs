@@ -395,10 +395,12 @@ pub fn detect_chunk(
     Ok(out)
 }
 
-/// Context a chunk needs on each side for [`detect_chunk`], samples.
+/// Context a chunk needs on each side for [`detect_chunk`], samples: the patch's half
+/// span, whose kernel allowance the reach check replaces by `taps + 2` samples (2 to 3
+/// more than the kernel's half width).
 pub fn chunk_margin(screen: &Screen, extractor: &PatchExtractor) -> usize {
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-    let patch = (half_span_s() * extractor.sample_rate_hz()).ceil() as usize + 2;
+    let patch = (half_span_s() * extractor.sample_rate_hz()).ceil() as usize + 3;
     screen.margin().max(patch)
 }
 

@@ -483,14 +483,16 @@ impl PatchExtractor {
 
     /// `OutOfRange` when `x` does not hold the input samples that ±`half_s` around
     /// `centre_s` reads (a half span of [`half_span_s`]'s kind, whose kernel allowance
-    /// is replaced by this rate's `taps + 1` samples), `NonFiniteSample` when
+    /// is replaced by this rate's `taps + 2` samples: one for the floor of a kernel's
+    /// position, one for a lattice frame's centre and range rounded to whole samples),
+    /// `NonFiniteSample` when
     /// one of them is not finite.
     fn check_reach(&self, x: &[f32], centre_s: f64, half_s: f64) -> Result<(), DetectError> {
         let fs = self.sample_rate_hz;
         #[allow(clippy::cast_precision_loss)]
         let len_s = x.len() as f64 / fs;
         #[allow(clippy::cast_precision_loss)]
-        let reach_s = half_s - KERNEL_HALF_WIDTH_S + (self.taps + 1) as f64 / fs;
+        let reach_s = half_s - KERNEL_HALF_WIDTH_S + (self.taps + 2) as f64 / fs;
         let (lo_s, hi_s) = (centre_s - reach_s, centre_s + reach_s);
         if !(centre_s.is_finite() && lo_s >= 0.0 && hi_s < len_s) {
             return Err(DetectError::OutOfRange {
