@@ -54,7 +54,7 @@
 //! construction.
 
 use serde::{Deserialize, Serialize};
-use signal::{Detrend, Scaling, Stft, StftParams, StftScratch, Window};
+use signal::{DbScale, Detrend, Scaling, Stft, StftParams, StftScratch, Window};
 
 use crate::DetectError;
 
@@ -155,6 +155,8 @@ pub struct PatchExtractor {
     /// Kernel half width in input samples (taps on each side).
     taps: usize,
     stft: Stft<f32>,
+    /// Step 4's scale: re 1 (m/s²)²/Hz, floored at [`FLOOR_DB`].
+    db: DbScale,
 }
 
 impl std::fmt::Debug for PatchExtractor {
@@ -336,7 +338,7 @@ impl SignalPatches<'_> {
             .map_err(|e| DetectError::Signal(e.to_string()))?;
         let mut out = [0.0f32; N_BINS];
         for (o, &p) in out.iter_mut().zip(power.iter()) {
-            *o = level_db(p);
+            *o = ex.db.to_db_f32(p);
         }
         Ok(out)
     }
@@ -378,11 +380,13 @@ impl PatchExtractor {
             detrend: Detrend::Constant,
         })
         .map_err(|e| DetectError::Signal(e.to_string()))?;
+        let db = DbScale::new(1.0, FLOOR_DB).map_err(|e| DetectError::Signal(e.to_string()))?;
         Ok(Self {
             sample_rate_hz,
             kernel,
             taps,
             stft,
+            db,
         })
     }
 
@@ -474,7 +478,7 @@ impl PatchExtractor {
                 .iter_mut()
                 .zip(power.iter())
             {
-                *o = level_db(p);
+                *o = self.db.to_db_f32(p);
             }
         }
         signed_shape(resampled, &mut out[N_FRAMES * N_BINS..]);
@@ -558,19 +562,6 @@ impl PatchExtractor {
                 *y = value as f32;
             }
         }
-    }
-}
-
-/// Step 4: `10·log10(PSD / 1 (m/s²)²/Hz)` floored at [`FLOOR_DB`] (NaN, zero and
-/// negative powers too). In f32, the patch's own precision (a PSD's f32 rounding is
-/// 5e-7 dB already): the f64 logarithm had cost 7 % of the detector's time.
-fn level_db(power: f32) -> f32 {
-    #[allow(clippy::cast_possible_truncation)]
-    let floor = FLOOR_DB as f32;
-    if power > 0.0 {
-        (10.0 * power.log10()).max(floor)
-    } else {
-        floor
     }
 }
 

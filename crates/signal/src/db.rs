@@ -66,6 +66,21 @@ impl DbScale {
         }
     }
 
+    /// [`DbScale::to_db`] in f32, for values kept in f32 anyway (a PSD's f32 rounding is
+    /// 5e-7 dB already): the f64 logarithm and the widening cost more than the rest of
+    /// a spectrogram frame's dB conversion.
+    pub fn to_db_f32(&self, power: f32) -> f32 {
+        #[allow(clippy::cast_possible_truncation)]
+        let (reference, floor) = (self.reference as f32, self.floor_db as f32);
+        let ratio = power / reference;
+        // `ratio > 0` is false for NaN, zero and negatives.
+        if ratio > 0.0 {
+            (10.0 * ratio.log10()).max(floor)
+        } else {
+            floor
+        }
+    }
+
     /// Inverse of [`DbScale::to_db`] above the floor: `reference·10^(L/10)`.
     pub fn from_db(&self, level_db: f64) -> f64 {
         self.reference * 10f64.powf(level_db / 10.0)

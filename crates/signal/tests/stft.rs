@@ -432,6 +432,17 @@ fn decibels_have_a_floor() {
     for p in [0.0, -1.0, f64::NAN, 1e-300] {
         assert!((db.to_db(p) - -150.0).abs() < 1e-12, "{p}");
     }
+    // The f32 path: the f64 one's values within f32's precision, the same floor.
+    for p in [1e-4f32, 1e-6, 3.7e-3, 2.5e4, 1e-20] {
+        let want = db.to_db(f64::from(p));
+        assert!(
+            (f64::from(db.to_db_f32(p)) - want).abs() < 1e-4,
+            "{p}: {want}"
+        );
+    }
+    for p in [0.0f32, -1.0, f32::NAN] {
+        assert!((db.to_db_f32(p) - -150.0).abs() < 1e-4, "{p}");
+    }
     // Spectrogram in dB: silence sits on the floor instead of -inf.
     let stft = Stft::<f64>::new(params(
         Window::HannPeriodic,
