@@ -63,6 +63,9 @@ pub struct Campaign {
     /// The wheelset under every axle (a WERAN scenario's `wheelset`: the SMW-like table by
     /// default, or a mode table of its own).
     pub wheelset: WheelsetSpec,
+    /// Each run's wheelset drawn around `wheelset` (`null` = every run has `wheelset`);
+    /// see [`crate::wheelsets`].
+    pub wheelset_variation: Option<WheelsetVariation>,
     /// Simple straight line geometry for `lat`/`lon`; `null` = no coordinates.
     pub geometry: Option<GeometrySpec>,
     /// The runs, in date order (squats grow from one to the next).
@@ -96,6 +99,7 @@ impl Default for Campaign {
             welds: Vec::new(),
             random_welds: None,
             wheelset: WheelsetSpec::default(),
+            wheelset_variation: None,
             geometry: None,
             runs: vec![RunSpec::default()],
         }
@@ -323,6 +327,18 @@ impl Default for RandomWelds {
             min_spacing_m: 25.0,
         }
     }
+}
+
+/// Ranges of a run's wheelset around the campaign's (uniform draws, seeded per run).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WheelsetVariation {
+    /// Factor on every flexible mode's natural frequency, `[lo, hi]`.
+    pub frequency_factor: [f64; 2],
+    /// Factor on every flexible mode's damping ratio, `[lo, hi]` (ratios capped at 0.5).
+    pub damping_factor: [f64; 2],
+    /// Unsprung mass per wheel, kg, `[lo, hi]`.
+    pub unsprung_mass_per_wheel_kg: [f64; 2],
 }
 
 /// An insulated rail joint in both rails (a dipped joint).

@@ -16,6 +16,7 @@ pub mod linear;
 pub mod motion;
 pub mod roughness;
 pub mod run;
+pub mod wheelsets;
 pub mod windows;
 
 use sha2::{Digest, Sha256};

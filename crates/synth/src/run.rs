@@ -17,6 +17,7 @@ use crate::campaign::{Campaign, WavEncoding};
 use crate::line::{Line, Shape, gauss, rail_index};
 use crate::linear::LinearResponse;
 use crate::motion::{Motion, position_csv};
+use crate::wheelsets::run_wheelset;
 use crate::windows::{
     Placed, Vehicle, Window, blend, frame, plan_windows, simulate_window, window_scenario,
 };
@@ -222,13 +223,14 @@ pub fn generate_run(
     for w in &windows {
         needed.insert((w.section, w.speed_kmh.to_bits()), ());
     }
+    let vehicle = Vehicle::of_run(c, k);
     let clock = std::time::Instant::now();
     let mut green: BTreeMap<(usize, u64), GreenFunctions> = BTreeMap::new();
     for &(s, v) in needed.keys() {
         if cancel() {
             return Err(SynthError::Cancelled);
         }
-        let sc = track_scenario(c, line, s, f64::from_bits(v))?;
+        let sc = track_scenario(&vehicle, line, s, f64::from_bits(v))?;
         let g = greens
             .green(&sc.green_inputs())
             .map_err(|e| SynthError::Model(format!("Green's functions: {e}")))?;
@@ -236,7 +238,7 @@ pub fn generate_run(
     }
     let linear: Vec<LinearResponse> = (0..line.sections.len())
         .map(|s| {
-            let sc = track_scenario(c, line, s, mean_class)?;
+            let sc = track_scenario(&vehicle, line, s, mean_class)?;
             let g = &green[&(s, mean_class.to_bits())];
             Ok(LinearResponse::design(g, &sc.wheelset, &sc.hertz, q, fs))
         })
@@ -244,7 +246,6 @@ pub fn generate_run(
 
     let green_s = clock.elapsed().as_secs_f64();
     // Non-linear passages, in parallel.
-    let vehicle = Vehicle::of(c);
     let placed: Vec<Placed> = windows
         .par_iter()
         .map(|w| {
@@ -329,7 +330,7 @@ pub fn generate_run(
 /// The scenario of section `s` at `speed_kmh` without a surface: what the Green's
 /// functions and the linear model depend on.
 fn track_scenario(
-    c: &Campaign,
+    vehicle: &Vehicle,
     line: &Line,
     s: usize,
     speed_kmh: f64,
@@ -342,7 +343,7 @@ fn track_scenario(
         section: s,
         speed_kmh,
     };
-    window_scenario(line, &probe, &Vehicle::of(c), -0.6, 0.9)
+    window_scenario(line, &probe, vehicle, -0.6, 0.9)
 }
 
 /// Smooth step from 0 at `u = −1` to 1 at `u = 1`.
@@ -417,7 +418,7 @@ fn linear_channel(
 
 fn trip_json(c: &Campaign, k: usize, n_channels: usize, scale: f64) -> String {
     let run = &c.runs[k];
-    let notes = format!(
+    let mut notes = format!(
         "synthetic: campaign {} run {} of {}, seed {}, squatwatch-synth {}",
         c.name,
         k + 1,
@@ -425,6 +426,9 @@ fn trip_json(c: &Campaign, k: usize, n_channels: usize, scale: f64) -> String {
         c.seed,
         env!("CARGO_PKG_VERSION")
     );
+    if let Some(table) = c.wheelset_variation.as_ref().and(run_wheelset(c, k).table) {
+        notes.push_str(&format!("; wheelset: {}", table.name));
+    }
     let mut s = smw_trip_json(&SmwTrip {
         n_channels,
         scale,

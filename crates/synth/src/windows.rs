@@ -107,12 +107,12 @@ pub struct Vehicle {
 }
 
 impl Vehicle {
-    /// The campaign's.
-    pub fn of(c: &crate::campaign::Campaign) -> Self {
+    /// The campaign's in run `k` (its wheelset: [`crate::wheelsets::run_wheelset`]).
+    pub fn of_run(c: &crate::campaign::Campaign, k: usize) -> Self {
         Self {
             static_load_kn: c.static_load_kn,
             contact: c.contact,
-            wheelset: c.wheelset.clone(),
+            wheelset: crate::wheelsets::run_wheelset(c, k),
         }
     }
 }

@@ -355,6 +355,32 @@ impl Campaign {
                 c.push(e.path, e.message);
             }
         }
+        if let Some(v) = &self.wheelset_variation {
+            c.pair(
+                "wheelset_variation.frequency_factor",
+                v.frequency_factor,
+                0.5,
+                2.0,
+            );
+            c.pair(
+                "wheelset_variation.damping_factor",
+                v.damping_factor,
+                0.1,
+                5.0,
+            );
+            c.pair(
+                "wheelset_variation.unsprung_mass_per_wheel_kg",
+                v.unsprung_mass_per_wheel_kg,
+                100.0,
+                5000.0,
+            );
+            if self.wheelset.model == weran::scenario::WheelsetModel::Rigid {
+                c.push(
+                    "wheelset_variation",
+                    "a rigid wheel has no modes to vary: give wheelset.model \"smw_like\" or \"table\"",
+                );
+            }
+        }
         if let Some(g) = &self.geometry {
             c.range("geometry.start_lat_deg", g.start_lat_deg, -85.0, 85.0);
             c.range("geometry.start_lon_deg", g.start_lon_deg, -180.0, 180.0);
@@ -468,6 +494,11 @@ mod tests {
             ..RandomWelds::default()
         });
         c.wheelset.model = weran::scenario::WheelsetModel::Table;
+        c.wheelset_variation = Some(crate::campaign::WheelsetVariation {
+            frequency_factor: [1.2, 0.9],
+            damping_factor: [0.5, 9.0],
+            unsprung_mass_per_wheel_kg: [f64::NAN, 1000.0],
+        });
         let Err(SynthError::Invalid(errors)) = c.validate() else {
             panic!("accepted a bad campaign");
         };
@@ -482,9 +513,29 @@ mod tests {
             "random_welds.dip_fraction",
             "random_welds.crown_length_mm[1]",
             "wheelset.table",
+            "wheelset_variation.frequency_factor",
+            "wheelset_variation.damping_factor[1]",
+            "wheelset_variation.unsprung_mass_per_wheel_kg[0]",
         ] {
             assert!(paths.contains(&p), "{p} not named in {paths:?}");
         }
+        let rigid = Campaign {
+            wheelset: weran::scenario::WheelsetSpec {
+                model: weran::scenario::WheelsetModel::Rigid,
+                ..Default::default()
+            },
+            wheelset_variation: Some(crate::campaign::WheelsetVariation {
+                frequency_factor: [0.9, 1.1],
+                damping_factor: [1.0, 1.0],
+                unsprung_mass_per_wheel_kg: [900.0, 900.0],
+            }),
+            ..Campaign::default()
+        };
+        let Err(SynthError::Invalid(errors)) = rigid.validate() else {
+            panic!("accepted a rigid wheel with a variation");
+        };
+        assert_eq!(errors.len(), 1, "{errors:?}");
+        assert_eq!(errors[0].path, "wheelset_variation");
         // With a valid length, a weld beyond it is named, and random defects that
         // cannot fit.
         c.length_m = 1000.0;
