@@ -4,6 +4,7 @@
 
 mod process;
 mod train;
+mod window_reader;
 
 use std::sync::Arc;
 

@@ -144,10 +144,26 @@ fn window(bytes: &[u8], item: usize, first: u64, count: u64) -> Result<&[u8], St
 
 /// Samples `first .. first + count` of a sample blob.
 pub fn read_samples(blob: &[u8], first: u64, count: u64) -> Result<Vec<f32>, StoreError> {
-    Ok(window(blob, SAMPLE_BYTES, first, count)?
-        .chunks_exact(SAMPLE_BYTES)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect())
+    let mut out = Vec::new();
+    read_samples_into(blob, first, count, &mut out)?;
+    Ok(out)
+}
+
+/// [`read_samples`] into `out` (cleared first), so a scan reuses one buffer's pages.
+pub fn read_samples_into(
+    blob: &[u8],
+    first: u64,
+    count: u64,
+    out: &mut Vec<f32>,
+) -> Result<(), StoreError> {
+    let bytes = window(blob, SAMPLE_BYTES, first, count)?;
+    out.clear();
+    out.extend(
+        bytes
+            .chunks_exact(SAMPLE_BYTES)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+    );
+    Ok(())
 }
 
 /// Entries `first .. first + count` of one envelope level's blob.

@@ -2,8 +2,8 @@
 //!
 //! Each vertical channel is read from the recording store one window at a time
 //! (`detect::detector::chunk_windows`: [`WINDOW_S`] owned plus the screen's context)
-//! on a blocking thread of its own, so one channel's reads overlap another's
-//! computation; memory is a few windows whatever the recording's length. The
+//! on a blocking thread of its own, the next window's read in flight while one is
+//! detected (`window_reader`); memory is a few windows whatever the recording's length. The
 //! detections of all channels are fused across axles and replace the trip's previous
 //! ones in the job's completion transaction (`db::detections::commit`).
 
@@ -17,12 +17,13 @@ use db::sites;
 use db::trips::wire_name;
 use detect::Class;
 use detect::channel::Detection;
-use detect::detector::{ChunkWindow, Coverage, Detector, WINDOW_S, chunk_windows};
+use detect::detector::{Coverage, Detector, WINDOW_S, chunk_windows};
 use detect::sites::{KnownSite, Located, SiteOf, SiteParams, assign, site_kind};
 use futures_util::future::BoxFuture;
 use serde_json::{Value, json};
 use tokio::runtime::Handle;
 
+use super::window_reader::WindowReader;
 use super::{load_trip, retry, sample_key};
 use crate::{CommitResults, Completion, JobContext, JobFailure, JobHandler};
 
@@ -248,14 +249,15 @@ impl JobHandler for ProcessTrip {
                     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
                     let window = (WINDOW_S * fs) as u64;
                     let mut found = Vec::new();
-                    for w in chunk_windows(n_samples, window, prepared.margin()) {
+                    let windows = chunk_windows(n_samples, window, prepared.margin()).collect();
+                    let mut reader = WindowReader::new(rt, blobs, key, KIND, windows);
+                    while let Some((w, x)) = reader.next_window()? {
                         if ctx2.cancel.is_set() {
                             return Err(JobFailure::Stopped);
                         }
-                        let x = read_window(&rt, &blobs, &key, &w)?;
                         found.extend(
                             prepared
-                                .detect(&layout, ch, &w, &x)
+                                .detect(&layout, ch, &w, x)
                                 .map_err(|e| JobFailure::Permanent(format!("{KIND}: {e}")))?,
                         );
                         let d = done.fetch_add(w.own.end - w.own.start, Ordering::Relaxed);
@@ -309,18 +311,4 @@ impl JobHandler for ProcessTrip {
             })))
         })
     }
-}
-
-/// The samples of window `w` (m/s²), read past the page cache.
-fn read_window(
-    rt: &Handle,
-    blobs: &blob::BlobStore,
-    key: &str,
-    w: &ChunkWindow,
-) -> Result<Vec<f32>, JobFailure> {
-    let bytes = rt
-        .block_on(blobs.get_range_uncached(key, w.read.start * 4..w.read.end * 4))
-        .map_err(|e| retry(KIND)(&e))?;
-    bundle::store::read_samples(&bytes, 0, w.read.end - w.read.start)
-        .map_err(|e| JobFailure::Permanent(format!("{KIND}: recording store {key}: {e}")))
 }
