@@ -89,21 +89,15 @@ fn state_name(s: models::ModelState) -> &'static str {
     }
 }
 
-async fn view(state: &AppState, m: ModelRecord) -> Result<ModelView, ApiError> {
-    let progress = match (m.state, m.job_id) {
-        (models::ModelState::Training, Some(j)) => db::queue::get(&state.pool, j)
-            .await?
-            .and_then(|j| j.progress),
-        _ => None,
-    };
-    Ok(ModelView {
+fn view(m: ModelRecord) -> ModelView {
+    ModelView {
         id: m.id,
         name: m.name,
         state: state_name(m.state).into(),
         feature_version: m.feature_version,
         activate_when_ready: m.activate_when_ready,
         job_id: m.job_id,
-        progress,
+        progress: m.progress,
         failure: m.failure,
         dataset: m.dataset,
         provenance: m.provenance,
@@ -111,7 +105,7 @@ async fn view(state: &AppState, m: ModelRecord) -> Result<ModelView, ApiError> {
         created_at: m.created_at,
         finished_at: m.finished_at,
         activated_at: m.activated_at,
-    })
+    }
 }
 
 /// Every finding of a dataset definition, including whether its trips exist and
@@ -186,17 +180,16 @@ pub async fn create_model(
     let m = models::get(&state.pool, id)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("model {id}")))?;
-    Ok((StatusCode::ACCEPTED, Json(view(&state, m).await?)))
+    Ok((StatusCode::ACCEPTED, Json(view(m))))
 }
 
 /// Models, newest first.
 #[utoipa::path(get, path = "/api/v1/models", responses((status = 200, body = ModelList)))]
 pub async fn list_models(State(state): State<AppState>) -> Result<Json<ModelList>, ApiError> {
-    let mut out = Vec::new();
-    for m in models::list(&state.pool).await? {
-        out.push(view(&state, m).await?);
-    }
-    Ok(Json(ModelList { models: out }))
+    let models = models::list(&state.pool).await?;
+    Ok(Json(ModelList {
+        models: models.into_iter().map(view).collect(),
+    }))
 }
 
 async fn model_or_404(state: &AppState, raw: &str) -> Result<ModelRecord, ApiError> {
@@ -215,7 +208,7 @@ pub async fn get_model(
     Path(raw): Path<String>,
 ) -> Result<Json<ModelView>, ApiError> {
     let m = model_or_404(&state, &raw).await?;
-    Ok(Json(view(&state, m).await?))
+    Ok(Json(view(m)))
 }
 
 /// The trained detector (`detect::detector::Detector` as JSON).
@@ -264,7 +257,7 @@ pub async fn activate_model(
     tx.commit().await.map_err(db::DbError::from)?;
     let m = model_or_404(&state, &raw).await?;
     Ok(Json(ActivationView {
-        model: view(&state, m).await?,
+        model: view(m),
         trips_queued: a.trips_queued,
     }))
 }

@@ -29,35 +29,53 @@ pub struct ProcessJob {
     pub model_id: i64,
 }
 
-/// Queues the processing of `trip_id` with `model_id`; returns the job id.
-pub async fn request(tx: &mut PgConnection, trip_id: i64, model_id: i64) -> Result<i64, DbError> {
-    let job = NewJob::new(PROCESS_KIND, json!(ProcessJob { trip_id, model_id }))
+fn process_job(trip_id: i64, model_id: i64) -> NewJob {
+    NewJob::new(PROCESS_KIND, json!(ProcessJob { trip_id, model_id }))
         .unique_key(format!("{PROCESS_KIND}:{trip_id}:{model_id}"))
-        .max_attempts(PROCESS_MAX_ATTEMPTS);
-    let job_id = queue::enqueue(tx, &job).await?;
+        .max_attempts(PROCESS_MAX_ATTEMPTS)
+}
+
+/// Makes `job_ids[i]` the processing request of `trip_ids[i]` whose result counts.
+async fn record_requests(
+    tx: &mut PgConnection,
+    trip_ids: &[i64],
+    job_ids: &[i64],
+    model_id: i64,
+) -> Result<(), DbError> {
     sqlx::query(
         "INSERT INTO trip_processing (trip_id, job_id, requested_model_id)
-         VALUES ($1, $2, $3)
+         SELECT trip_id, job_id, $3 FROM unnest($1::bigint[], $2::bigint[]) AS r(trip_id, job_id)
          ON CONFLICT (trip_id) DO UPDATE
             SET job_id = EXCLUDED.job_id, requested_model_id = EXCLUDED.requested_model_id,
                 requested_at = now(), failure = NULL",
     )
-    .bind(trip_id)
-    .bind(job_id)
+    .bind(trip_ids)
+    .bind(job_ids)
     .bind(model_id)
     .execute(&mut *tx)
     .await?;
+    Ok(())
+}
+
+/// Queues the processing of `trip_id` with `model_id`; returns the job id.
+pub async fn request(tx: &mut PgConnection, trip_id: i64, model_id: i64) -> Result<i64, DbError> {
+    let job_id = queue::enqueue(tx, &process_job(trip_id, model_id)).await?;
+    record_requests(tx, &[trip_id], &[job_id], model_id).await?;
     Ok(job_id)
 }
 
-/// Queues every trip's processing with `model_id`; returns how many.
+/// Queues every trip's processing with `model_id` in three statements whatever the
+/// number of trips; returns how many.
 pub async fn request_all(tx: &mut PgConnection, model_id: i64) -> Result<u64, DbError> {
-    let trips: Vec<(i64,)> = sqlx::query_as("SELECT id FROM trip ORDER BY id")
+    let trips: Vec<i64> = sqlx::query_scalar("SELECT id FROM trip ORDER BY id")
         .fetch_all(&mut *tx)
         .await?;
-    for &(trip_id,) in &trips {
-        request(tx, trip_id, model_id).await?;
+    if trips.is_empty() {
+        return Ok(0);
     }
+    let jobs: Vec<NewJob> = trips.iter().map(|&t| process_job(t, model_id)).collect();
+    let job_ids = queue::enqueue_unique_many(tx, &jobs).await?;
+    record_requests(tx, &trips, &job_ids, model_id).await?;
     Ok(trips.len() as u64)
 }
 

@@ -71,10 +71,16 @@ pub struct ModelRecord {
     pub created_at: DateTime<Utc>,
     pub finished_at: Option<DateTime<Utc>>,
     pub activated_at: Option<DateTime<Utc>>,
+    /// The training job's progress while the model trains (read in the same query).
+    pub progress: Option<Value>,
 }
 
-const COLUMNS: &str = "id, name, state, feature_version, dataset, activate_when_ready, job_id, \
-                       provenance, report, failure, created_at, finished_at, activated_at";
+/// A model's columns and, while it trains, its job's progress: one query for a list.
+const COLUMNS: &str = "m.id, m.name, m.state, m.feature_version, m.dataset, \
+                       m.activate_when_ready, m.job_id, m.provenance, m.report, m.failure, \
+                       m.created_at, m.finished_at, m.activated_at, \
+                       CASE WHEN m.state = 'training' THEN j.progress END AS progress";
+const FROM: &str = "detector_model m LEFT JOIN job j ON j.id = m.job_id";
 
 /// A model to create.
 #[derive(Debug, Clone)]
@@ -111,7 +117,7 @@ pub async fn create(tx: &mut PgConnection, m: &NewModel) -> Result<i64, DbError>
 }
 
 pub async fn get(conn: impl PgExecutor<'_>, id: i64) -> Result<Option<ModelRecord>, DbError> {
-    let sql = format!("SELECT {COLUMNS} FROM detector_model WHERE id = $1");
+    let sql = format!("SELECT {COLUMNS} FROM {FROM} WHERE m.id = $1");
     Ok(sqlx::query_as::<_, ModelRecord>(sqlx::AssertSqlSafe(sql))
         .bind(id)
         .fetch_optional(conn)
@@ -120,7 +126,7 @@ pub async fn get(conn: impl PgExecutor<'_>, id: i64) -> Result<Option<ModelRecor
 
 /// Models, newest first.
 pub async fn list(conn: impl PgExecutor<'_>) -> Result<Vec<ModelRecord>, DbError> {
-    let sql = format!("SELECT {COLUMNS} FROM detector_model ORDER BY id DESC");
+    let sql = format!("SELECT {COLUMNS} FROM {FROM} ORDER BY m.id DESC");
     Ok(sqlx::query_as::<_, ModelRecord>(sqlx::AssertSqlSafe(sql))
         .fetch_all(conn)
         .await?)

@@ -209,6 +209,67 @@ async fn insert_job(
     Ok(id)
 }
 
+/// [`enqueue`] for many jobs in one statement, each with a unique key: the ids in
+/// `jobs`' order, a key already queued (or running, or blocked) giving that job's id, as
+/// [`enqueue`] does. A thousand trips' processing is then one round trip, not a
+/// thousand, inside the transaction that holds the activation lock.
+pub async fn enqueue_unique_many(
+    conn: &mut PgConnection,
+    jobs: &[NewJob],
+) -> Result<Vec<i64>, DbError> {
+    let mut keys = Vec::with_capacity(jobs.len());
+    for (i, j) in jobs.iter().enumerate() {
+        keys.push(j.unique_key.clone().ok_or_else(|| {
+            DbError::Invalid(format!("enqueue_unique_many: job {i} has no unique key"))
+        })?);
+    }
+    let column = |f: fn(&NewJob) -> String| jobs.iter().map(f).collect::<Vec<String>>();
+    let (kinds, queues) = (column(|j| j.kind.clone()), column(|j| j.queue.clone()));
+    let priorities: Vec<i16> = jobs.iter().map(|j| j.priority).collect();
+    let args: Vec<&Value> = jobs.iter().map(|j| &j.args).collect();
+    let attempts: Vec<i32> = jobs.iter().map(|j| j.max_attempts).collect();
+    let scheduled: Vec<Option<DateTime<Utc>>> = jobs.iter().map(|j| j.scheduled_at).collect();
+    // The insert's own rows are not in the statement's snapshot of `job`: a key is
+    // either inserted now (`ins`) or was queued before (`job`), never both.
+    let ids: Vec<(Option<i64>,)> = sqlx::query_as(
+        "WITH input AS (
+             SELECT * FROM unnest($1::text[], $2::text[], $3::smallint[], $4::jsonb[],
+                                  $5::int[], $6::timestamptz[], $7::text[])
+                      WITH ORDINALITY
+                      AS i(kind, queue, priority, args, max_attempts, scheduled_at, unique_key, ord)
+         ), ins AS (
+             INSERT INTO job (kind, queue, state, priority, args, max_attempts, scheduled_at, unique_key)
+             SELECT kind, queue, 'available', priority, args, max_attempts,
+                    coalesce(scheduled_at, now()), unique_key
+               FROM input ORDER BY ord
+             ON CONFLICT (unique_key) WHERE unique_key IS NOT NULL AND state IN ('available', 'running', 'blocked')
+             DO NOTHING
+             RETURNING id, unique_key
+         )
+         SELECT coalesce(ins.id, old.id)
+           FROM input
+           LEFT JOIN ins ON ins.unique_key = input.unique_key
+           LEFT JOIN job old ON old.unique_key = input.unique_key
+                            AND old.state IN ('available', 'running', 'blocked')
+          ORDER BY input.ord",
+    )
+    .bind(&kinds)
+    .bind(&queues)
+    .bind(&priorities)
+    .bind(&args)
+    .bind(&attempts)
+    .bind(&scheduled)
+    .bind(&keys)
+    .fetch_all(&mut *conn)
+    .await?;
+    ids.into_iter()
+        .zip(&keys)
+        .map(|((id,), key)| {
+            id.ok_or_else(|| DbError::Invalid(format!("job {key:?} was neither queued nor found")))
+        })
+        .collect()
+}
+
 /// Enqueues many jobs in one statement (bulk loading, benchmarks). No unique keys.
 pub async fn enqueue_many(
     conn: impl PgExecutor<'_>,

@@ -191,6 +191,79 @@ async fn unique_keys_deduplicate_unfinished_jobs_only() {
     assert_ne!(a, d, "a finished job does not block a new one with its key");
 }
 
+/// Truth: `enqueue` one job at a time. The batch gives a queued key's existing id,
+/// a new job for a key whose job has finished, one job for a key given twice, its
+/// fields as given, and ids in the input's order; a job without a key is refused
+/// with nothing queued.
+#[tokio::test]
+async fn a_batch_of_unique_jobs_enqueues_as_one_at_a_time_would() {
+    let t = fresh().await;
+    let mut conn = t.pool.acquire().await.expect("conn");
+    let job = |key: &str| NewJob::new("noop", json!({ "key": key })).unique_key(key);
+    let queued = queue::enqueue(&mut conn, &job("queued"))
+        .await
+        .expect("queued");
+    let finished = queue::enqueue(&mut conn, &job("finished"))
+        .await
+        .expect("e");
+    let c = queue::claim(&t.pool, &["default".into()], 2, LEASE, "w")
+        .await
+        .expect("claim");
+    let mut tx = t.pool.begin().await.expect("begin");
+    for j in c.iter().filter(|j| j.id == finished) {
+        queue::complete(&mut tx, j.lease(), None)
+            .await
+            .expect("complete");
+    }
+    tx.commit().await.expect("commit");
+    let running = c.iter().any(|j| j.id == queued);
+
+    let batch = [
+        job("new-b"),
+        job("queued"),
+        job("finished").priority(3).max_attempts(2),
+        job("new-b"),
+        job("new-a"),
+    ];
+    let ids = queue::enqueue_unique_many(&mut conn, &batch)
+        .await
+        .expect("batch");
+    assert_eq!(ids.len(), 5);
+    assert_eq!(ids[1], queued, "running: {running}");
+    assert_ne!(ids[2], finished);
+    assert_eq!(ids[0], ids[3]);
+    assert!(ids[0] < ids[4], "inserted in the input's order: {ids:?}");
+    let again = queue::enqueue_unique_many(&mut conn, &batch)
+        .await
+        .expect("again");
+    assert_eq!(again, ids, "nothing new while they are queued");
+    for (j, &id) in batch.iter().zip(&ids) {
+        let one = queue::enqueue(&mut conn, j).await.expect("one");
+        assert_eq!(one, id, "{:?}", j.unique_key);
+        let stored = queue::get(&t.pool, id).await.expect("get").expect("job");
+        assert_eq!(stored.args, j.args);
+    }
+    let redo = queue::get(&t.pool, ids[2])
+        .await
+        .expect("get")
+        .expect("job");
+    assert_eq!((redo.priority, redo.max_attempts), (3, 2));
+
+    let before = queue::enqueue_unique_many(&mut conn, &[job("x")])
+        .await
+        .expect("x");
+    let refused =
+        queue::enqueue_unique_many(&mut conn, &[job("y"), NewJob::new("noop", json!({}))]).await;
+    assert!(
+        matches!(refused, Err(db::DbError::Invalid(_))),
+        "{refused:?}"
+    );
+    let after = queue::enqueue_unique_many(&mut conn, &[job("z")])
+        .await
+        .expect("z");
+    assert_eq!(after[0], before[0] + 1, "the refused batch queued nothing");
+}
+
 #[tokio::test]
 async fn claims_follow_priority_then_schedule_and_skip_future_jobs() {
     let t = fresh().await;
