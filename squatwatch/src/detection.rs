@@ -46,7 +46,8 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
     let screen = ScreenParams::default();
     let params = def.channel_params();
     let green = GreenStore::disk(a.green.cache_dir.clone());
-    let mut set = TrainingSet::new();
+    let train_params = def.train_params();
+    let mut set = TrainingSet::with_none_cap(train_params.max_none_patches);
     for (ci, c) in def.campaigns.iter().enumerate() {
         let g = synth::Generator::new(c.clone())
             .with_context(|| format!("{origin}: `campaigns[{ci}]`"))?;
@@ -57,10 +58,11 @@ pub fn train(a: &TrainArgs) -> anyhow::Result<()> {
         }
     }
     eprintln!(
-        "patches (none, squat, insulated_joint, weld): {:?}; training",
-        set.rows_per_class()
+        "patches kept (none, squat, insulated_joint, weld): {:?} of {} none screened; training",
+        set.rows_per_class(),
+        set.none_rows_screened()
     );
-    let (detector, report) = Detector::train(&set, screen, params, &def.train_params(), &|p| {
+    let (detector, report) = Detector::train(&set, screen, params, &train_params, &|p| {
         if p.iteration == 0 {
             eprintln!("fit {}/{}", p.fits_done + 1, p.fits_total);
         }

@@ -34,6 +34,7 @@ fn main() {
         groups: &groups,
         peaks_m_per_s2: &peaks,
         none_channel_km: km,
+        screened: None,
     };
     let opt = LbfgsParams {
         grad_tol: 1e-3,

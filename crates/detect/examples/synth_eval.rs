@@ -36,6 +36,7 @@ fn main() {
         groups: &groups,
         peaks_m_per_s2: &peaks,
         none_channel_km,
+        screened: None,
     };
     let t = Instant::now();
     let train_params = TrainParams::default().validate().expect("valid");

@@ -82,6 +82,7 @@ fn main() {
         groups: &group,
         peaks_m_per_s2: &peaks,
         none_channel_km: km,
+        screened: None,
     };
     let params = TrainParams {
         max_none_patches: total,
@@ -122,6 +123,7 @@ fn main() {
         groups: &gtr,
         peaks_m_per_s2: &ptr,
         none_channel_km: km,
+        screened: None,
     };
     let opt = LbfgsParams {
         grad_tol: 1e-5,

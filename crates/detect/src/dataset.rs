@@ -20,13 +20,23 @@ use crate::evaluate::defect_free_km_by_band;
 use crate::features::{FeatureDef, PatchExtractor};
 use crate::layout::TripLayout;
 use crate::size::SizeRow;
-use crate::train::{Dataset, TrainParams, mix};
+use crate::train::{Dataset, Screened, TrainParams, mix};
 use crate::{Class, DetectError};
 
 /// Stretch of plain track whose `none` rows form one group, m.
 const NONE_GROUP_M: f64 = 200.0;
 
 /// Row-major labelled patches of any number of trips.
+///
+/// **Bounded `none` rows.** Plain track gives far more `none` rows than training uses
+/// (`TrainParams::max_none_patches`; 94 122 against 15 000 in the default dataset, a
+/// gigabyte of patches). A set made [`with_none_cap`](TrainingSet::with_none_cap)
+/// keeps only the `none` rows training would choose among all of them: the `cap`
+/// smallest keys `(mix(group ^ mix(r)), r)`, `r` the row's index among every row
+/// added (the key of `train::selected_rows`), on a max-heap as the rows arrive. Rows
+/// stay in the order they came and carry `r` (`train::Screened`), so training on the
+/// capped set gives the model training on every row would. Its memory is the defect
+/// rows and at most `2·cap` `none` rows whatever the number of trips.
 #[derive(Debug, Clone, Default)]
 pub struct TrainingSet {
     features: Vec<f32>,
@@ -37,6 +47,30 @@ pub struct TrainingSet {
     /// Depth and length (m) of the squat a row is a passage of, when known.
     squat_sizes_m: Vec<Option<(f64, f64)>>,
     none_channel_km: f64,
+    /// At most this many `none` rows are kept; `None`: all.
+    none_cap: Option<usize>,
+    /// Each stored row's index among every row added, ascending.
+    row_ids: Vec<u64>,
+    /// Stored rows not yet removed since a later `none` row displaced them.
+    alive: Vec<bool>,
+    /// Rows displaced and not yet removed (none between the public calls).
+    displaced: usize,
+    /// Rows added so far, kept or not.
+    rows_added: u64,
+    /// `none` rows added so far, kept or not.
+    none_added: u64,
+    /// The kept `none` rows' keys, the largest on top.
+    kept_none: std::collections::BinaryHeap<(u64, u64)>,
+}
+
+/// One labelled row as [`TrainingSet`] stores it.
+struct Row<'a> {
+    features: &'a [f32],
+    class: Class,
+    group: u64,
+    peak_m_per_s2: f32,
+    speed_m_per_s: f64,
+    squat_size_m: Option<(f64, f64)>,
 }
 
 /// A 64-bit FNV-1a hash of `bytes`, then mixed: stable across builds and platforms.
@@ -74,9 +108,88 @@ pub fn plain_track_group(line: &str, chainage_m: f64) -> u64 {
 }
 
 impl TrainingSet {
-    /// An empty set.
+    /// An empty set that keeps every row.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// An empty set that keeps at most `max_none_rows` `none` rows: the ones
+    /// `train::train` with `max_none_patches = max_none_rows` would use (type docs).
+    pub fn with_none_cap(max_none_rows: usize) -> Self {
+        Self {
+            none_cap: Some(max_none_rows),
+            ..Self::default()
+        }
+    }
+
+    fn push(&mut self, row: &Row<'_>) {
+        let r = self.rows_added;
+        self.rows_added += 1;
+        if row.class == Class::None {
+            self.none_added += 1;
+            let key = (mix(row.group ^ mix(r)), r);
+            if let Some(cap) = self.none_cap {
+                if self.kept_none.len() >= cap {
+                    match self.kept_none.peek() {
+                        Some(&top) if key < top => {
+                            self.kept_none.pop();
+                            if let Ok(i) = self.row_ids.binary_search(&top.1) {
+                                self.alive[i] = false;
+                                self.displaced += 1;
+                            }
+                        }
+                        // Not among the `cap` smallest keys (or a cap of 0): dropped.
+                        _ => return,
+                    }
+                }
+                self.kept_none.push(key);
+            }
+        }
+        self.features.extend_from_slice(row.features);
+        self.labels.push(row.class);
+        self.groups.push(row.group);
+        self.peaks_m_per_s2.push(row.peak_m_per_s2);
+        self.speeds_m_per_s.push(row.speed_m_per_s);
+        self.squat_sizes_m.push(row.squat_size_m);
+        self.row_ids.push(r);
+        self.alive.push(true);
+        if self.displaced > self.none_cap.unwrap_or(0).max(1024) {
+            self.remove_displaced();
+        }
+    }
+
+    /// Removes the displaced rows, keeping the others' order.
+    fn remove_displaced(&mut self) {
+        if self.displaced == 0 {
+            return;
+        }
+        let d = self.features.len() / self.labels.len().max(1);
+        let mut kept = 0;
+        for i in 0..self.labels.len() {
+            if !self.alive[i] {
+                continue;
+            }
+            if kept != i {
+                self.features.copy_within(i * d..(i + 1) * d, kept * d);
+                self.labels[kept] = self.labels[i];
+                self.groups[kept] = self.groups[i];
+                self.peaks_m_per_s2[kept] = self.peaks_m_per_s2[i];
+                self.speeds_m_per_s[kept] = self.speeds_m_per_s[i];
+                self.squat_sizes_m[kept] = self.squat_sizes_m[i];
+                self.row_ids[kept] = self.row_ids[i];
+            }
+            kept += 1;
+        }
+        self.features.truncate(kept * d);
+        self.labels.truncate(kept);
+        self.groups.truncate(kept);
+        self.peaks_m_per_s2.truncate(kept);
+        self.speeds_m_per_s.truncate(kept);
+        self.squat_sizes_m.truncate(kept);
+        self.row_ids.truncate(kept);
+        self.alive.clear();
+        self.alive.resize(kept, true);
+        self.displaced = 0;
     }
 
     /// Adds the labelled patches of channel `channel` of a trip, whose samples are
@@ -111,17 +224,25 @@ impl TrainingSet {
                     _ => None,
                 }
             });
-            self.features.extend_from_slice(&p.features);
-            self.labels.push(p.class);
-            self.groups.push(group);
-            self.peaks_m_per_s2.push(p.peak_m_per_s2);
-            self.speeds_m_per_s.push(p.speed_m_per_s);
-            self.squat_sizes_m.push(size);
+            self.push(&Row {
+                features: &p.features,
+                class: p.class,
+                group,
+                peak_m_per_s2: p.peak_m_per_s2,
+                speed_m_per_s: p.speed_m_per_s,
+                squat_size_m: size,
+            });
         }
+        self.remove_displaced();
         Ok(())
     }
 
-    /// Rows per class, in [`Class::ALL`] order.
+    /// `none` rows screened, kept or not.
+    pub fn none_rows_screened(&self) -> u64 {
+        self.none_added
+    }
+
+    /// Rows kept per class, in [`Class::ALL`] order.
     pub fn rows_per_class(&self) -> [usize; Class::COUNT] {
         let mut n = [0; Class::COUNT];
         for c in &self.labels {
@@ -163,6 +284,10 @@ impl TrainingSet {
             groups: &self.groups,
             peaks_m_per_s2: &self.peaks_m_per_s2,
             none_channel_km: self.none_channel_km,
+            screened: self.none_cap.map(|_| Screened {
+                row_ids: &self.row_ids,
+                none_rows: usize::try_from(self.none_added).unwrap_or(usize::MAX),
+            }),
         }
     }
 }
@@ -495,5 +620,109 @@ impl LabelledTrip {
             }
         }
         applied
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::{selected_rows, train};
+    use rand::{Rng, SeedableRng};
+
+    /// `n` rows of `d` features, a third squats (their first 20 features raised), the
+    /// rest `none`, in groups of 7 rows; feature 0 of row `i` is `i` so rows can be
+    /// told apart.
+    fn rows(n: usize, d: usize) -> Vec<(Vec<f32>, Class, u64)> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        (0..n)
+            .map(|i| {
+                let class = if i % 3 == 0 {
+                    Class::Squat
+                } else {
+                    Class::None
+                };
+                let mut f: Vec<f32> = (0..d).map(|_| rng.random::<f32>() - 0.5).collect();
+                if class == Class::Squat {
+                    f.iter_mut().take(20).for_each(|v| *v += 0.8);
+                }
+                #[allow(clippy::cast_precision_loss)]
+                {
+                    f[0] = i as f32;
+                }
+                (f, class, mix((i / 7) as u64))
+            })
+            .collect()
+    }
+
+    fn filled(mut set: TrainingSet, rows: &[(Vec<f32>, Class, u64)]) -> TrainingSet {
+        for (f, class, group) in rows {
+            set.push(&Row {
+                features: f,
+                class: *class,
+                group: *group,
+                peak_m_per_s2: 50.0,
+                speed_m_per_s: 20.0,
+                squat_size_m: None,
+            });
+        }
+        set.remove_displaced();
+        set.none_channel_km = 10.0;
+        set
+    }
+
+    /// Truth: `train::selected_rows` on the set that kept every row. A capped set
+    /// holds exactly those rows in their order (each row's values intact), for caps of
+    /// none, one, some, all and more than all `none` rows, with the screened count.
+    #[test]
+    fn a_capped_set_keeps_the_none_rows_training_would_choose() {
+        let input = rows(900, 3);
+        let full = filled(TrainingSet::new(), &input);
+        assert_eq!(full.rows_per_class()[Class::None.index()], 600);
+        for cap in [0, 1, 37, 599, 600, 5000] {
+            let capped = filled(TrainingSet::with_none_cap(cap), &input);
+            let (mut want, fraction) = selected_rows(&full.dataset(), cap.max(1));
+            if cap == 0 {
+                want.retain(|&r| input[r].1 != Class::None);
+            }
+            let got: Vec<usize> = capped.features.chunks(3).map(|f| f[0] as usize).collect();
+            assert_eq!(got, want, "cap {cap}");
+            for (i, &r) in got.iter().enumerate() {
+                assert_eq!(capped.row_ids[i], r as u64);
+                assert_eq!(&capped.features[3 * i..3 * i + 3], &input[r].0[..]);
+                assert_eq!(
+                    (capped.labels[i], capped.groups[i]),
+                    (input[r].1, input[r].2)
+                );
+            }
+            assert_eq!(capped.none_rows_screened(), 600);
+            assert_eq!(capped.rows_per_class()[Class::None.index()], cap.min(600));
+            if cap > 0 {
+                let (_, capped_fraction) = selected_rows(&capped.dataset(), cap);
+                assert_eq!(capped_fraction.to_bits(), fraction.to_bits(), "cap {cap}");
+            }
+        }
+    }
+
+    /// Truth: the model trained on every row. Trained on the capped set, it is the
+    /// same to the bit (coefficients, threshold, the report's search).
+    #[test]
+    fn training_on_a_capped_set_gives_the_model_of_every_row() {
+        let d = FeatureDef::CURRENT.len();
+        let input = rows(360, d);
+        let params = TrainParams {
+            max_none_patches: 90,
+            max_search_none_patches: 50,
+            lambdas: vec![1.0, 0.1],
+            ..TrainParams::default()
+        }
+        .validate()
+        .expect("valid");
+        let full = filled(TrainingSet::new(), &input);
+        let capped = filled(TrainingSet::with_none_cap(90), &input);
+        assert!(capped.labels.len() < full.labels.len());
+        let (a, ra) = train(&full.dataset(), &params, &|_| true).expect("trains");
+        let (b, rb) = train(&capped.dataset(), &params, &|_| true).expect("trains");
+        assert_eq!(a, b);
+        assert_eq!(ra, rb);
     }
 }

@@ -1,7 +1,7 @@
 //! Training: the penalty by grouped cross-validation, the threshold from
 //! out-of-fold probabilities, then the fit on every row.
 //!
-//! 1. **Folds.** Rows are grouped (a defect's passages, or a stretch of plain
+//! 1. **Folds.** The rows used are grouped (a defect's passages, or a stretch of plain
 //!    track, form one group) and whole groups are dealt to `folds` folds, class by
 //!    class, in an order mixed from the group id: a group never straddles folds, and
 //!    each fold gets about `1/folds` of each class's groups.
@@ -47,6 +47,35 @@ pub struct Dataset<'a> {
     pub peaks_m_per_s2: &'a [f32],
     /// Channel-km of defect-free track the `none` rows were screened from.
     pub none_channel_km: f64,
+    /// Set when the rows are the ones kept of more that were screened
+    /// (`dataset::TrainingSet::with_none_cap`); `None`: these rows are all.
+    pub screened: Option<Screened<'a>>,
+}
+
+/// What a dataset that kept only some of its `none` rows was screened from.
+#[derive(Debug, Clone, Copy)]
+pub struct Screened<'a> {
+    /// Each row's index among every row screened, ascending: the `r` of the
+    /// reproducible choice of `none` rows, so the kept rows are chosen, ordered and
+    /// thinned as they would be among all.
+    pub row_ids: &'a [u64],
+    /// `none` rows screened, kept or not.
+    pub none_rows: usize,
+}
+
+impl Dataset<'_> {
+    /// `none` rows screened, these and any left out.
+    fn none_rows_screened(&self) -> usize {
+        self.screened.map_or_else(
+            || self.labels.iter().filter(|c| **c == Class::None).count(),
+            |s| s.none_rows,
+        )
+    }
+
+    /// Row `r`'s index among every row screened.
+    fn row_id(&self, r: usize) -> u64 {
+        self.screened.map_or(r as u64, |s| s.row_ids[r])
+    }
 }
 
 /// Unchecked training settings; [`TrainParams::validate`] checks them.
@@ -271,6 +300,10 @@ fn check(data: &Dataset<'_>, folds: usize) -> Result<Vec<Class>, DetectError> {
     for (what, got) in [
         ("groups", data.groups.len()),
         ("peaks_m_per_s2", data.peaks_m_per_s2.len()),
+        (
+            "screened.row_ids",
+            data.screened.map_or(n, |s| s.row_ids.len()),
+        ),
     ] {
         if got != n {
             return Err(DetectError::Dimension {
@@ -516,7 +549,7 @@ pub fn fit_penalty(
 pub(crate) fn selected_rows(data: &Dataset<'_>, max_none: usize) -> (Vec<usize>, f64) {
     let all: Vec<usize> = (0..data.labels.len()).collect();
     let rows = thinned(data, &all, max_none);
-    let n_none = data.labels.iter().filter(|c| **c == Class::None).count();
+    let n_none = data.none_rows_screened();
     let kept = rows
         .iter()
         .filter(|&&r| data.labels[r] == Class::None)
@@ -539,7 +572,10 @@ fn thinned(data: &Dataset<'_>, rows: &[usize], max_none: usize) -> Vec<usize> {
         .filter(|&r| data.labels[r] == Class::None)
         .collect();
     if none.len() > max_none {
-        none.sort_by_key(|&r| (mix(data.groups[r] ^ mix(r as u64)), r));
+        none.sort_by_key(|&r| {
+            let id = data.row_id(r);
+            (mix(data.groups[r] ^ mix(id)), id)
+        });
         none.truncate(max_none);
     }
     let mut out: Vec<usize> = rows
@@ -562,7 +598,13 @@ pub fn train(
     let present = check(data, params.folds)?;
     let d = data.feature.len();
     let (rows, none_kept) = selected_rows(data, params.max_none_patches);
-    let fold_of_row = folds_of(data.labels, data.groups, params.folds);
+    // Folds over the rows used: a group none of whose rows is used takes no place in
+    // the dealing, so the folds do not depend on rows left out.
+    let fold_of_used = folds_of(
+        &rows.iter().map(|&r| data.labels[r]).collect::<Vec<_>>(),
+        &rows.iter().map(|&r| data.groups[r]).collect::<Vec<_>>(),
+        params.folds,
+    );
     let n_lambdas = params.lambdas.len();
     let fits_total = params.folds * n_lambdas + 1;
     let mut fits_done = 0;
@@ -577,7 +619,7 @@ pub fn train(
             let mut train_rows = Vec::new();
             let mut test_at = Vec::new();
             for (i, &r) in rows.iter().enumerate() {
-                if fold_of_row[r] == f {
+                if fold_of_used[i] == f {
                     test_at.push(i);
                 } else {
                     train_rows.push(r);
@@ -691,7 +733,7 @@ pub fn train(
     #[allow(clippy::cast_precision_loss)]
     let report = TrainReport {
         rows_per_class,
-        none_rows_offered: data.labels.iter().filter(|c| **c == Class::None).count(),
+        none_rows_offered: data.none_rows_screened(),
         groups: distinct.len(),
         folds: params.folds,
         search,

@@ -138,7 +138,9 @@ impl JobHandler for TrainModel {
             }
             let screen = ScreenParams::default();
             let channel_params = def.channel_params();
-            let mut set = TrainingSet::new();
+            let params = def.train_params();
+            // Only the `none` rows training uses are kept (`TrainingSet`'s docs).
+            let mut set = TrainingSet::with_none_cap(params.max_none_patches);
             let mut trips_read = Vec::new();
             // The same defect in several trips is one group: one entry, its trips listed.
             let mut measured: Vec<Measured> = Vec::new();
@@ -156,16 +158,14 @@ impl JobHandler for TrainModel {
                 let blobs = ctx.blobs.clone().ok_or_else(|| {
                     JobFailure::Permanent(format!("{KIND}: worker has no blob store"))
                 })?;
-                let mut samples = Vec::new();
-                for ch in trip.labelled.layout.vertical_channels() {
-                    let key = sample_key(&trip.record, ch);
-                    let bytes = blobs.get(&key).await.map_err(|e| retry(KIND)(&e))?;
-                    let n = u64::try_from(trip.record.n_frames).unwrap_or(0);
-                    let x = bundle::store::read_samples(&bytes, 0, n).map_err(|e| {
-                        JobFailure::Permanent(format!("{KIND}: recording store {key}: {e}"))
-                    })?;
-                    samples.push((ch, x));
-                }
+                let keys: Vec<(usize, String)> = trip
+                    .labelled
+                    .layout
+                    .vertical_channels()
+                    .into_iter()
+                    .map(|ch| (ch, sample_key(&trip.record, ch)))
+                    .collect();
+                let n = u64::try_from(trip.record.n_frames).unwrap_or(0);
                 let mut labelled = trip.labelled;
                 let verdicts = verdicts_on(&ctx.pool, trip_id).await?;
                 let applied = labelled.apply_verdicts(&verdicts, site_params.tolerance_m);
@@ -185,20 +185,46 @@ impl JobHandler for TrainModel {
                         }
                     }
                 }
+                let rt = tokio::runtime::Handle::current();
                 set = tokio::task::spawn_blocking(move || {
-                    let mut next = |ch: usize| {
-                        samples
-                            .iter()
-                            .find(|(c, _)| *c == ch)
-                            .map(|(_, x)| Cow::Borrowed(x.as_slice()))
-                            .ok_or(DetectError::Dataset(format!("channel {ch} not read")))
+                    // One channel in memory at a time, read when the set asks for it.
+                    // A fault of the store is retried; the set's own errors are not.
+                    let mut store_fault: Option<JobFailure> = None;
+                    let added = {
+                        let mut next = |ch: usize| -> Result<Cow<'static, [f32]>, DetectError> {
+                            let read = keys
+                                .iter()
+                                .find(|(c, _)| *c == ch)
+                                .ok_or_else(|| {
+                                    JobFailure::Permanent(format!(
+                                        "{KIND}: channel {ch} not stored"
+                                    ))
+                                })
+                                .and_then(|(_, key)| {
+                                    let bytes =
+                                        rt.block_on(blobs.get(key)).map_err(|e| retry(KIND)(&e))?;
+                                    bundle::store::read_samples(&bytes, 0, n).map_err(|e| {
+                                        JobFailure::Permanent(format!(
+                                            "{KIND}: recording store {key}: {e}"
+                                        ))
+                                    })
+                                });
+                            read.map(Cow::Owned).map_err(|f| {
+                                let message = format!("{f:?}");
+                                store_fault = Some(f);
+                                DetectError::Dataset(message)
+                            })
+                        };
+                        set.add_trip(&labelled, screen, &channel_params, &mut next)
                     };
-                    set.add_trip(&labelled, screen, &channel_params, &mut next)
-                        .map(|()| set)
+                    match (added, store_fault) {
+                        (Ok(()), _) => Ok(set),
+                        (Err(_), Some(fault)) => Err(fault),
+                        (Err(e), None) => Err(refused(&e)),
+                    }
                 })
                 .await
-                .map_err(|e| retry(KIND)(&e))?
-                .map_err(|e| refused(&e))?;
+                .map_err(|e| retry(KIND)(&e))??;
                 trips_read.push(json!({
                     "trip_id": trip_id,
                     "digest": trip.record.digest,
@@ -238,7 +264,7 @@ impl JobHandler for TrainModel {
             }
             let rows = set.rows_per_class();
             let none_channel_km = set.none_channel_km();
-            let params = def.train_params();
+            let none_screened = set.none_rows_screened();
             let ctx2 = ctx.clone();
             let (detector, report, left_out) = tokio::task::spawn_blocking(move || {
                 let hook = |p: detect::train::Progress| {
@@ -277,6 +303,7 @@ impl JobHandler for TrainModel {
                 "campaigns": campaigns_read,
                 "patches_per_class": per_class,
                 "none_channel_km": none_channel_km,
+                "none_patches_screened": none_screened,
                 "seconds": started.elapsed().as_secs_f64(),
             });
             let trained = Trained {

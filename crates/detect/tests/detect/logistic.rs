@@ -141,6 +141,7 @@ fn lbfgs_fit_matches_an_independent_newton_solution() {
         groups: &groups,
         peaks_m_per_s2: &peaks,
         none_channel_km: 1.0,
+        screened: None,
     };
     for lambda in [1e-1, 1e-2, 1e-3] {
         let opt = LbfgsParams {
@@ -220,6 +221,7 @@ fn a_model_reports_the_feature_version_it_reads() {
         groups: &groups,
         peaks_m_per_s2: &peaks,
         none_channel_km: 1.0,
+        screened: None,
     };
     let (model, _) = fit_penalty(&data, 1e-2, LbfgsParams::default(), &|_| true).expect("fits");
     let e = model

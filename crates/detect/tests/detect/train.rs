@@ -124,6 +124,7 @@ fn training_separates_four_classes_and_meets_its_false_alarm_budget() {
         groups: &groups,
         peaks_m_per_s2: &peaks,
         none_channel_km: 32.0,
+        screened: None,
     };
     let calls = std::cell::Cell::new(0usize);
     let (model, report) = train(&data, &params, &|_| {
@@ -180,6 +181,7 @@ fn datasets_that_cannot_make_a_model_are_refused_with_the_reason() {
                 groups: &[],
                 peaks_m_per_s2: &[],
                 none_channel_km: 1.0,
+                screened: None,
             },
             "no labelled patches",
         ),
@@ -191,6 +193,7 @@ fn datasets_that_cannot_make_a_model_are_refused_with_the_reason() {
                 groups: &groups,
                 peaks_m_per_s2: &peaks,
                 none_channel_km: 1.0,
+                screened: None,
             },
             "needs `none` patches",
         ),
@@ -213,6 +216,7 @@ fn datasets_that_cannot_make_a_model_are_refused_with_the_reason() {
         groups: &groups,
         peaks_m_per_s2: &peaks,
         none_channel_km: 1.0,
+        screened: None,
     };
     match train(&data, &params, &|_| true) {
         Err(DetectError::Dataset(msg)) => assert_eq!(msg, "row 6 feature 1 is not finite"),
@@ -246,6 +250,7 @@ fn training_is_reproducible_and_caps_the_none_rows() {
         groups: &groups,
         peaks_m_per_s2: &peaks,
         none_channel_km: 10.0,
+        screened: None,
     };
     let params = TrainParams {
         max_none_patches: 200,
@@ -292,6 +297,7 @@ fn leave_one_defect_out_is_a_fit_without_the_defect() {
         groups: &groups,
         peaks_m_per_s2: &peaks,
         none_channel_km: 30.0,
+        screened: None,
     };
     let params = TrainParams::default().validate().expect("valid");
     let (model, _) = train(&data, &params, &|_| true).expect("trains");
