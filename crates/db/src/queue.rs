@@ -262,10 +262,30 @@ pub async fn enqueue_unique_many(
     .bind(&keys)
     .fetch_all(&mut *conn)
     .await?;
+    // A key another transaction queued and committed while this insert waited on it is
+    // in neither (the statement's snapshot predates that commit); a new statement sees it.
+    let missing: Vec<&String> = ids
+        .iter()
+        .zip(&keys)
+        .filter_map(|((id,), key)| id.is_none().then_some(key))
+        .collect();
+    let mut late = std::collections::HashMap::new();
+    if !missing.is_empty() {
+        let rows: Vec<(String, i64)> = sqlx::query_as(
+            "SELECT unique_key, id FROM job
+              WHERE unique_key = ANY($1) AND state IN ('available', 'running', 'blocked')",
+        )
+        .bind(&missing)
+        .fetch_all(&mut *conn)
+        .await?;
+        late.extend(rows);
+    }
     ids.into_iter()
         .zip(&keys)
         .map(|((id,), key)| {
-            id.ok_or_else(|| DbError::Invalid(format!("job {key:?} was neither queued nor found")))
+            id.or_else(|| late.get(key).copied()).ok_or_else(|| {
+                DbError::Invalid(format!("job {key:?} was neither queued nor found"))
+            })
         })
         .collect()
 }
