@@ -17,7 +17,6 @@ use crate::campaign::{Campaign, WavEncoding};
 use crate::line::{Line, Shape, gauss, rail_index};
 use crate::linear::LinearResponse;
 use crate::motion::{Motion, position_csv};
-use crate::wheelsets::run_wheelset;
 use crate::windows::{
     Placed, Vehicle, Window, blend, frame, plan_windows, simulate_window, window_scenario,
 };
@@ -309,7 +308,7 @@ pub fn generate_run(
     let max_bytes = (c.recorder.max_segment_mib * 1024 * 1024).min(u64::from(u32::MAX) - 1024);
     Ok(RunBundle {
         name: format!("{}-run{:02}", c.name, k + 1),
-        trip_json: trip_json(c, k, n_channels, scale),
+        trip_json: trip_json(c, k, &vehicle, n_channels, scale),
         position_csv: position_csv(c, run, &motion, stream_seed(c.seed, "odometry", k as u64)),
         defects_csv: defects_csv(c, line, k),
         sample_rate_hz: c.sample_rate_hz,
@@ -416,7 +415,7 @@ fn linear_channel(
     y
 }
 
-fn trip_json(c: &Campaign, k: usize, n_channels: usize, scale: f64) -> String {
+fn trip_json(c: &Campaign, k: usize, vehicle: &Vehicle, n_channels: usize, scale: f64) -> String {
     let run = &c.runs[k];
     let mut notes = format!(
         "synthetic: campaign {} run {} of {}, seed {}, squatwatch-synth {}",
@@ -426,7 +425,8 @@ fn trip_json(c: &Campaign, k: usize, n_channels: usize, scale: f64) -> String {
         c.seed,
         env!("CARGO_PKG_VERSION")
     );
-    if let Some(table) = c.wheelset_variation.as_ref().and(run_wheelset(c, k).table) {
+    // The run's own draw (`wheelsets`), named where it differs from the campaign's.
+    if let (Some(_), Some(table)) = (&c.wheelset_variation, &vehicle.wheelset.table) {
         notes.push_str(&format!("; wheelset: {}", table.name));
     }
     let mut s = smw_trip_json(&SmwTrip {
