@@ -85,8 +85,8 @@ async fn a_killed_ingest_leaves_nothing_behind() {
     app.stop().await;
 }
 
-/// A worker process SIGKILLed at twenty seeded points while it works through fifteen
-/// bundles (fourteen valid, one invalid): on restart each bundle ends exactly once,
+/// A worker process SIGKILLed at twenty seeded points while it works through seventeen
+/// bundles (sixteen valid, one invalid): on restart each bundle ends exactly once,
 /// accepted with one trip or rejected with its reason, and the blob store holds the
 /// trips' recordings and nothing else (counted: no upload part, no staging file, no
 /// recording of a bundle without a trip).
@@ -95,7 +95,7 @@ async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once
     let bin = squatwatch();
     let app = App::without_worker().await;
     // 20 s of 6 channels (9.6 MB each): enough work for twenty kills.
-    let specs: Vec<FixtureSpec> = (0..14)
+    let specs: Vec<FixtureSpec> = (0..16)
         .map(|k| FixtureSpec {
             sample_rate_hz: 20_000,
             duration_s: 20.0,
@@ -125,13 +125,35 @@ async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once
         "1",
     ];
     let log = app.dir.path().with_extension("work.log");
-    // Twenty kills, each a seeded moment after this worker claimed an ingest (a
-    // conversion takes about 0.7 s here; the later moments fall in its commit, its cleanup
-    // or the next claim). A job killed three times is let run, so that no bundle runs
-    // out of attempts: the kills spread over the bundles.
+    // Twenty kills, each a seeded moment after this worker claimed an ingest. The
+    // moments scale with how long an ingest takes on this host now (the first one runs
+    // uninterrupted and is timed), so most kills land in a conversion and the later ones
+    // in its commit, its cleanup or the next claim, however fast or loaded the host is.
+    // A job killed three times is let run, so that no bundle runs out of attempts: the
+    // kills spread over the bundles.
     let mut kills = 0;
     let mut spawned = chrono::Utc::now();
     let mut w = work(&bin, &app.db.url, app.dir.path(), &log, &args);
+    let t0 = Instant::now();
+    let ingest_s: f64 = loop {
+        let first: Option<f64> = sqlx::query_scalar(
+            "SELECT extract(epoch FROM finalized_at - attempted_at)::float8 FROM job
+              WHERE kind = 'ingest' AND state = 'completed' ORDER BY finalized_at LIMIT 1",
+        )
+        .fetch_optional(&app.db.pool)
+        .await
+        .expect("first ingest");
+        if let Some(s) = first {
+            break s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "no ingest finished"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let kill_window_ms = (1300.0 * ingest_s).clamp(50.0, 10_000.0) as u64;
+    eprintln!("an ingest took {ingest_s:.2} s: kills within {kill_window_ms} ms of a claim");
     let mut since = Instant::now();
     while kills < 20 {
         let running: Option<i32> = sqlx::query_scalar(
@@ -154,7 +176,7 @@ async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once
             tokio::time::sleep(Duration::from_millis(5)).await;
             continue;
         }
-        tokio::time::sleep(Duration::from_millis(rng.random_range(0..900))).await;
+        tokio::time::sleep(Duration::from_millis(rng.random_range(0..kill_window_ms))).await;
         w.0.kill().expect("SIGKILL");
         w.0.wait().expect("reap");
         kills += 1;
@@ -195,7 +217,7 @@ async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once
             spec.n_frames() as u64,
         ));
     }
-    assert_eq!(db::trips::count_trips(&app.db.pool).await.expect("db"), 14);
+    assert_eq!(db::trips::count_trips(&app.db.pool).await.expect("db"), 16);
     let v = app.bundle(invalid).await;
     assert_eq!(v["state"], "rejected", "{v}");
     assert!(v["issues"].to_string().contains("speed_kmh"), "{v}");
