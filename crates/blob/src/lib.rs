@@ -19,6 +19,9 @@ use object_store::path::Path as ObjectPath;
 use object_store::{ObjectStore, ObjectStoreExt, PutPayload, WriteMultipart};
 
 mod local;
+mod read_ahead;
+
+pub use read_ahead::ReadAhead;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BlobError {

@@ -1,31 +1,28 @@
 //! One channel's windows from the recording store, in order, each read while the one
-//! before it is detected. Two byte buffers alternate between the read in flight and
-//! the window being decoded, and the samples reuse one buffer, so a scan of any length
-//! allocates its pages once instead of faulting in two fresh buffers per window.
+//! before it is detected ([`blob::ReadAhead`]); the samples reuse one buffer, so a scan
+//! of any length allocates its pages once.
 
-use std::ops::Range;
-
-use blob::{BlobError, BlobStore};
+use blob::{BlobStore, ReadAhead};
 use detect::detector::ChunkWindow;
 use tokio::runtime::Handle;
-use tokio::task::JoinHandle;
 
 use super::retry;
 use crate::JobFailure;
 
-type Read = JoinHandle<Result<(Vec<u8>, Range<usize>), BlobError>>;
-
 /// The windows of one channel's sample blob `key`.
 pub(super) struct WindowReader {
-    rt: Handle,
-    blobs: BlobStore,
     key: String,
     kind: &'static str,
     windows: std::vec::IntoIter<ChunkWindow>,
-    /// The next window and its read, started when the window before it arrived.
-    ahead: Option<(ChunkWindow, Read)>,
-    spare: Vec<u8>,
+    /// The next window, read ahead since the window before it arrived.
+    next: Option<ChunkWindow>,
+    reads: ReadAhead<ChunkWindow>,
     samples: Vec<f32>,
+}
+
+/// A window's bytes in the channel's blob of little-endian `f32`s.
+fn bytes_of(w: &ChunkWindow) -> std::ops::Range<u64> {
+    w.read.start * 4..w.read.end * 4
 }
 
 impl WindowReader {
@@ -38,13 +35,11 @@ impl WindowReader {
         windows: Vec<ChunkWindow>,
     ) -> Self {
         let mut reader = Self {
-            rt,
-            blobs,
             key,
             kind,
             windows: windows.into_iter(),
-            ahead: None,
-            spare: Vec::new(),
+            next: None,
+            reads: ReadAhead::new(rt, blobs),
             samples: Vec::new(),
         };
         reader.read_ahead();
@@ -52,51 +47,32 @@ impl WindowReader {
     }
 
     fn read_ahead(&mut self) {
-        self.ahead = self.windows.next().map(|w| {
-            let (blobs, key, into) = (
-                self.blobs.clone(),
-                self.key.clone(),
-                std::mem::take(&mut self.spare),
-            );
-            let bytes = w.read.start * 4..w.read.end * 4;
-            let read = self
-                .rt
-                .spawn(async move { blobs.get_range_uncached_into(&key, bytes, into).await });
-            (w, read)
-        });
+        self.next = self.windows.next();
+        if let Some(w) = &self.next {
+            self.reads
+                .prefetch(w.clone(), self.key.clone(), bytes_of(w));
+        }
     }
 
     /// The next window and its samples (m/s²); `None` after the last.
     pub(super) fn next_window(&mut self) -> Result<Option<(ChunkWindow, &[f32])>, JobFailure> {
-        let Some((w, read)) = self.ahead.take() else {
+        let Some(w) = self.next.take() else {
             return Ok(None);
         };
-        let (buf, range) = self
-            .rt
-            .block_on(read)
-            .map_err(|e| retry(self.kind)(&e))?
+        self.reads
+            .advance(&w, &self.key, bytes_of(&w))
             .map_err(|e| retry(self.kind)(&e))?;
         self.read_ahead();
-        let decoded = bundle::store::read_samples_into(
-            &buf[range],
+        bundle::store::read_samples_into(
+            self.reads.current(),
             0,
             w.read.end - w.read.start,
             &mut self.samples,
-        );
-        self.spare = buf;
-        decoded.map_err(|e| {
+        )
+        .map_err(|e| {
             JobFailure::Permanent(format!("{}: recording store {}: {e}", self.kind, self.key))
         })?;
         Ok(Some((w, &self.samples)))
-    }
-}
-
-impl Drop for WindowReader {
-    /// A scan stopped early (cancelled, failed) leaves no read running.
-    fn drop(&mut self) {
-        if let Some((_, read)) = self.ahead.take() {
-            read.abort();
-        }
     }
 }
 

@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use blob::BlobStore;
+use blob::{BlobStore, ReadAhead};
 use bundle::{BundleSource, SourceFault};
 use db::uploads::{self, UploadPart, UploadRecord};
 use db::{PgPool, bundles};
@@ -45,13 +45,12 @@ pub(super) struct Follow {
 }
 
 /// One uploaded file, readable and seekable across its stored parts. Sequential
-/// reads are served one ranged read ahead: the next range is already being fetched
+/// reads are served one ranged read ahead ([`ReadAhead`]): the next range is fetched
 /// while the current one is decoded, so the conversion threads do not wait on I/O.
 /// Following an upload still arriving, a read at the end of the stored parts waits
 /// for the next one; a bundled upload only grows, so what was read stays true.
 pub(super) struct PartsReader {
     rt: Handle,
-    blobs: BlobStore,
     parts: Vec<UploadPart>,
     /// Bytes in `parts`.
     stored: u64,
@@ -63,20 +62,11 @@ pub(super) struct PartsReader {
     /// long file (a tar's ignored entry, a WAV's unknown chunk) stops when cancelled.
     cancel: crate::CancelFlag,
     pos: u64,
-    /// The range read last, at `buf[buf_range]`, file offset `buf_start`. Two buffers
-    /// alternate (this one, and the one the fetch ahead fills), so the reads touch no
-    /// fresh pages.
-    buf: Vec<u8>,
-    buf_range: std::ops::Range<usize>,
+    /// The ranged reads, each tagged with its file offset; the current one starts at
+    /// `buf_start`.
+    reads: ReadAhead<u64>,
     buf_start: u64,
-    /// The other buffer, while no fetch ahead holds it.
-    spare: Vec<u8>,
-    /// The fetch of the range starting at `.0`, in flight.
-    ahead: Option<(u64, Fetch)>,
 }
-
-/// A ranged read in flight: the buffer it fills and where in it the bytes are.
-type Fetch = tokio::task::JoinHandle<Result<(Vec<u8>, std::ops::Range<usize>), blob::BlobError>>;
 
 impl PartsReader {
     pub(super) fn new(
@@ -98,19 +88,15 @@ impl PartsReader {
         cancel: crate::CancelFlag,
     ) -> Self {
         Self {
+            reads: ReadAhead::new(rt.clone(), blobs),
             rt,
-            blobs,
             stored: stored_bytes(&parts),
             parts,
             len,
             follow,
             cancel,
             pos: 0,
-            buf: Vec::new(),
-            buf_range: 0..0,
             buf_start: 0,
-            spare: Vec::new(),
-            ahead: None,
         }
     }
 
@@ -130,42 +116,20 @@ impl PartsReader {
         Ok((part.blob_key.clone(), within..end))
     }
 
-    /// Starts the ranged read at file offset `at`, into `into`.
-    fn fetch(&self, at: u64, into: Vec<u8>) -> io::Result<Fetch> {
-        let (key, range) = self.range_at(at)?;
-        let blobs = self.blobs.clone();
-        Ok(self
-            .rt
-            .spawn(async move { blobs.get_range_uncached_into(&key, range, into).await }))
-    }
-
     fn fill(&mut self) -> io::Result<()> {
         if self.cancel.is_set() {
             return Err(io::Error::other("cancelled"));
         }
-        // The current buffer is done with: it takes this read, or the next one.
-        let done = std::mem::take(&mut self.buf);
-        let pending = match self.ahead.take() {
-            Some((at, h)) if at == self.pos => {
-                self.spare = done;
-                h
-            }
-            Some((_, h)) => {
-                h.abort();
-                self.fetch(self.pos, done)?
-            }
-            None => self.fetch(self.pos, done)?,
-        };
-        let (buf, range) = self
-            .rt
-            .block_on(pending)
-            .map_err(SourceFault::io)?
+        let (key, range) = self.range_at(self.pos)?;
+        self.reads
+            .advance(&self.pos, &key, range)
             .map_err(SourceFault::io)?;
-        let next = self.pos + range.len() as u64;
-        (self.buf, self.buf_range, self.buf_start) = (buf, range, self.pos);
-        if next < self.stored && !self.buf_range.is_empty() {
-            let spare = std::mem::take(&mut self.spare);
-            self.ahead = Some((next, self.fetch(next, spare)?));
+        self.buf_start = self.pos;
+        let read = self.reads.current().len() as u64;
+        let next = self.pos + read;
+        if next < self.stored && read > 0 {
+            let (key, range) = self.range_at(next)?;
+            self.reads.prefetch(next, key, range);
         }
         Ok(())
     }
@@ -236,11 +200,11 @@ impl Read for PartsReader {
         while self.pos >= self.stored {
             self.wait_for_part()?;
         }
-        let buf_end = self.buf_start + self.buf_range.len() as u64;
+        let buf_end = self.buf_start + self.reads.current().len() as u64;
         if self.pos < self.buf_start || self.pos >= buf_end {
             self.fill()?;
         }
-        let data = &self.buf[self.buf_range.clone()];
+        let data = self.reads.current();
         let at = (self.pos - self.buf_start) as usize;
         let n = out.len().min(data.len() - at);
         out[..n].copy_from_slice(&data[at..at + n]);
