@@ -17,7 +17,16 @@ use detect::train::{Dataset, TrainParams, train};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let screen_params = ScreenParams::default();
+    let mut screen_params = ScreenParams::default();
+    // QUIET_RATIO=r: the quiet-track screen's peak-to-background ratio, for comparison.
+    if let (Some(q), Some(r)) = (
+        screen_params.quiet.as_mut(),
+        std::env::var("QUIET_RATIO")
+            .ok()
+            .and_then(|v| v.parse().ok()),
+    ) {
+        q.min_peak_to_background = r;
+    }
     let mut params = ChannelParams::default();
     if std::env::var_os("NO_PAIRING").is_some() {
         // Every lone joint kept: the post-filter off, for comparison.
@@ -87,6 +96,12 @@ fn main() {
         }
         if std::env::var_os("SQUATS").is_some() {
             squat_calls(&trips, screen_params, &params, &detector.model);
+        }
+        if std::env::var_os("LOWFREQ").is_some() {
+            low_frequency_ratios(&trips);
+        }
+        if std::env::var_os("WELD_CALLS").is_some() {
+            weld_calls(test, &trips, screen_params, &params, &detector.model);
         }
         let mut all: Vec<Vec<Detection>> = Vec::new();
         for trip in &trips {
@@ -216,11 +231,7 @@ fn squat_calls(
             if f64::from(p.peak_m_per_s2) < params.floors.of(detect::Class::Squat) {
                 e[4] += 1;
             }
-            let call = model.decide(&p.features, &mut work).class;
-            e[detect::Class::ALL
-                .iter()
-                .position(|c| *c == call)
-                .unwrap_or(0)] += 1;
+            count_call(e, model, &p.features, &mut work);
         }
     }
     eprintln!("squat passages' patches called (none, squat, joint, weld; peak below the floor):");
@@ -279,4 +290,182 @@ fn leave_one_out(
         let pct = 100.0 * hits as f64 / all.max(1) as f64;
         println!("  {name:<16} {hits:>4} / {all:<4} {pct:5.1} %  ({defects} defects)");
     }
+}
+
+/// `WELD_CALLS=1`: what the model calls each weld passage's labelled patch, by crown or
+/// dip, length (100 mm bins) and how far its peak stands out of the background
+/// (peak / background rms, bins of 2), with how many the threshold and quiet tiers
+/// would not offer (the long-wave tier may):
+/// whether a miss is the classifier's or the signal's.
+fn weld_calls(
+    campaign_file: &str,
+    trips: &[support::Trip],
+    screen: ScreenParams,
+    params: &ChannelParams,
+    model: &detect::logistic::Model,
+) {
+    let campaign =
+        synth::Campaign::from_json_str(&std::fs::read_to_string(campaign_file).expect("campaign"))
+            .expect("campaign");
+    let generator = synth::Generator::new(campaign).expect("valid campaign");
+    let quiet = screen.quiet.expect("quiet track screen");
+    let mut calls = std::collections::BTreeMap::<(bool, u32, u32), [usize; 5]>::new();
+    let mut work = Vec::new();
+    for trip in trips {
+        let (patches, _, _) = support::labelled(std::slice::from_ref(trip), screen, params);
+        for p in patches.iter().filter(|p| p.class == detect::Class::Weld) {
+            let Some(d) = p.defect.map(|i| &trip.defects[i]) else {
+                continue;
+            };
+            let Some(synth::line::Shape::Weld { height_m, length_m }) = generator
+                .line()
+                .defects
+                .iter()
+                .find(|x| x.id == d.id)
+                .map(|x| x.shape)
+            else {
+                continue;
+            };
+            let ratio = f64::from(p.peak_m_per_s2) / f64::from(p.background_rms_m_per_s2);
+            #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+            let key = (
+                height_m > 0.0,
+                (length_m * 10.0).floor() as u32 * 100,
+                (ratio / 2.0).floor().min(5.0) as u32 * 2,
+            );
+            let e = calls.entry(key).or_default();
+            let peak = f64::from(p.peak_m_per_s2);
+            let offered = peak >= screen.threshold_m_per_s2
+                || (peak >= quiet.threshold_m_per_s2 && ratio >= quiet.min_peak_to_background);
+            if !offered {
+                e[4] += 1;
+            }
+            count_call(e, model, &p.features, &mut work);
+        }
+    }
+    eprintln!(
+        "weld passages' patches called (none, squat, joint, weld; not offered by the screen):"
+    );
+    for ((crown, length, ratio), c) in calls {
+        let shape = if crown { "crown" } else { "dip" };
+        eprintln!(
+            "  {shape:5} {length:3}-{:3} mm, peak/background {ratio:2}-{:2}: {c:?}",
+            length + 100,
+            ratio + 2
+        );
+    }
+}
+
+/// `LOWFREQ=1` (research): the ABA band-passed to about 20-100 Hz (a 5 ms moving mean
+/// minus a 50 ms one), its peak within ±0.5 m of each passage over its rms within ±5 m,
+/// by kind; and on track at least 5 m from any defect, how often 1 m of rail holds a
+/// peak above each ratio.
+fn low_frequency_ratios(trips: &[support::Trip]) {
+    fn moving_mean(x: &[f32], h: usize) -> Vec<f64> {
+        let mut c = vec![0.0f64; x.len() + 1];
+        for (i, v) in x.iter().enumerate() {
+            c[i + 1] = c[i] + f64::from(*v);
+        }
+        (0..x.len())
+            .map(|n| {
+                let (a, b) = (n.saturating_sub(h), (n + h + 1).min(x.len()));
+                (c[b] - c[a]) / (b - a) as f64
+            })
+            .collect()
+    }
+    let ratios = [3.0, 4.0, 5.0, 6.0, 8.0, 10.0];
+    let mut by_kind = std::collections::BTreeMap::<String, [usize; 7]>::new();
+    let (mut plain_m, mut plain_hits) = (0.0f64, [0usize; 6]);
+    for trip in trips {
+        #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+        let (h1, h2) = ((2.5e-3 * trip.fs) as usize, (25e-3 * trip.fs) as usize);
+        for ch in trip.layout.vertical_channels() {
+            let x = &trip.channels[ch];
+            let (a, b) = (moving_mean(x, h1), moving_mean(x, h2));
+            let lp: Vec<f32> = a
+                .iter()
+                .zip(&b)
+                .map(|(a, b)| (a - b).abs() as f32)
+                .collect();
+            let sq: Vec<f32> = lp.iter().map(|v| v * v).collect();
+            let rms_around = |n: usize, r: usize| {
+                let (a, b) = (n.saturating_sub(r), (n + r + 1).min(sq.len()));
+                (sq[a..b].iter().map(|v| f64::from(*v)).sum::<f64>() / (b - a) as f64).sqrt()
+            };
+            let bucket = |ratio: f64| ratios.iter().take_while(|r| ratio >= **r).count();
+            for p in trip.layout.passages(ch, &trip.defects) {
+                #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+                let (c, r, bg) = (
+                    (p.t_s * trip.fs) as usize,
+                    (0.5 / p.speed_m_per_s * trip.fs) as usize,
+                    (5.0 / p.speed_m_per_s * trip.fs) as usize,
+                );
+                if c + bg >= lp.len() || c < bg {
+                    continue;
+                }
+                let peak = lp[c - r..=c + r].iter().copied().fold(0.0f32, f32::max);
+                let ratio = f64::from(peak) / rms_around(c, bg);
+                let d = &trip.defects[p.defect];
+                let kind = format!("{:?}", d.kind);
+                by_kind.entry(kind).or_default()[bucket(ratio)] += 1;
+            }
+            // Plain track: 1 m pieces whose centre is 5 m or more from every defect.
+            let mut t = 1.0;
+            while t + 1.0 < x.len() as f64 / trip.fs {
+                let v = trip.layout.speed_at(t).unwrap_or(0.0);
+                let Some(place) = trip.layout.place(ch, t) else {
+                    t += 0.1;
+                    continue;
+                };
+                if v < 5.0 {
+                    t += 0.1;
+                    continue;
+                }
+                let dt = 1.0 / v;
+                let near = trip
+                    .defects
+                    .iter()
+                    .any(|d| d.line == place.line && (d.chainage_m - place.chainage_m).abs() < 5.0);
+                #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+                let (c, r, bg) = (
+                    (t * trip.fs) as usize,
+                    (0.5 * dt * trip.fs) as usize,
+                    (5.0 * dt * trip.fs) as usize,
+                );
+                if !near && c >= bg && c + bg < lp.len() {
+                    let peak = lp[c - r..=c + r].iter().copied().fold(0.0f32, f32::max);
+                    let k = bucket(f64::from(peak) / rms_around(c, bg));
+                    for hit in plain_hits.iter_mut().take(k) {
+                        *hit += 1;
+                    }
+                    plain_m += 1.0;
+                }
+                t += dt;
+            }
+        }
+    }
+    eprintln!("low-frequency peak/background by kind (below {ratios:?}, then above the last):");
+    for (kind, c) in by_kind {
+        eprintln!("  {kind:16} {c:?}");
+    }
+    for (r, h) in ratios.iter().zip(plain_hits) {
+        eprintln!(
+            "  plain track: ratio >= {r}: {:.1} per km of one channel",
+            h as f64 / plain_m * 1000.0
+        );
+    }
+}
+
+/// Adds one to `counts` at the class the model calls `features` (in `Class::ALL` order).
+fn count_call(
+    counts: &mut [usize; 5],
+    model: &detect::logistic::Model,
+    features: &[f32],
+    work: &mut Vec<f32>,
+) {
+    let call = model.decide(features, work).class;
+    counts[detect::Class::ALL
+        .iter()
+        .position(|c| *c == call)
+        .unwrap_or(0)] += 1;
 }

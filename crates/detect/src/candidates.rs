@@ -19,7 +19,20 @@
 //!    `quiet.min_peak_to_background` times out of its background: at 40–60 km/h the
 //!    rolling background is a few m/s² and an insulated joint's impact peaks near
 //!    10 m/s², below any fixed threshold that is safe at 160 km/h.
-//! 5. Where the speed is unknown or below `min_speed_m_per_s`, nothing is a candidate.
+//! 5. **Long wave.** Such a peak is also a candidate where a long wave carries it:
+//!    a weld's dip or crown of 100–400 mm moves the wheel at 20–150 Hz, which the
+//!    high-pass mostly removes, so on rough track its peak can stand no more than 2–4
+//!    times out of `b[n]`. On the grid of the blocks of [`BLOCK`] samples aligned to
+//!    absolute multiples of it, with `s_j`, `c_j` the sum and count of block `j`'s
+//!    samples: `l_j = |S_j − L_j|`, `S_j`, `L_j` the means `Σ s_i / Σ c_i` over the
+//!    blocks `|i − j| ≤ h_s` and `≤ h_l` (each `s_j` rounded to 2⁻¹⁰ m/s²: exact integer
+//!    sums), `h_s = max(1, round(1.6 ms·f_s/32))`,
+//!    `h_l = max(h_s + 1, round(25 ms·f_s/32))` (at 20 kHz 4.8 ms against 52.8 ms: the
+//!    ABA between about 20 and 150 Hz). The peak's block `k` needs
+//!    `max_{|j−k|≤ρ} l_j >= long_wave.min_peak_to_background · rms_{|j−k|≤β} l_j`,
+//!    `ρ`, `β` the blocks of `R` and `B` rounded up (clipped to the recording). On plain
+//!    track a 1 m piece of rail passes this at 3 about once in 50 m.
+//! 6. Where the speed is unknown or below `min_speed_m_per_s`, nothing is a candidate.
 //!
 //! Cost: the high-pass and the maxima of 32-sample blocks touch every sample once;
 //! only blocks that reach the threshold are looked at further (a candidate is the
@@ -53,7 +66,22 @@ pub struct ScreenParams {
     /// saved before it existed).
     #[serde(default)]
     pub quiet: Option<QuietTrack>,
+    /// Peaks from the quiet track's threshold that a long wave carries (`None`: none,
+    /// as in artefacts saved before it existed; needs `quiet`).
+    #[serde(default)]
+    pub long_wave: Option<LongWave>,
 }
+
+/// Step 5: peaks below the threshold that a long wave carries.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LongWave {
+    /// The long-wave magnitude's peak near the candidate is at least this many times
+    /// its rms around.
+    pub min_peak_to_background: f64,
+}
+
+/// Half widths of the long wave's short and long means, s (step 5).
+const LONG_WAVE_HALF_S: (f64, f64) = (1.6e-3, 25e-3);
 
 /// Step 4: peaks below the threshold that stand out of a quiet background.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -67,7 +95,8 @@ pub struct QuietTrack {
 impl Default for ScreenParams {
     /// 20 m/s² (half the reporting floor, so borderline cases reach the classifier),
     /// ±0.5 m, a 5 ms moving mean, 2 m/s (7.2 km/h); on quiet track 8 m/s² at 4 times
-    /// the background rms over ±5 m.
+    /// the background rms over ±5 m, or where the long wave stands 3 times out of its
+    /// own.
     fn default() -> Self {
         Self {
             threshold_m_per_s2: 20.0,
@@ -79,6 +108,9 @@ impl Default for ScreenParams {
             quiet: Some(QuietTrack {
                 threshold_m_per_s2: 8.0,
                 min_peak_to_background: 4.0,
+            }),
+            long_wave: Some(LongWave {
+                min_peak_to_background: 3.0,
             }),
         }
     }
@@ -131,6 +163,20 @@ impl ScreenParams {
                 });
             }
         }
+        if let Some(w) = self.long_wave {
+            if self.quiet.is_none() {
+                return Err(DetectError::InvalidParam {
+                    field: "long_wave",
+                    reason: "needs `quiet`, whose threshold its peaks share".into(),
+                });
+            }
+            if !(w.min_peak_to_background.is_finite() && w.min_peak_to_background >= 1.0) {
+                return Err(DetectError::InvalidParam {
+                    field: "long_wave.min_peak_to_background",
+                    reason: format!("must be finite and >= 1, got {}", w.min_peak_to_background),
+                });
+            }
+        }
         Ok(self)
     }
 
@@ -162,6 +208,8 @@ pub struct Screen {
     half_window: usize,
     max_radius: usize,
     max_background_radius: usize,
+    /// `(h_s, h_l)` of step 5, blocks.
+    long_wave_halves: (usize, usize),
 }
 
 impl Screen {
@@ -176,12 +224,19 @@ impl Screen {
         }
         #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
         let half_window = (params.high_pass_half_window_s * sample_rate_hz).round() as usize;
+        let blocks = |half_s: f64| {
+            #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+            let b = (half_s * sample_rate_hz / BLOCK as f64).round().min(1e9) as usize;
+            b
+        };
+        let short = blocks(LONG_WAVE_HALF_S.0).max(1);
         let s = Self {
             params,
             sample_rate_hz,
             half_window,
             max_radius: 0,
             max_background_radius: 0,
+            long_wave_halves: (short, blocks(LONG_WAVE_HALF_S.1).max(short + 1)),
         };
         let max_radius = s.radius(params.suppression_radius_m, params.min_speed_m_per_s);
         let max_background_radius = s.radius(params.background_radius_m, params.min_speed_m_per_s);
@@ -201,9 +256,14 @@ impl Screen {
     }
 
     /// Context needed on each side of the samples screened, samples: the largest
-    /// neighbourhood plus the high-pass window.
+    /// neighbourhood plus the high-pass window, or the long wave's mean and a block on
+    /// each side of it (a chunk's first block can be partial).
     pub fn margin(&self) -> usize {
-        self.max_radius.max(self.max_background_radius) + self.half_window
+        let reach = match self.params.long_wave {
+            Some(_) => self.half_window.max((self.long_wave_halves.1 + 3) * BLOCK),
+            None => self.half_window,
+        };
+        self.max_radius.max(self.max_background_radius) + reach
     }
 
     /// The candidates at absolute sample indices in `own`, given the channel's samples
@@ -242,6 +302,10 @@ impl Screen {
             })
             .collect();
         let squares = SquareSums::new(&e, offset);
+        let waves = self
+            .params
+            .long_wave
+            .map(|_| LongWaves::new(x, offset, self.long_wave_halves));
         #[allow(clippy::cast_possible_truncation)]
         let lowest = self.params.lowest_peak_m_per_s2() as f32;
         let mut out = Vec::new();
@@ -271,17 +335,27 @@ impl Screen {
             if !self.dominates(&e, n, r, &block_max, offset, &block_range) {
                 continue;
             }
-            let background = squares.rms(&e, n, self.radius(self.params.background_radius_m, v));
+            let background_radius = self.radius(self.params.background_radius_m, v);
+            let background = squares.rms(&e, n, background_radius);
             let ratio = f64::from(peak) / background;
             if ratio < self.params.min_peak_to_background {
                 continue;
             }
-            if f64::from(peak) < self.params.threshold_m_per_s2
-                && self
-                    .params
+            let quiet = || {
+                self.params
                     .quiet
-                    .is_none_or(|q| ratio < q.min_peak_to_background)
-            {
+                    .is_some_and(|q| ratio >= q.min_peak_to_background)
+            };
+            let long_wave = || {
+                self.params
+                    .long_wave
+                    .zip(waves.as_ref())
+                    .is_some_and(|(w, l)| {
+                        l.stands_out(b, r.div_ceil(BLOCK), background_radius.div_ceil(BLOCK))
+                            >= w.min_peak_to_background
+                    })
+            };
+            if f64::from(peak) < self.params.threshold_m_per_s2 && !quiet() && !long_wave() {
                 continue;
             }
             #[allow(clippy::cast_possible_truncation)]
@@ -494,6 +568,61 @@ impl Screen {
     }
 }
 
+/// `l_j` of step 5 for every block of `x` (the blocks aligned to absolute multiples of
+/// [`BLOCK`], like the block maxima). A block's sum is kept in units of
+/// [`LONG_WAVE_QUANTUM`] as an integer, so the windows' sums are exact differences of
+/// integer prefix sums: any chunk gives the whole channel's values wherever its margin
+/// reaches, at two subtractions per block.
+struct LongWaves {
+    l: Vec<f64>,
+}
+
+/// Resolution of a block's sum for the long wave, m/s² (2⁻¹⁰; the sum of 32 samples
+/// of ±10⁹ m/s² over a 60 s chunk at 20 kHz still fits an `i64`).
+const LONG_WAVE_QUANTUM: f64 = 1.0 / 1024.0;
+
+impl LongWaves {
+    fn new(x: &[f32], offset: usize, (short, long): (usize, usize)) -> Self {
+        let first = ((BLOCK - offset % BLOCK) % BLOCK).min(x.len());
+        let (head, rest) = x.split_at(first);
+        // Prefix sums of the blocks' quantised sums and of their sample counts.
+        let mut sums: Vec<(i64, usize)> = vec![(0, 0)];
+        let mut push = |b: &[f32]| {
+            #[allow(clippy::cast_possible_truncation)]
+            let q = (block_sum(b) / LONG_WAVE_QUANTUM).round() as i64;
+            let (s, c) = *sums.last().unwrap_or(&(0, 0));
+            sums.push((s.saturating_add(q), c + b.len()));
+        };
+        if !head.is_empty() {
+            push(head);
+        }
+        rest.chunks(BLOCK).for_each(&mut push);
+        let n = sums.len() - 1;
+        let mean = |j: usize, h: usize| {
+            let (a, b) = (sums[j.saturating_sub(h)], sums[(j + h + 1).min(n)]);
+            #[allow(clippy::cast_precision_loss)]
+            let m = (b.0 - a.0) as f64 * LONG_WAVE_QUANTUM / (b.1 - a.1).max(1) as f64;
+            m
+        };
+        Self {
+            l: (0..n)
+                .map(|j| (mean(j, short) - mean(j, long)).abs())
+                .collect(),
+        }
+    }
+
+    /// `max_{|j−k|≤ρ} l_j / rms_{|j−k|≤β} l_j`, both clipped to the blocks (0 over a
+    /// flat signal).
+    fn stands_out(&self, k: usize, rho: usize, beta: usize) -> f64 {
+        let window = |h: usize| &self.l[k.saturating_sub(h)..(k + h + 1).min(self.l.len())];
+        let peak = window(rho).iter().copied().fold(0.0, f64::max);
+        let around = window(beta);
+        #[allow(clippy::cast_precision_loss)]
+        let rms = (around.iter().map(|v| v * v).sum::<f64>() / around.len().max(1) as f64).sqrt();
+        if rms > 0.0 { peak / rms } else { 0.0 }
+    }
+}
+
 /// The largest of `v` ignoring NaN (−∞ when empty), over eight independent lanes
 /// (a select per lane, which the compiler turns into vector maxima).
 fn block_maximum(v: &[f32]) -> f32 {
@@ -510,6 +639,20 @@ fn block_maximum(v: &[f32]) -> f32 {
         m = if x > m { x } else { m };
     }
     m
+}
+
+/// `Σ v` in f64 over four lanes in a fixed order (vectorised; the same in any chunk).
+fn block_sum(v: &[f32]) -> f64 {
+    let mut lanes = [0.0f64; 4];
+    let chunks = v.chunks_exact(4);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for k in 0..4 {
+            lanes[k] += f64::from(c[k]);
+        }
+    }
+    let tail: f64 = tail.iter().map(|&x| f64::from(x)).sum();
+    (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + tail
 }
 
 /// `Σ v²` in f64 over four lanes in a fixed order: a block's sum is the same

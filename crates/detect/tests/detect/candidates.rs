@@ -1,6 +1,6 @@
 //! The screen against its definition written out by brute force, in chunks and whole.
 
-use detect::candidates::{Candidate, QuietTrack, Screen, ScreenParams};
+use detect::candidates::{Candidate, LongWave, QuietTrack, Screen, ScreenParams};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -26,6 +26,25 @@ fn brute_force(
     let lowest = p
         .quiet
         .map_or(p.threshold_m_per_s2, |q| q.threshold_m_per_s2);
+    // The long wave on blocks of 32 samples from the first: |short mean − long mean|.
+    #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+    let halves = |s: f64| (s * fs / 32.0).round() as usize;
+    let hs = halves(1.6e-3).max(1);
+    let hl = halves(25e-3).max(hs + 1);
+    let blocks: Vec<&[f32]> = x.chunks(32).collect();
+    let block_mean = |j: usize, h: usize| {
+        let w = &blocks[j.saturating_sub(h)..(j + h + 1).min(blocks.len())];
+        let sum: f64 = w
+            .iter()
+            .map(|b| b.iter().map(|v| f64::from(*v)).sum::<f64>())
+            .sum();
+        #[allow(clippy::cast_precision_loss)]
+        let n = w.iter().map(|b| b.len()).sum::<usize>() as f64;
+        sum / n
+    };
+    let l: Vec<f64> = (0..blocks.len())
+        .map(|j| (block_mean(j, hs) - block_mean(j, hl)).abs())
+        .collect();
     let mut out = Vec::new();
     for n in 0..x.len() {
         #[allow(clippy::cast_precision_loss)]
@@ -55,7 +74,17 @@ fn brute_force(
         let quiet = p
             .quiet
             .is_some_and(|q| peak >= q.min_peak_to_background * b);
-        if peak >= p.min_peak_to_background * b && (loud || quiet) {
+        let long_wave = p.long_wave.is_some_and(|w| {
+            let k = n / 32;
+            let near = &l[k.saturating_sub(r.div_ceil(32))..(k + r.div_ceil(32) + 1).min(l.len())];
+            let around =
+                &l[k.saturating_sub(rb.div_ceil(32))..(k + rb.div_ceil(32) + 1).min(l.len())];
+            let peak = near.iter().copied().fold(0.0, f64::max);
+            #[allow(clippy::cast_precision_loss)]
+            let rms = (around.iter().map(|v| v * v).sum::<f64>() / around.len() as f64).sqrt();
+            rms > 0.0 && peak >= w.min_peak_to_background * rms
+        });
+        if peak >= p.min_peak_to_background * b && (loud || quiet || long_wave) {
             out.push(n as u64);
         }
     }
@@ -70,6 +99,14 @@ fn signal(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
     for _ in 0..n / 500 {
         let at = rng.random_range(0..n);
         x[at] += f32::from(rng.random_range(-60i8..=60));
+    }
+    // Long waves: 10-30 ms humps of a few m/s² (integers, so sums stay exact).
+    for _ in 0..n / 4000 {
+        let (at, len) = (rng.random_range(0..n), rng.random_range(100..300));
+        let height = f32::from(rng.random_range(2i8..=6));
+        for v in x.iter_mut().skip(at).take(len) {
+            *v += height;
+        }
     }
     x
 }
@@ -89,7 +126,8 @@ fn speed_profile(t: f64) -> Option<f64> {
 fn the_screen_finds_exactly_the_peaks_of_its_definition() {
     let mut rng = ChaCha8Rng::seed_from_u64(21);
     let fs = 10_000.0;
-    // The quiet tier at the noise's own level, and off; a global ratio on and off.
+    // The quiet tier at the noise's own level, and off; a global ratio on and off;
+    // the long wave alone, and on top of the quiet tier.
     for p in [
         ScreenParams {
             threshold_m_per_s2: 40.0,
@@ -97,12 +135,36 @@ fn the_screen_finds_exactly_the_peaks_of_its_definition() {
                 threshold_m_per_s2: 12.0,
                 min_peak_to_background: 2.2,
             }),
+            long_wave: None,
             ..ScreenParams::default()
         },
         ScreenParams {
             threshold_m_per_s2: 25.0,
             quiet: None,
+            long_wave: None,
             min_peak_to_background: 1.5,
+            ..ScreenParams::default()
+        },
+        ScreenParams {
+            threshold_m_per_s2: 40.0,
+            quiet: Some(QuietTrack {
+                threshold_m_per_s2: 12.0,
+                min_peak_to_background: 50.0,
+            }),
+            long_wave: Some(LongWave {
+                min_peak_to_background: 2.0,
+            }),
+            ..ScreenParams::default()
+        },
+        ScreenParams {
+            threshold_m_per_s2: 40.0,
+            quiet: Some(QuietTrack {
+                threshold_m_per_s2: 12.0,
+                min_peak_to_background: 3.0,
+            }),
+            long_wave: Some(LongWave {
+                min_peak_to_background: 2.0,
+            }),
             ..ScreenParams::default()
         },
     ] {
@@ -116,7 +178,16 @@ fn screen_matches_brute_force(rng: &mut ChaCha8Rng, fs: f64, p: ScreenParams) {
     for _ in 0..5 {
         let x = signal(rng, 12_000);
         let want = brute_force(&x, fs, &p, &speed_profile);
-        let loud = brute_force(&x, fs, &ScreenParams { quiet: None, ..p }, &speed_profile);
+        let loud = brute_force(
+            &x,
+            fs,
+            &ScreenParams {
+                quiet: None,
+                long_wave: None,
+                ..p
+            },
+            &speed_profile,
+        );
         quiet_ones += want.len() - loud.len();
         let got: Vec<u64> = screen
             .scan(&x, 0, 0..x.len() as u64, &speed_profile)
@@ -126,8 +197,12 @@ fn screen_matches_brute_force(rng: &mut ChaCha8Rng, fs: f64, p: ScreenParams) {
         assert!(!want.is_empty());
         assert_eq!(got, want);
     }
-    // The quiet tier, where on, found peaks below the threshold.
-    assert_eq!(quiet_ones > 0, p.quiet.is_some(), "{p:?}");
+    // The quiet tiers, where on, found peaks below the threshold.
+    assert_eq!(
+        quiet_ones > 0,
+        p.quiet.is_some() || p.long_wave.is_some(),
+        "{p:?}"
+    );
 }
 
 #[test]
@@ -176,6 +251,7 @@ fn impulses_on_a_quasi_static_swing_are_found_where_they_are() {
     // The threshold's tier alone (white noise has 4σ peaks that the quiet tier takes).
     let p = ScreenParams {
         quiet: None,
+        long_wave: None,
         ..ScreenParams::default()
     };
     let screen = Screen::new(fs, p).expect("valid");
@@ -203,7 +279,10 @@ fn a_weak_impact_is_a_candidate_on_quiet_track_and_not_among_loud_roughness() {
             })
             .collect();
         x[at] += 12.0;
-        let mut p = ScreenParams::default();
+        let mut p = ScreenParams {
+            long_wave: None,
+            ..ScreenParams::default()
+        };
         if !quiet_on {
             p.quiet = None;
         }
@@ -218,6 +297,45 @@ fn a_weak_impact_is_a_candidate_on_quiet_track_and_not_among_loud_roughness() {
 }
 
 #[test]
+fn a_weak_peak_on_a_long_wave_is_a_candidate_where_the_quiet_tier_misses_it() {
+    // The impulse of 12 m/s² on white noise of σ = 4 (ratio ≈ 3 < 4: the quiet tier
+    // misses it, above), now on a weld-like long wave: a raised cosine of 20 m/s² over
+    // 20 ms (50 Hz; the 5 ms high-pass leaves it a few m/s²). Its long-wave value
+    // stands tens of times out of the noise's block means (σ/√160 ≈ 0.3 m/s²), so the
+    // long-wave tier offers the peak; without the tier, or without the wave, not.
+    let fs = 20_000.0;
+    let at = 20_000usize;
+    for (wave, tier, want) in [
+        (true, true, true),
+        (true, false, false),
+        (false, true, false),
+    ] {
+        let mut rng = ChaCha8Rng::seed_from_u64(24);
+        #[allow(clippy::cast_possible_truncation)]
+        let mut x: Vec<f32> = (0..40_000)
+            .map(|_| (4.0 * super::logistic::normal(&mut rng)).clamp(-10.0, 10.0) as f32)
+            .collect();
+        x[at] += 12.0;
+        if wave {
+            for (i, v) in x[at - 200..at + 200].iter_mut().enumerate() {
+                #[allow(clippy::cast_precision_loss, clippy::cast_possible_truncation)]
+                let phase = std::f64::consts::TAU * i as f64 / 400.0;
+                *v += (10.0 * (1.0 - phase.cos())) as f32;
+            }
+        }
+        let mut p = ScreenParams::default();
+        if !tier {
+            p.long_wave = None;
+        }
+        let found = Screen::new(fs, p)
+            .expect("valid")
+            .scan(&x, 0, 0..x.len() as u64, &|_| Some(15.0));
+        let hit = found.iter().any(|c| c.sample == at as u64);
+        assert_eq!(hit, want, "wave {wave}, long-wave tier {tier}: {found:?}");
+    }
+}
+
+#[test]
 fn artefacts_saved_without_the_quiet_tier_screen_as_before() {
     let old = serde_json::json!({
         "threshold_m_per_s2": 20.0, "suppression_radius_m": 0.5,
@@ -225,7 +343,7 @@ fn artefacts_saved_without_the_quiet_tier_screen_as_before() {
         "background_radius_m": 5.0, "min_peak_to_background": 0.0
     });
     let p: ScreenParams = serde_json::from_value(old).expect("old artefact");
-    assert_eq!(p.quiet, None);
+    assert_eq!((p.quiet, p.long_wave), (None, None));
 }
 
 #[test]
@@ -257,6 +375,29 @@ fn screen_settings_are_checked() {
         assert!(
             matches!(Screen::new(20_000.0, bad), Err(detect::DetectError::InvalidParam { field: f, .. }) if f == field),
             "{q:?}"
+        );
+    }
+    for (p, field) in [
+        (
+            ScreenParams {
+                quiet: None,
+                ..ScreenParams::default()
+            },
+            "long_wave",
+        ),
+        (
+            ScreenParams {
+                long_wave: Some(LongWave {
+                    min_peak_to_background: 0.9,
+                }),
+                ..ScreenParams::default()
+            },
+            "long_wave.min_peak_to_background",
+        ),
+    ] {
+        assert!(
+            matches!(Screen::new(20_000.0, p), Err(detect::DetectError::InvalidParam { field: f, .. }) if f == field),
+            "{field}"
         );
     }
 }
