@@ -61,7 +61,8 @@ impl<T: PartialEq> ReadAhead<T> {
                 if let Some((_, _, read)) = other {
                     read.abort();
                 }
-                (key.to_owned(), self.spawn(key.to_owned(), range, done))
+                let key = key.to_owned();
+                (key.clone(), self.spawn(key, range, done))
             }
         };
         let (buf, range) = self.rt.block_on(read).map_err(|e| BlobError::Io {

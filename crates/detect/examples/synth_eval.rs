@@ -98,7 +98,7 @@ fn main() {
             squat_calls(&trips, screen_params, &params, &detector.model);
         }
         if std::env::var_os("LOWFREQ").is_some() {
-            low_frequency_ratios(&trips);
+            low_frequency_ratios(&trips, screen_params);
         }
         if std::env::var_os("WELD_CALLS").is_some() {
             weld_calls(test, &trips, screen_params, &params, &detector.model);
@@ -161,25 +161,13 @@ fn main() {
         if std::env::var_os("WELDS").is_some() {
             // Weld passages by crown or dip and by length (100 mm bins): what they were
             // called. The shapes come from the campaign's line, by defect id.
-            let campaign =
-                synth::Campaign::from_json_str(&std::fs::read_to_string(test).expect("campaign"))
-                    .expect("campaign");
-            let generator = synth::Generator::new(campaign).expect("valid campaign");
-            let shape_of = |id: &str| {
-                generator
-                    .line()
-                    .defects
-                    .iter()
-                    .find(|d| d.id == id)
-                    .map(|d| d.shape)
-            };
+            let welds = weld_shapes(test);
             let mut calls = std::collections::BTreeMap::<(bool, u32, String), usize>::new();
             for r in &results {
                 for ch in r.layout.vertical_channels() {
                     for p in r.layout.passages(ch, r.defects) {
                         let d = &r.defects[p.defect];
-                        let Some(synth::line::Shape::Weld { height_m, length_m }) = shape_of(&d.id)
-                        else {
+                        let Some(&(height_m, length_m)) = welds.get(&d.id) else {
                             continue;
                         };
                         let call = r
@@ -304,10 +292,7 @@ fn weld_calls(
     params: &ChannelParams,
     model: &detect::logistic::Model,
 ) {
-    let campaign =
-        synth::Campaign::from_json_str(&std::fs::read_to_string(campaign_file).expect("campaign"))
-            .expect("campaign");
-    let generator = synth::Generator::new(campaign).expect("valid campaign");
+    let welds = weld_shapes(campaign_file);
     let quiet = screen.quiet.expect("quiet track screen");
     let mut calls = std::collections::BTreeMap::<(bool, u32, u32), [usize; 5]>::new();
     let mut work = Vec::new();
@@ -317,13 +302,7 @@ fn weld_calls(
             let Some(d) = p.defect.map(|i| &trip.defects[i]) else {
                 continue;
             };
-            let Some(synth::line::Shape::Weld { height_m, length_m }) = generator
-                .line()
-                .defects
-                .iter()
-                .find(|x| x.id == d.id)
-                .map(|x| x.shape)
-            else {
+            let Some(&(height_m, length_m)) = welds.get(&d.id) else {
                 continue;
             };
             let ratio = f64::from(p.peak_m_per_s2) / f64::from(p.background_rms_m_per_s2);
@@ -356,103 +335,67 @@ fn weld_calls(
     }
 }
 
-/// `LOWFREQ=1` (research): the ABA band-passed to about 20-100 Hz (a 5 ms moving mean
-/// minus a 50 ms one), its peak within ±0.5 m of each passage over its rms within ±5 m,
-/// by kind; and on track at least 5 m from any defect, how often 1 m of rail holds a
-/// peak above each ratio.
-fn low_frequency_ratios(trips: &[support::Trip]) {
-    fn moving_mean(x: &[f32], h: usize) -> Vec<f64> {
-        let mut c = vec![0.0f64; x.len() + 1];
-        for (i, v) in x.iter().enumerate() {
-            c[i + 1] = c[i] + f64::from(*v);
-        }
-        (0..x.len())
-            .map(|n| {
-                let (a, b) = (n.saturating_sub(h), (n + h + 1).min(x.len()));
-                (c[b] - c[a]) / (b - a) as f64
-            })
-            .collect()
-    }
+/// `LOWFREQ=1`: the screen's long-wave measure (`Screen::long_wave_stand_out`, step 5
+/// of `detect::candidates`) at each passage, by kind; and on track at least 5 m from
+/// any defect, how often 1 m of rail reaches each ratio.
+fn low_frequency_ratios(trips: &[support::Trip], screen_params: ScreenParams) {
     let ratios = [3.0, 4.0, 5.0, 6.0, 8.0, 10.0];
+    let bucket = |ratio: f64| ratios.iter().take_while(|r| ratio >= **r).count();
     let mut by_kind = std::collections::BTreeMap::<String, [usize; 7]>::new();
     let (mut plain_m, mut plain_hits) = (0.0f64, [0usize; 6]);
     for trip in trips {
+        let screen = Screen::new(trip.fs, screen_params).expect("screen");
         #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-        let (h1, h2) = ((2.5e-3 * trip.fs) as usize, (25e-3 * trip.fs) as usize);
+        let sample = |t: f64| (t * trip.fs).round() as u64;
         for ch in trip.layout.vertical_channels() {
             let x = &trip.channels[ch];
-            let (a, b) = (moving_mean(x, h1), moving_mean(x, h2));
-            let lp: Vec<f32> = a
+            let passages = trip.layout.passages(ch, &trip.defects);
+            let at: Vec<(u64, f64)> = passages
                 .iter()
-                .zip(&b)
-                .map(|(a, b)| (a - b).abs() as f32)
+                .map(|p| (sample(p.t_s), p.speed_m_per_s))
                 .collect();
-            let sq: Vec<f32> = lp.iter().map(|v| v * v).collect();
-            let rms_around = |n: usize, r: usize| {
-                let (a, b) = (n.saturating_sub(r), (n + r + 1).min(sq.len()));
-                (sq[a..b].iter().map(|v| f64::from(*v)).sum::<f64>() / (b - a) as f64).sqrt()
-            };
-            let bucket = |ratio: f64| ratios.iter().take_while(|r| ratio >= **r).count();
-            for p in trip.layout.passages(ch, &trip.defects) {
-                #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-                let (c, r, bg) = (
-                    (p.t_s * trip.fs) as usize,
-                    (0.5 / p.speed_m_per_s * trip.fs) as usize,
-                    (5.0 / p.speed_m_per_s * trip.fs) as usize,
-                );
-                if c + bg >= lp.len() || c < bg {
-                    continue;
-                }
-                let peak = lp[c - r..=c + r].iter().copied().fold(0.0f32, f32::max);
-                let ratio = f64::from(peak) / rms_around(c, bg);
-                let d = &trip.defects[p.defect];
-                let kind = format!("{:?}", d.kind);
-                by_kind.entry(kind).or_default()[bucket(ratio)] += 1;
+            for (p, r) in passages.iter().zip(screen.long_wave_stand_out(x, 0, &at)) {
+                let kind = format!("{:?}", trip.defects[p.defect].kind);
+                by_kind.entry(kind).or_default()[bucket(r)] += 1;
             }
-            // Plain track: 1 m pieces whose centre is 5 m or more from every defect.
+            // Plain track: the centres of 1 m pieces 5 m or more from every defect.
+            let mut at = Vec::new();
+            #[allow(clippy::cast_precision_loss)]
+            let end_s = x.len() as f64 / trip.fs - 1.0;
             let mut t = 1.0;
-            while t + 1.0 < x.len() as f64 / trip.fs {
+            while t < end_s {
                 let v = trip.layout.speed_at(t).unwrap_or(0.0);
-                let Some(place) = trip.layout.place(ch, t) else {
-                    t += 0.1;
-                    continue;
-                };
-                if v < 5.0 {
+                let place = trip.layout.place(ch, t);
+                if v < 5.0 || place.is_none() {
                     t += 0.1;
                     continue;
                 }
-                let dt = 1.0 / v;
-                let near = trip
-                    .defects
-                    .iter()
-                    .any(|d| d.line == place.line && (d.chainage_m - place.chainage_m).abs() < 5.0);
-                #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
-                let (c, r, bg) = (
-                    (t * trip.fs) as usize,
-                    (0.5 * dt * trip.fs) as usize,
-                    (5.0 * dt * trip.fs) as usize,
-                );
-                if !near && c >= bg && c + bg < lp.len() {
-                    let peak = lp[c - r..=c + r].iter().copied().fold(0.0f32, f32::max);
-                    let k = bucket(f64::from(peak) / rms_around(c, bg));
-                    for hit in plain_hits.iter_mut().take(k) {
-                        *hit += 1;
-                    }
-                    plain_m += 1.0;
+                let near = place.is_some_and(|place| {
+                    trip.defects.iter().any(|d| {
+                        d.line == place.line && (d.chainage_m - place.chainage_m).abs() < 5.0
+                    })
+                });
+                if !near {
+                    at.push((sample(t), v));
                 }
-                t += dt;
+                t += 1.0 / v;
+            }
+            for r in screen.long_wave_stand_out(x, 0, &at) {
+                for hit in plain_hits.iter_mut().take(bucket(r)) {
+                    *hit += 1;
+                }
+                plain_m += 1.0;
             }
         }
     }
-    eprintln!("low-frequency peak/background by kind (below {ratios:?}, then above the last):");
+    eprintln!("long-wave peak/background by kind (below {ratios:?}, then above the last):");
     for (kind, c) in by_kind {
         eprintln!("  {kind:16} {c:?}");
     }
     for (r, h) in ratios.iter().zip(plain_hits) {
-        eprintln!(
-            "  plain track: ratio >= {r}: {:.1} per km of one channel",
-            h as f64 / plain_m * 1000.0
-        );
+        #[allow(clippy::cast_precision_loss)]
+        let per_km = h as f64 / plain_m * 1000.0;
+        eprintln!("  plain track: ratio >= {r}: {per_km:.1} per km of one channel");
     }
 }
 
@@ -468,4 +411,24 @@ fn count_call(
         .iter()
         .position(|c| *c == call)
         .unwrap_or(0)] += 1;
+}
+
+/// The welds of the campaign file's line: defect id → (height m, negative for a dip;
+/// length m).
+fn weld_shapes(campaign_file: &str) -> std::collections::HashMap<String, (f64, f64)> {
+    let campaign =
+        synth::Campaign::from_json_str(&std::fs::read_to_string(campaign_file).expect("campaign"))
+            .expect("campaign");
+    let generator = synth::Generator::new(campaign).expect("valid campaign");
+    generator
+        .line()
+        .defects
+        .iter()
+        .filter_map(|d| match d.shape {
+            synth::line::Shape::Weld { height_m, length_m } => {
+                Some((d.id.clone(), (height_m, length_m)))
+            }
+            _ => None,
+        })
+        .collect()
 }

@@ -31,7 +31,7 @@
 //!    ABA between about 20 and 150 Hz). The peak's block `k` needs
 //!    `max_{|j−k|≤ρ} l_j >= long_wave.min_peak_to_background · rms_{|j−k|≤β} l_j`,
 //!    `ρ`, `β` the blocks of `R` and `B` rounded up (clipped to the recording). On plain
-//!    track a 1 m piece of rail passes this at 3 about once in 50 m.
+//!    track a 1 m piece of rail passes this at 3 about once in 90 m.
 //! 6. Where the speed is unknown or below `min_speed_m_per_s`, nothing is a candidate.
 //!
 //! Cost: the high-pass and the maxima of 32-sample blocks touch every sample once;
@@ -369,6 +369,28 @@ impl Screen {
         out
     }
 
+    /// Step 5's measure, `max_{|j−k|≤ρ} l_j / rms_{|j−k|≤β} l_j`, at each `(sample,
+    /// speed m/s)` of `at` (absolute samples within `x`, whose first sample is
+    /// `x_start`), whether or not the screen has the tier: how far the long wave
+    /// stands out at known places (`synth_eval`'s `LOWFREQ`).
+    pub fn long_wave_stand_out(&self, x: &[f32], x_start: u64, at: &[(u64, f64)]) -> Vec<f64> {
+        let offset = usize::try_from(x_start % BLOCK as u64).unwrap_or(0);
+        let waves = LongWaves::new(x, offset, self.long_wave_halves);
+        at.iter()
+            .map(|&(sample, v)| {
+                let v = self.params.min_speed_m_per_s.max(v);
+                let rel = usize::try_from(sample.saturating_sub(x_start)).unwrap_or(usize::MAX);
+                waves.stands_out(
+                    (rel.min(x.len().saturating_sub(1)) + offset) / BLOCK,
+                    self.radius(self.params.suppression_radius_m, v)
+                        .div_ceil(BLOCK),
+                    self.radius(self.params.background_radius_m, v)
+                        .div_ceil(BLOCK),
+                )
+            })
+            .collect()
+    }
+
     /// Whether `e[n]` beats `[n − r, n)` strictly and `(n, n + r]` or ties it (clipped to `e`).
     fn dominates(
         &self,
@@ -589,7 +611,7 @@ impl LongWaves {
         let mut sums: Vec<(i64, usize)> = vec![(0, 0)];
         let mut push = |b: &[f32]| {
             #[allow(clippy::cast_possible_truncation)]
-            let q = (block_sum(b) / LONG_WAVE_QUANTUM).round() as i64;
+            let q = (lane_sum(b, |v| v) / LONG_WAVE_QUANTUM).round() as i64;
             let (s, c) = *sums.last().unwrap_or(&(0, 0));
             sums.push((s.saturating_add(q), c + b.len()));
         };
@@ -641,32 +663,18 @@ fn block_maximum(v: &[f32]) -> f32 {
     m
 }
 
-/// `Σ v` in f64 over four lanes in a fixed order (vectorised; the same in any chunk).
-fn block_sum(v: &[f32]) -> f64 {
+/// `Σ term(v)` in f64 over four lanes in a fixed order (vectorised): a block's sum is
+/// the same whichever chunk it is computed in.
+fn lane_sum(v: &[f32], term: impl Fn(f64) -> f64) -> f64 {
     let mut lanes = [0.0f64; 4];
     let chunks = v.chunks_exact(4);
     let tail = chunks.remainder();
     for c in chunks {
         for k in 0..4 {
-            lanes[k] += f64::from(c[k]);
+            lanes[k] += term(f64::from(c[k]));
         }
     }
-    let tail: f64 = tail.iter().map(|&x| f64::from(x)).sum();
-    (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + tail
-}
-
-/// `Σ v²` in f64 over four lanes in a fixed order: a block's sum is the same
-/// whichever chunk it is computed in.
-fn sum_of_squares(v: &[f32]) -> f64 {
-    let mut lanes = [0.0f64; 4];
-    let chunks = v.chunks_exact(4);
-    let tail = chunks.remainder();
-    for c in chunks {
-        for k in 0..4 {
-            lanes[k] += f64::from(c[k]) * f64::from(c[k]);
-        }
-    }
-    let tail: f64 = tail.iter().map(|&x| f64::from(x) * f64::from(x)).sum();
+    let tail: f64 = tail.iter().map(|&x| term(f64::from(x))).sum();
     (lanes[0] + lanes[1]) + (lanes[2] + lanes[3]) + tail
 }
 
@@ -685,9 +693,13 @@ impl SquareSums {
         let head = &e[..first.min(e.len())];
         let mut sums = Vec::with_capacity((offset + e.len()).div_ceil(BLOCK));
         if !head.is_empty() {
-            sums.push(sum_of_squares(head));
+            sums.push(lane_sum(head, |v| v * v));
         }
-        sums.extend(e[head.len()..].chunks(BLOCK).map(sum_of_squares));
+        sums.extend(
+            e[head.len()..]
+                .chunks(BLOCK)
+                .map(|b| lane_sum(b, |v| v * v)),
+        );
         Self { sums, offset }
     }
 

@@ -327,11 +327,15 @@ fn a_weak_peak_on_a_long_wave_is_a_candidate_where_the_quiet_tier_misses_it() {
         if !tier {
             p.long_wave = None;
         }
-        let found = Screen::new(fs, p)
-            .expect("valid")
-            .scan(&x, 0, 0..x.len() as u64, &|_| Some(15.0));
+        let screen = Screen::new(fs, p).expect("valid");
+        let found = screen.scan(&x, 0, 0..x.len() as u64, &|_| Some(15.0));
         let hit = found.iter().any(|c| c.sample == at as u64);
         assert_eq!(hit, want, "wave {wave}, long-wave tier {tier}: {found:?}");
+        // The published measure is the one the tier decided by.
+        let stands_out = screen.long_wave_stand_out(&x, 0, &[(at as u64, 15.0)])[0];
+        if tier {
+            assert_eq!(stands_out >= 3.0, hit, "{stands_out}");
+        }
     }
 }
 
