@@ -200,6 +200,18 @@ pub(crate) fn operations() -> Vec<Operation> {
             Role(Viewer),
             simulations::get_spectrum,
         ),
+        op(
+            M::GET,
+            "/api/v1/simulations/{id}/tiles/{z}/{x}",
+            Role(Viewer),
+            simulations::get_tile,
+        ),
+        op(
+            M::GET,
+            "/api/v1/simulations/{id}/trace",
+            Role(Viewer),
+            simulations::get_trace,
+        ),
         // Parameter studies.
         op(
             M::POST,

@@ -1,10 +1,12 @@
 //! `/api/v1/simulations`: one WERAN passage of a scenario (`docs/weran-scenario.md`)
 //! run by a worker; its state, progress and summary; its series (decimated for plotting
-//! on request) and ABA spectrum as JSON or CSV (`docs/simulations.md`).
+//! on request) and ABA spectrum as JSON or CSV (`docs/simulations.md`); its ABA's
+//! spectrogram tiles and trace, drawn as a trip channel's (`tiles`), so one viewer
+//! shows simulated and measured signals.
 
 use axum::Json;
 use axum::extract::{Path, Query, State};
-use axum::http::{HeaderValue, StatusCode, header};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
 use db::simulations::{
@@ -16,6 +18,9 @@ use utoipa::{IntoParams, ToSchema};
 
 use crate::access::Caller;
 use crate::error::positive_id;
+use crate::tiles::{
+    RecordedChannel, TileGeometry, TileQuery, TracePositions, TraceQuery, tile_of, trace_of,
+};
 use crate::{ApiError, AppState, ProblemItem};
 
 /// A simulation as clients see it.
@@ -41,6 +46,9 @@ pub struct SimulationView {
     pub scenario: Value,
     /// Where its results are, once done.
     pub links: Option<SimulationLinks>,
+    /// The ABA as a recording (one channel), once done: what its tiles and trace
+    /// draw, in the geometry of a trip's.
+    pub recording: Option<SimulationRecordingView>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -49,6 +57,19 @@ pub struct SimulationLinks {
     pub series_csv: String,
     pub spectrum: String,
     pub spectrum_csv: String,
+    /// Tile URL template: `{z}` and `{x}` replaced (as a trip channel's tiles).
+    pub tiles: Option<String>,
+    /// Trace URL (`?t0_s=&t1_s=&px=` as a trip channel's).
+    pub trace: Option<String>,
+}
+
+/// A simulation's ABA as a recording.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SimulationRecordingView {
+    pub sample_rate_hz: f64,
+    pub n_samples: u64,
+    pub duration_s: f64,
+    pub tiles: TileGeometry,
 }
 
 fn state_of(rec: &SimulationRecord, job: Option<&db::queue::JobRecord>) -> &'static str {
@@ -72,6 +93,7 @@ async fn view(state: &AppState, rec: SimulationRecord) -> Result<SimulationView,
         })
         .flatten();
     let base = format!("/api/v1/simulations/{}", rec.id);
+    let recording = rec.aba.recording();
     Ok(SimulationView {
         id: rec.id,
         state: st.into(),
@@ -86,6 +108,20 @@ async fn view(state: &AppState, rec: SimulationRecord) -> Result<SimulationView,
             series_csv: format!("{base}/series?format=csv"),
             spectrum: format!("{base}/spectrum"),
             spectrum_csv: format!("{base}/spectrum?format=csv"),
+            tiles: recording
+                .as_ref()
+                .map(|_| format!("{base}/tiles/{{z}}/{{x}}.png")),
+            trace: recording.as_ref().map(|_| format!("{base}/trace")),
+        }),
+        recording: recording.map(|r| {
+            #[allow(clippy::cast_precision_loss)]
+            let duration_s = r.n_samples as f64 / r.sample_rate_hz;
+            SimulationRecordingView {
+                sample_rate_hz: r.sample_rate_hz,
+                n_samples: r.n_samples,
+                duration_s,
+                tiles: crate::tiles::geometry(r.sample_rate_hz, r.n_samples),
+            }
         }),
         summary: rec.summary,
         error,
@@ -308,6 +344,87 @@ pub async fn get_spectrum(
             .await?;
         stored("application/json", b)
     })
+}
+
+/// A done simulation's ABA as a recorded channel, and where its passage starts and how
+/// fast it goes; 409 while it is not done, or when it was done before its ABA was
+/// stored as a recording.
+async fn recorded_aba(
+    state: &AppState,
+    raw: &str,
+) -> Result<(RecordedChannel, TracePositions), ApiError> {
+    let id = positive_id(raw, "simulation")?;
+    let rec = find(state, id).await?;
+    let Some(aba) = rec.aba.recording() else {
+        let st = view(state, rec).await?.state;
+        return Err(ApiError::Conflict(if st == "done" {
+            format!(
+                "simulation {id} was run before its ABA was stored as a recording: run it again"
+            )
+        } else {
+            format!("simulation {id} is {st}: no recording")
+        }));
+    };
+    let scenario: weran::Scenario = serde_json::from_value(rec.scenario).map_err(|e| {
+        ApiError::Db(db::DbError::Invalid(format!(
+            "simulation {id}: scenario: {e}"
+        )))
+    })?;
+    let channel = RecordedChannel {
+        digest: aba.digest,
+        prefix: simulations::recording_prefix(id),
+        ch: 0,
+        sample_rate_hz: aba.sample_rate_hz,
+        n_samples: aba.n_samples,
+        spectro_levels: 0,
+        spectro_base_frames: 0,
+        envelope_levels: aba.envelope_levels,
+    };
+    let positions = TracePositions::Passage {
+        line: "simulation",
+        start_m: scenario.run.start_m,
+        speed_m_s: scenario.speed_kmh / 3.6,
+    };
+    Ok((channel, positions))
+}
+
+/// One spectrogram tile of the ABA, as a trip channel's (`docs/upload.md`).
+#[utoipa::path(get, path = "/api/v1/simulations/{id}/tiles/{z}/{x}.png",
+    params(("id" = i64, Path, minimum = 1, maximum = 9.0e18), ("z" = u32, Path, minimum = 0, maximum = 63), ("x" = String, Path, description = "tile index then .png", pattern = r"^[0-9]{1,19}\.png$"),
+           ("band" = Option<String>, Query, description = "lo-hi Hz, 0 <= lo < hi <= Nyquist", pattern = r"^[0-9]{1,6}(\.[0-9]{1,6})?-[0-9]{1,6}(\.[0-9]{1,6})?$"),
+           ("cmap" = Option<String>, Query, description = "viridis or inferno", pattern = "^(viridis|inferno)$")),
+    responses((status = 200, content_type = "image/png"), (status = 304),
+              (status = 400, body = crate::Problem, content_type = "application/problem+json", description = "the query string does not parse (a `cmap` not in the list, a repeated key)"),
+              (status = 404, body = crate::Problem, content_type = "application/problem+json"),
+              (status = 409, body = crate::Problem, content_type = "application/problem+json", description = "not done yet"),
+              (status = 422, body = crate::Problem, content_type = "application/problem+json")))]
+pub async fn get_tile(
+    State(state): State<AppState>,
+    Path((raw, z_raw, x_raw)): Path<(String, String, String)>,
+    Query(q): Query<TileQuery>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let (channel, _) = recorded_aba(&state, &raw).await?;
+    tile_of(&state, &channel, &z_raw, &x_raw, &q, &headers).await
+}
+
+/// The ABA trace of a window, as a trip channel's; its position fixes are the
+/// window's ends on the scenario's track (line `simulation`).
+#[utoipa::path(get, path = "/api/v1/simulations/{id}/trace",
+    params(("id" = i64, Path, minimum = 1, maximum = 9.0e18), ("t0_s" = f64, Query, minimum = 0), ("t1_s" = f64, Query, minimum = 0), ("px" = u64, Query, minimum = 1, maximum = 20000)),
+    responses((status = 200, body = crate::tiles::TraceView), (status = 304),
+              (status = 400, body = crate::Problem, content_type = "application/problem+json", description = "the query string does not parse (a repeated key)"),
+              (status = 404, body = crate::Problem, content_type = "application/problem+json"),
+              (status = 409, body = crate::Problem, content_type = "application/problem+json", description = "not done yet"),
+              (status = 422, body = crate::Problem, content_type = "application/problem+json")))]
+pub async fn get_trace(
+    State(state): State<AppState>,
+    Path(raw): Path<String>,
+    Query(q): Query<TraceQuery>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let (channel, positions) = recorded_aba(&state, &raw).await?;
+    trace_of(&state, &channel, &q, &headers, positions).await
 }
 
 #[cfg(test)]

@@ -215,10 +215,10 @@ pub struct TripView {
     pub tiles: TileGeometry,
 }
 
-fn geometry(t: &TripRecord) -> TileGeometry {
-    let p = StftParams::tiles(f64::from(t.sample_rate_hz));
-    let fs = f64::from(t.sample_rate_hz);
-    let nf = StftParams::tiles(1.0).n_frames(u64::try_from(t.n_frames).unwrap_or(0));
+/// Tile geometry of `n_samples` samples at `fs` Hz.
+pub(crate) fn geometry(fs: f64, n_samples: u64) -> TileGeometry {
+    let p = StftParams::tiles(fs);
+    let nf = StftParams::tiles(1.0).n_frames(n_samples);
     let zmax = layout::zmax(nf);
     #[allow(clippy::cast_precision_loss)]
     let spp0 = (1u64 << zmax) as f64 * p.hop as f64 / fs;
@@ -275,7 +275,10 @@ pub async fn get_trip(
         channels,
         warnings: t.warnings.clone(),
         defects,
-        tiles: geometry(&t),
+        tiles: geometry(
+            f64::from(t.sample_rate_hz),
+            u64::try_from(t.n_frames).unwrap_or(0),
+        ),
     }))
 }
 
@@ -442,16 +445,67 @@ pub async fn tile(
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let (meta, c) = trip_channel(&state, &trip_raw, &ch_raw).await?;
-    let t = &meta.trip;
-    let z: u32 = parse_pos(&z_raw, "path.z")?;
+    let rec = RecordedChannel::of_trip(&meta.trip, &c);
+    tile_of(&state, &rec, &z_raw, &x_raw, &q, &headers).await
+}
+
+/// One channel of samples in the recording-store layout (`docs/recording-store.md`)
+/// that tiles and traces are drawn from: a trip's channel, or a simulation's ABA.
+#[derive(Debug, Clone)]
+pub(crate) struct RecordedChannel {
+    /// Content identity of the samples: ETags and stored tiles are keyed by it.
+    pub digest: String,
+    /// Recording-store prefix.
+    pub prefix: String,
+    pub ch: usize,
+    pub sample_rate_hz: f64,
+    pub n_samples: u64,
+    /// Levels of the stored spectrogram pyramid (0: tiles are computed from the
+    /// samples at every zoom).
+    pub spectro_levels: u32,
+    /// Frames per row of the pyramid's level 0.
+    pub spectro_base_frames: u64,
+    pub envelope_levels: u32,
+}
+
+impl RecordedChannel {
+    fn of_trip(t: &TripRecord, c: &ChannelRecord) -> Self {
+        Self {
+            digest: t.digest.clone(),
+            prefix: t.blob_prefix.clone(),
+            ch: usize::try_from(c.idx).unwrap_or(0),
+            sample_rate_hz: f64::from(t.sample_rate_hz),
+            n_samples: u64::try_from(t.n_frames).unwrap_or(0),
+            spectro_levels: u32::try_from(c.spectro_levels).unwrap_or(0),
+            spectro_base_frames: u64::try_from(c.spectro_base_frames).unwrap_or(0),
+            envelope_levels: u32::try_from(c.envelope_levels).unwrap_or(0),
+        }
+    }
+
+    #[allow(clippy::cast_precision_loss)]
+    fn duration_s(&self) -> f64 {
+        self.n_samples as f64 / self.sample_rate_hz
+    }
+}
+
+/// Tile `z`/`x` (`x` with its `.png`) of `rec`.
+pub(crate) async fn tile_of(
+    state: &AppState,
+    rec: &RecordedChannel,
+    z_raw: &str,
+    x_raw: &str,
+    q: &TileQuery,
+    headers: &HeaderMap,
+) -> Result<Response, ApiError> {
+    let z: u32 = parse_pos(z_raw, "path.z")?;
     let x_str = x_raw
         .strip_suffix(".png")
         .ok_or_else(|| bad("path.x", "tiles end in .png"))?;
     let x: u64 = parse_pos(x_str, "path.x")?;
-    let fs = f64::from(t.sample_rate_hz);
+    let fs = rec.sample_rate_hz;
     let (lo_hz, hi_hz) = parse_band(q.band.as_deref(), fs / 2.0)?;
     let cmap = q.cmap.unwrap_or(ColorMap::Viridis);
-    let n_samples = u64::try_from(t.n_frames).unwrap_or(0);
+    let n_samples = rec.n_samples;
     let n_frames = StftParams::tiles(1.0).n_frames(n_samples);
     if n_frames == 0 {
         return Err(ApiError::not_found(
@@ -473,14 +527,14 @@ pub async fn tile(
     }
     let parts = format!(
         "c{}-z{z}-x{x}-b{lo_hz}-{hi_hz}-{}",
-        c.idx,
+        rec.ch,
         if cmap == ColorMap::Viridis { "v" } else { "i" }
     );
-    let etag = etag_of(&t.digest, &parts);
-    if not_modified(&headers, &etag) {
+    let etag = etag_of(&rec.digest, &parts);
+    if not_modified(headers, &etag) {
         return Ok(immutable(StatusCode::NOT_MODIFIED.into_response(), &etag));
     }
-    let cache_key = format!("tiles/{}/{parts}-r{RENDER_VERSION}.png", t.digest);
+    let cache_key = format!("tiles/{}/{parts}-r{RENDER_VERSION}.png", rec.digest);
     // Only the default band's tiles are kept in the blob store: any other band is a
     // client's choice of two numbers, and persisting each would let requests fill the
     // disk. Those live in the memory cache (bounded by bytes) only.
@@ -516,12 +570,12 @@ pub async fn tile(
             fs,
             n_samples,
             n_frames,
-            ch: usize::try_from(c.idx).unwrap_or(0),
-            prefix: t.blob_prefix.clone(),
-            spectro_levels: u32::try_from(c.spectro_levels).unwrap_or(0),
-            spectro_base_frames: u64::try_from(c.spectro_base_frames).unwrap_or(0),
+            ch: rec.ch,
+            prefix: rec.prefix.clone(),
+            spectro_levels: rec.spectro_levels,
+            spectro_base_frames: rec.spectro_base_frames,
             stft: state.tiles.plan(fs)?,
-            digest: t.digest.clone(),
+            digest: rec.digest.clone(),
         };
         let png = render(&state.blobs, &state.tiles, spec).await?;
         if let Ok(mut m) = state.tiles.tiles.lock() {
@@ -817,7 +871,39 @@ pub async fn trace(
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     let (meta, c) = trip_channel(&state, &trip_raw, &ch_raw).await?;
-    let t = &meta.trip;
+    let rec = RecordedChannel::of_trip(&meta.trip, &c);
+    trace_of(
+        &state,
+        &rec,
+        &q,
+        &headers,
+        TracePositions::Trip(meta.trip.id),
+    )
+    .await
+}
+
+/// Where a trace's position fixes come from.
+#[derive(Debug, Clone)]
+pub(crate) enum TracePositions {
+    /// A trip's position fixes.
+    Trip(i64),
+    /// A simulated passage: at `start_m` on the track at t = 0, at `speed_m_s`; its
+    /// fixes are the window's ends, on the line `line`.
+    Passage {
+        line: &'static str,
+        start_m: f64,
+        speed_m_s: f64,
+    },
+}
+
+/// The trace of a window of `rec`, with the position fixes `positions` gives.
+pub(crate) async fn trace_of(
+    state: &AppState,
+    rec: &RecordedChannel,
+    q: &TraceQuery,
+    headers: &HeaderMap,
+    positions: TracePositions,
+) -> Result<Response, ApiError> {
     let mut errors = Vec::new();
     let mut num = |raw: &Option<String>, loc: &str| -> Option<f64> {
         match raw.as_deref().map(str::parse::<f64>) {
@@ -842,13 +928,11 @@ pub async fn trace(
     };
     #[allow(clippy::cast_precision_loss)]
     let max_px = MAX_TRACE_PX as f64;
-    if !(t1 > t0 && t0 >= 0.0 && t0 < t.duration_s) {
+    let duration_s = rec.duration_s();
+    if !(t1 > t0 && t0 >= 0.0 && t0 < duration_s) {
         return Err(bad(
             "query.t1_s",
-            format!(
-                "need 0 <= t0_s < duration {} s and t1_s > t0_s",
-                t.duration_s
-            ),
+            format!("need 0 <= t0_s < duration {duration_s} s and t1_s > t0_s"),
         ));
     }
     if !(1.0..=max_px).contains(&px) || px.fract() != 0.0 {
@@ -856,20 +940,19 @@ pub async fn trace(
     }
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
     let px = px as u64;
-    let etag = etag_of(&t.digest, &format!("c{}-trace-{t0}-{t1}-{px}", c.idx));
-    if not_modified(&headers, &etag) {
+    let etag = etag_of(&rec.digest, &format!("c{}-trace-{t0}-{t1}-{px}", rec.ch));
+    if not_modified(headers, &etag) {
         return Ok(immutable(StatusCode::NOT_MODIFIED.into_response(), &etag));
     }
-    let fs = f64::from(t.sample_rate_hz);
-    let n = u64::try_from(t.n_frames).unwrap_or(0);
+    let fs = rec.sample_rate_hz;
+    let n = rec.n_samples;
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
     let a = ((t0 * fs).floor() as u64).min(n);
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
     let b = ((t1 * fs).ceil() as u64).min(n).max(a + 1).min(n);
     let count = b - a;
-    let level = bundle::store::level_for_window(count, px)
-        .min(u32::try_from(c.envelope_levels).unwrap_or(0));
-    let ch = usize::try_from(c.idx).unwrap_or(0);
+    let level = bundle::store::level_for_window(count, px).min(rec.envelope_levels);
+    let ch = rec.ch;
     let mut view = TraceView {
         t0_s: t0,
         t1_s: t1,
@@ -887,7 +970,7 @@ pub async fn trace(
     if level == 0 {
         let raw = state
             .blobs
-            .get_range_uncached(&layout::sample_key(&t.blob_prefix, ch), a * 4..b * 4)
+            .get_range_uncached(&layout::sample_key(&rec.prefix, ch), a * 4..b * 4)
             .await?;
         view.samples = bundle::store::read_samples(&raw, 0, count).map_err(store_err)?;
         #[allow(clippy::cast_precision_loss)]
@@ -902,7 +985,7 @@ pub async fn trace(
         let raw = state
             .blobs
             .get_range_uncached(
-                &layout::envelope_key(&t.blob_prefix, ch, level),
+                &layout::envelope_key(&rec.prefix, ch, level),
                 e0 * 8..(e0 + ne) * 8,
             )
             .await?;
@@ -916,15 +999,30 @@ pub async fn trace(
         view.min = entries.iter().map(|m| m.min).collect();
         view.max = entries.iter().map(|m| m.max).collect();
     }
-    view.position = trips::trip_positions(&state.pool, t.id, t0, t1)
-        .await?
-        .into_iter()
-        .map(|p| FixView {
-            t_s: p.t_s,
-            line: p.line,
-            km: p.chainage_m / 1000.0,
-            speed_kmh: p.speed_m_s * 3.6,
-        })
-        .collect();
+    view.position = match positions {
+        TracePositions::Trip(trip_id) => trips::trip_positions(&state.pool, trip_id, t0, t1)
+            .await?
+            .into_iter()
+            .map(|p| FixView {
+                t_s: p.t_s,
+                line: p.line,
+                km: p.chainage_m / 1000.0,
+                speed_kmh: p.speed_m_s * 3.6,
+            })
+            .collect(),
+        TracePositions::Passage {
+            line,
+            start_m,
+            speed_m_s,
+        } => [t0, t1.min(duration_s)]
+            .into_iter()
+            .map(|t_s| FixView {
+                t_s,
+                line: line.into(),
+                km: (start_m + speed_m_s * t_s) / 1000.0,
+                speed_kmh: speed_m_s * 3.6,
+            })
+            .collect(),
+    };
     Ok(immutable(Json(view).into_response(), &etag))
 }

@@ -1,13 +1,17 @@
 //! The `simulate` job: one WERAN passage of a scenario submitted through the API. The
 //! results go to the blob store under the simulation's prefix (the CSVs exactly as
 //! `squatwatch simulate` writes them, and the same series and spectrum as JSON
-//! columns), the summary to the database in the completion transaction.
+//! columns), its ABA as a channel of the recording store (samples and envelope
+//! pyramid under `simulations::recording_prefix`, so tiles and traces are drawn as a
+//! trip's), the summary to the database in the completion transaction.
 
 use std::ops::ControlFlow;
 use std::sync::Arc;
 
+use bundle::layout;
 use db::simulations::{
     self, SERIES_CSV, SERIES_JSON, SIMULATE_KIND, SPECTRUM_CSV, SPECTRUM_JSON, SimulateJob,
+    SimulationRecording,
 };
 use db::{DbError, PgConnection};
 use futures_util::future::BoxFuture;
@@ -35,6 +39,7 @@ struct Done {
     id: i64,
     summary: Value,
     green_origin: synth::GreenOrigin,
+    aba: SimulationRecording,
 }
 
 impl CommitResults for Done {
@@ -45,7 +50,7 @@ impl CommitResults for Done {
         Box::pin(async move {
             let prefix = simulations::results_prefix(self.id);
             let origin = self.green_origin.as_str();
-            simulations::complete(tx, self.id, &self.summary, &prefix, origin).await?;
+            simulations::complete(tx, self.id, &self.summary, &prefix, origin, &self.aba).await?;
             Ok(Some(
                 json!({ "simulation_id": self.id, "green_origin": origin }),
             ))
@@ -112,21 +117,25 @@ impl JobHandler for Simulate {
                 .await
                 .map_err(transient)??;
             let prefix = simulations::results_prefix(args.simulation_id);
-            for (name, bytes) in [
-                (SERIES_CSV, outputs.series_csv),
-                (SERIES_JSON, outputs.series_json),
-                (SPECTRUM_CSV, outputs.spectrum_csv),
-                (SPECTRUM_JSON, outputs.spectrum_json),
-            ] {
-                blobs
-                    .put(&format!("{prefix}/{name}"), bytes.into())
-                    .await
-                    .map_err(transient)?;
+            let recording = simulations::recording_prefix(args.simulation_id);
+            let mut blobs_out = vec![
+                (format!("{prefix}/{SERIES_CSV}"), outputs.series_csv),
+                (format!("{prefix}/{SERIES_JSON}"), outputs.series_json),
+                (format!("{prefix}/{SPECTRUM_CSV}"), outputs.spectrum_csv),
+                (format!("{prefix}/{SPECTRUM_JSON}"), outputs.spectrum_json),
+                (layout::sample_key(&recording, 0), outputs.aba.samples),
+            ];
+            for (level, b) in (1u32..).zip(outputs.aba.envelope) {
+                blobs_out.push((layout::envelope_key(&recording, 0, level), b));
+            }
+            for (key, bytes) in blobs_out {
+                blobs.put(&key, bytes.into()).await.map_err(transient)?;
             }
             Ok(Completion::Commit(Box::new(Done {
                 id: args.simulation_id,
                 summary: outputs.summary,
                 green_origin,
+                aba: outputs.aba.recording,
             })))
         })
     }
@@ -139,6 +148,39 @@ struct Outputs {
     series_json: Vec<u8>,
     spectrum_csv: Vec<u8>,
     spectrum_json: Vec<u8>,
+    aba: AbaChannel,
+}
+
+/// The ABA as one recording-store channel.
+struct AbaChannel {
+    /// The sample blob (f32 little-endian).
+    samples: Vec<u8>,
+    /// Envelope levels 1, 2, … (`bundle::store::build_envelope`).
+    envelope: Vec<Vec<u8>>,
+    recording: SimulationRecording,
+}
+
+impl AbaChannel {
+    fn of(sample_rate_hz: f64, aba_m_per_s2: &[f64]) -> Result<Self, String> {
+        use sha2::Digest;
+        // The recording store holds f32, as a trip's channels (docs/recording-store.md).
+        #[allow(clippy::cast_possible_truncation)]
+        let x: Vec<f32> = aba_m_per_s2.iter().map(|&v| v as f32).collect();
+        let mut samples = Vec::with_capacity(x.len() * bundle::store::SAMPLE_BYTES);
+        bundle::store::write_samples(&x, &mut samples).map_err(|e| e.to_string())?;
+        let envelope = bundle::store::build_envelope(&x);
+        let recording = SimulationRecording {
+            digest: hex::encode(sha2::Sha256::digest(&samples)),
+            sample_rate_hz,
+            n_samples: x.len() as u64,
+            envelope_levels: u32::try_from(envelope.len()).map_err(|e| e.to_string())?,
+        };
+        Ok(Self {
+            samples,
+            envelope,
+            recording,
+        })
+    }
 }
 
 impl Outputs {
@@ -167,6 +209,7 @@ impl Outputs {
         });
         let to_vec = |v: &Value| serde_json::to_vec(v).map_err(|e| e.to_string());
         Ok(Outputs {
+            aba: AbaChannel::of(r.sample_rate_hz, &r.aba_m_per_s2)?,
             summary: serde_json::to_value(sim.summary()).map_err(|e| e.to_string())?,
             series_json: to_vec(&series)?,
             spectrum_json: to_vec(&spectrum)?,

@@ -36,6 +36,42 @@ pub struct SimulationRecord {
     pub summary: Option<Value>,
     /// The blob folder of its results once done.
     pub results_prefix: Option<String>,
+    /// Its ABA in the recording-store layout, once done (`None` for simulations
+    /// completed before it was stored).
+    #[sqlx(flatten)]
+    pub aba: AbaColumns,
+}
+
+/// The columns of [`SimulationRecording`], NULL together.
+#[derive(Debug, Clone, Default, sqlx::FromRow)]
+pub struct AbaColumns {
+    aba_digest: Option<String>,
+    aba_sample_rate_hz: Option<f64>,
+    aba_samples: Option<i64>,
+    aba_envelope_levels: Option<i32>,
+}
+
+/// A simulation's ABA stored as one recording-store channel (channel 0 under
+/// [`recording_prefix`]): its samples and envelope pyramid, no spectrogram pyramid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimulationRecording {
+    /// SHA-256 of the sample blob, hex: the recording's content identity.
+    pub digest: String,
+    pub sample_rate_hz: f64,
+    pub n_samples: u64,
+    pub envelope_levels: u32,
+}
+
+impl AbaColumns {
+    /// The recording, when stored.
+    pub fn recording(&self) -> Option<SimulationRecording> {
+        Some(SimulationRecording {
+            digest: self.aba_digest.clone()?,
+            sample_rate_hz: self.aba_sample_rate_hz?,
+            n_samples: u64::try_from(self.aba_samples?).ok()?,
+            envelope_levels: u32::try_from(self.aba_envelope_levels?).ok()?,
+        })
+    }
 }
 
 /// The blobs of a simulation's results, under its [`results_prefix`]: the CSVs exactly
@@ -49,6 +85,11 @@ pub const SPECTRUM_JSON: &str = "spectrum.json";
 /// The blob folder of simulation `id`'s results.
 pub fn results_prefix(id: i64) -> String {
     format!("simulations/{id}")
+}
+
+/// The recording-store prefix of simulation `id`'s ABA (channel 0).
+pub fn recording_prefix(id: i64) -> String {
+    format!("{}/recording", results_prefix(id))
 }
 
 /// Stores a simulation and queues its job, in the caller's transaction; its id and
@@ -80,7 +121,8 @@ pub async fn create(
 pub async fn get(db: impl PgExecutor<'_>, id: i64) -> Result<Option<SimulationRecord>, DbError> {
     Ok(sqlx::query_as::<_, SimulationRecord>(
         "SELECT id, scenario, job_id, owner_token_id, created_at, finished_at, summary, \
-                results_prefix FROM simulation WHERE id = $1",
+                results_prefix, aba_digest, aba_sample_rate_hz, aba_samples, \
+                aba_envelope_levels FROM simulation WHERE id = $1",
     )
     .bind(id)
     .fetch_optional(db)
@@ -105,15 +147,23 @@ pub async fn complete(
     summary: &Value,
     prefix: &str,
     green_origin: &str,
+    aba: &SimulationRecording,
 ) -> Result<(), DbError> {
+    let n = i64::try_from(aba.n_samples)
+        .map_err(|_| DbError::Invalid(format!("simulation {id}: too many ABA samples")))?;
     sqlx::query(
         "UPDATE simulation SET summary = $2, results_prefix = $3, finished_at = now(), \
-                green_origin = $4 WHERE id = $1",
+                green_origin = $4, aba_digest = $5, aba_sample_rate_hz = $6, \
+                aba_samples = $7, aba_envelope_levels = $8 WHERE id = $1",
     )
     .bind(id)
     .bind(crate::storable_json(summary).as_ref())
     .bind(prefix)
     .bind(green_origin)
+    .bind(&aba.digest)
+    .bind(aba.sample_rate_hz)
+    .bind(n)
+    .bind(i32::try_from(aba.envelope_levels).unwrap_or(i32::MAX))
     .execute(&mut *tx)
     .await?;
     Ok(())

@@ -162,6 +162,119 @@ async fn a_scenario_runs_on_a_worker_and_its_results_are_the_solvers() {
     app.stop().await;
 }
 
+/// A simulation's ABA drawn by the trip viewer's routes, on a 6.6 m passage over a
+/// squat in its fifth bay. Truth: the solver's recorded ABA run here (as the recording
+/// store's f32), the envelope's definition (min and max over each 16^L samples),
+/// x = start + v·t for the fixes, and the passage's peak ABA for the tile.
+#[tokio::test]
+async fn a_simulations_aba_is_drawn_as_a_trip_channel_is() {
+    let app = App::new().await;
+    let scenario = json!({
+        "run": {"start_m": -0.6, "end_m": 6.0},
+        "surface": {"squats": [{"depth_mm": 0.5, "length_mm": 30, "width_mm": 30,
+                                 "bay": 4, "position_in_bay": 0.5}]}
+    });
+    let (s, v) = app.post_json("/api/v1/simulations", &scenario).await;
+    assert_eq!(s, StatusCode::ACCEPTED, "{v}");
+    let id = v["id"].as_i64().expect("id");
+    let done = wait_for(&app, id, "done").await;
+    let valid = weran::Scenario::from_json_str(&scenario.to_string())
+        .expect("parse")
+        .validate(&weran::RunLimits::default())
+        .expect("valid");
+    let green = weran::GreenFunctions::compute(&valid.green_inputs()).expect("green");
+    let sim = weran::simulate(&valid, &green).expect("simulate");
+    let want: Vec<f32> = sim
+        .recorded
+        .aba_m_per_s2
+        .iter()
+        .map(|&v| v as f32)
+        .collect();
+    let fs = sim.recorded.sample_rate_hz;
+    let n = want.len();
+    let rec = &done["recording"];
+    assert_eq!(rec["n_samples"].as_u64(), Some(n as u64), "{rec}");
+    assert_eq!(rec["sample_rate_hz"].as_f64(), Some(fs));
+    let duration = n as f64 / fs;
+    let trace = done["links"]["trace"].as_str().expect("trace link");
+    // Zoomed in: the samples themselves, and the fixes at the window's ends.
+    let (s, _, b) = fetch(&app, &format!("{trace}?t0_s=0&t1_s={duration}&px=20000")).await;
+    assert_eq!(s, StatusCode::OK);
+    let v: Value = serde_json::from_slice(&b).expect("json");
+    assert_eq!(v["level"], 0, "{n} samples fit 20000 points");
+    let got: Vec<f32> = v["samples"]
+        .as_array()
+        .expect("samples")
+        .iter()
+        .map(|x| x.as_f64().expect("number") as f32)
+        .collect();
+    assert!(got == want, "the trace is the solver's ABA");
+    let speed = valid.source.speed_kmh / 3.6;
+    let start = valid.source.run.start_m;
+    let fixes = v["position"].as_array().expect("fixes");
+    assert_eq!(fixes.len(), 2);
+    for f in fixes {
+        let t = f["t_s"].as_f64().expect("t");
+        let km = f["km"].as_f64().expect("km");
+        assert!(close(km, (start + speed * t) / 1000.0), "{f}");
+        assert_eq!(f["line"], "simulation");
+    }
+    // Zoomed out: min and max of every 16^L samples.
+    let (s, _, b) = fetch(&app, &format!("{trace}?t0_s=0&t1_s={duration}&px=8")).await;
+    assert_eq!(s, StatusCode::OK);
+    let v: Value = serde_json::from_slice(&b).expect("json");
+    let level = v["level"].as_u64().expect("level") as u32;
+    assert!(level >= 1, "{v}");
+    let per = 16usize.pow(level);
+    let (lo, hi) = (
+        v["min"].as_array().expect("min"),
+        v["max"].as_array().expect("max"),
+    );
+    assert_eq!(lo.len(), n.div_ceil(per));
+    for (e, chunk) in want.chunks(per).enumerate() {
+        let mn = chunk.iter().copied().fold(f32::INFINITY, f32::min);
+        let mx = chunk.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        assert_eq!(lo[e].as_f64().map(|x| x as f32), Some(mn), "entry {e}");
+        assert_eq!(hi[e].as_f64().map(|x| x as f32), Some(mx), "entry {e}");
+    }
+    // The tile at full zoom: one column per STFT frame, transparent beyond them, and
+    // the loudest column holds the passage's peak ABA.
+    let g = &rec["tiles"];
+    let zmax = g["zmax"].as_u64().expect("zmax");
+    let frames = g["stft_frames"].as_u64().expect("frames") as usize;
+    let tile = done["links"]["tiles"]
+        .as_str()
+        .expect("tiles link")
+        .replace("{z}", &zmax.to_string())
+        .replace("{x}", "0");
+    let r = app.get(&tile, None).await;
+    assert_eq!(r.status(), StatusCode::OK);
+    let etag = r.headers()["etag"].to_str().expect("etag").to_owned();
+    let (w, h, px) = crate::tiles::decode(&bytes(r).await);
+    assert_eq!((w, h), (256, 256));
+    let px = &px;
+    let column = |c: usize| (0..h as usize).map(move |r| px[r * w as usize + c]);
+    let opaque = (0..w as usize)
+        .filter(|&c| column(c).all(|q| q.is_some()))
+        .count();
+    assert_eq!(opaque, frames.min(256), "one column per frame");
+    let loudest = (0..opaque)
+        .max_by_key(|&c| column(c).map(|q| u64::from(q.unwrap_or(0))).sum::<u64>())
+        .expect("a column");
+    let hop = g["hop_s"].as_f64().expect("hop");
+    let centre = g["first_frame_centre_s"].as_f64().expect("centre") + loudest as f64 * hop;
+    let peak_x = done["summary"]["peak_aba_x_m"].as_f64().expect("peak x");
+    let peak_t = (peak_x - start) / speed;
+    assert!(
+        (centre - peak_t).abs() <= hop,
+        "loudest frame at {centre} s, peak ABA at {peak_t} s"
+    );
+    let r = app.get(&tile, Some(&etag)).await;
+    assert_eq!(r.status(), StatusCode::NOT_MODIFIED);
+    assert!(frames >= 16, "{frames} frames: the loudest one tells");
+    app.stop().await;
+}
+
 /// Every finding of a bad scenario is a 422 naming its field, and nothing is queued;
 /// a simulation without results answers 409 for them; cancelling its job cancels it.
 #[tokio::test]
@@ -204,6 +317,12 @@ async fn bad_scenarios_are_refused_and_a_queued_simulation_can_be_cancelled() {
     assert!(s.is_success(), "{s}");
     let v = wait_for(&app, id, "cancelled").await;
     assert!(v["links"].is_null() && v["summary"].is_null(), "{v}");
+    for route in ["tiles/0/0.png", "trace?t0_s=0&t1_s=0.01&px=10"] {
+        let r = app
+            .get(&format!("/api/v1/simulations/{id}/{route}"), None)
+            .await;
+        assert_eq!(r.status(), StatusCode::CONFLICT, "{route}");
+    }
     let r = app.get("/api/v1/simulations/999999", None).await;
     assert_eq!(r.status(), StatusCode::NOT_FOUND);
 }

@@ -36,7 +36,7 @@ fn lut() -> Vec<[u8; 3]> {
 }
 
 /// Decodes a tile to quantised levels (row-major, 256 × 256) via the inverse LUT.
-fn decode(png_bytes: &[u8]) -> (u32, u32, Vec<Option<u8>>) {
+pub(crate) fn decode(png_bytes: &[u8]) -> (u32, u32, Vec<Option<u8>>) {
     let mut dec = png::Decoder::new(std::io::Cursor::new(png_bytes));
     // Indexed tiles (palette) decode to RGB, tiles with transparency to RGBA.
     dec.set_transformations(png::Transformations::EXPAND);
