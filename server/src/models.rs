@@ -142,6 +142,7 @@ async fn dataset_issues(state: &AppState, raw: &Value) -> Result<DatasetDef, Api
                 .count();
         }
     }
+    known_defects += study_issues(state, &def, &mut errors).await?;
     if errors.is_empty() && def.campaigns.is_empty() && known_defects == 0 {
         errors.push(ProblemItem {
             location: "body.dataset.trips".into(),
@@ -155,6 +156,84 @@ async fn dataset_issues(state: &AppState, raw: &Value) -> Result<DatasetDef, Api
     } else {
         Err(ApiError::invalid(errors))
     }
+}
+
+/// Most findings reported for the cases of one study.
+const MAX_CASE_ISSUES: usize = 50;
+
+/// Every finding about the studies `def` names, into `errors`; the number of cases
+/// that will be labelled passages. A study must have ended (its table built), and each
+/// case that ran must have its ABA stored and enough run around its defects for a
+/// patch (`detect::simulated::context_issues`); cases that failed are left out.
+async fn study_issues(
+    state: &AppState,
+    def: &DatasetDef,
+    errors: &mut Vec<ProblemItem>,
+) -> Result<usize, ApiError> {
+    let params = def.channel_params();
+    let mut passages = 0;
+    for (i, st) in def.studies.iter().enumerate() {
+        let at = format!("body.dataset.studies[{i}]");
+        let id = st.study_id;
+        let Some(study) = db::studies::get(&state.pool, id).await? else {
+            errors.push(ProblemItem {
+                location: format!("{at}.study_id"),
+                reason: format!("study {id} does not exist"),
+            });
+            continue;
+        };
+        if study.finished_at.is_none() {
+            errors.push(ProblemItem {
+                location: format!("{at}.study_id"),
+                reason: format!("study {id} has not ended: name it once its table is built"),
+            });
+            continue;
+        }
+        let mut found = Vec::new();
+        let mut ran = 0;
+        for case in db::studies::training_cases(&state.pool, id).await? {
+            if !case.done {
+                continue;
+            }
+            ran += 1;
+            let k = case.case_index;
+            let reason = if case.aba.recording().is_none() {
+                Some(format!(
+                    "case {k} ran before its ABA was stored as a recording: run the study again"
+                ))
+            } else {
+                match serde_json::from_value::<weran::Scenario>(case.scenario) {
+                    Err(e) => Some(format!("case {k}: scenario: {e}")),
+                    Ok(sc) => detect::simulated::context_issues(&sc, &params)
+                        .into_iter()
+                        .next()
+                        .map(|issue| format!("case {k}: {issue}")),
+                }
+            };
+            found.extend(reason);
+        }
+        if ran == 0 {
+            errors.push(ProblemItem {
+                location: format!("{at}.study_id"),
+                reason: format!("no case of study {id} ran to its end"),
+            });
+        }
+        let more = found.len().saturating_sub(MAX_CASE_ISSUES);
+        for reason in found.iter().take(MAX_CASE_ISSUES) {
+            errors.push(ProblemItem {
+                location: format!("{at}.study_id"),
+                reason: reason.clone(),
+            });
+        }
+        if more > 0 {
+            errors.push(ProblemItem {
+                location: format!("{at}.study_id"),
+                reason: format!("and {more} more cases"),
+            });
+        }
+        passages += ran;
+    }
+    Ok(passages)
 }
 
 /// Train a model from a dataset definition: 202 with the model in `training`.

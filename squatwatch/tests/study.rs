@@ -7,13 +7,11 @@ use std::process::Command;
 use std::time::Duration;
 
 use common::*;
+use serde_json::json;
 
-/// Truth: the same 12 cases run on this machine (`--local`: the solver called here,
-/// case by case). Submitted to the server, run by two worker processes and fetched by
-/// the CLI (which finds `data/admin-token` on its own), the study's table is the same,
-/// byte for byte; its cases ran on both workers' Green's functions store, computed once.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_study_run_by_two_workers_gives_the_table_of_a_local_run() {
+/// `squatwatch up` with two worker processes, no demo and no default model, ready and
+/// its admin token in use: its data folder, address and process.
+async fn up_with_two_workers() -> (DataDir, String, Proc) {
     let dir = DataDir::new();
     let addr = format!("127.0.0.1:{}", free_port());
     let up = Proc(
@@ -32,6 +30,16 @@ async fn a_study_run_by_two_workers_gives_the_table_of_a_local_run() {
     })
     .await;
     use_admin_token_of(&dir.path().join("data")).await;
+    (dir, addr, up)
+}
+
+/// Truth: the same 12 cases run on this machine (`--local`: the solver called here,
+/// case by case). Submitted to the server, run by two worker processes and fetched by
+/// the CLI (which finds `data/admin-token` on its own), the study's table is the same,
+/// byte for byte; its cases ran on both workers' Green's functions store, computed once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_study_run_by_two_workers_gives_the_table_of_a_local_run() {
+    let (dir, addr, up) = up_with_two_workers().await;
     let study = dir.path().join("study.json");
     std::fs::write(
         &study,
@@ -98,6 +106,131 @@ async fn a_study_run_by_two_workers_gives_the_table_of_a_local_run() {
         count("computed") + count("shared") + count("local"),
         12,
         "{metrics}"
+    );
+    stop(up).await;
+}
+
+/// A study's ended passage as training data. Truths: each case that ran is one
+/// labelled passage of its scenario's defect (two squats, a weld and a joint: that
+/// many defect patches of those classes), a case that failed in the solver is left out,
+/// and a dataset naming a study that is missing or whose run is too short for a patch
+/// is refused naming the study and the case, with no model created.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_studys_passages_are_labelled_training_patches() {
+    let (_dir, addr, up) = up_with_two_workers().await;
+    // 80 km/h: a patch needs 23.5 m of run on each side of its defect.
+    let run = json!({"start_m": -24.5, "end_m": 25.5});
+    let rough = json!({"seed": 5, "offset_db": 0});
+    let surface = |squats: serde_json::Value,
+                   welds: serde_json::Value,
+                   joints: serde_json::Value| {
+        json!({"squats": squats, "welds": welds, "joints": joints, "random_roughness": rough})
+    };
+    let squat = |depth: f64| json!([{"depth_mm": depth, "length_mm": 40, "width_mm": 30, "bay": 1, "position_in_bay": 0.5}]);
+    let none = json!([]);
+    let cases = json!([
+        {"run": run, "surface": surface(squat(0.9), none.clone(), none.clone())},
+        {"run": run, "surface": surface(squat(0.4), none.clone(), none.clone())},
+        {"run": run, "surface": surface(none.clone(), json!([{"height_mm": 0.3, "length_mm": 40, "position_m": 0.9}]), none.clone())},
+        {"run": run, "surface": surface(none.clone(), none.clone(), json!([{"position_m": 0.9}]))},
+        // Loses contact for longer than it may: the solver refuses it.
+        {"run": {"start_m": -24.5, "end_m": 25.5, "max_loss_of_contact_ms": 0.001},
+         "surface": surface(squat(1.4), none.clone(), none.clone())}
+    ]);
+    let ended = |a: String, id: i64| async move {
+        let v = get_json(&a, &format!("/api/v1/studies/{id}"));
+        v["state"] == "done"
+    };
+    let (s, v) = json_of(&addr, "POST", "/api/v1/studies", &json!({"cases": cases}));
+    assert_eq!(s, 202, "{v}");
+    let study = v["id"].as_i64().expect("study id");
+    let (s, v) = json_of(&addr, "POST", "/api/v1/studies", &json!({"cases": [{}]}));
+    assert_eq!(s, 202, "{v}");
+    let short = v["id"].as_i64().expect("study id");
+    for id in [study, short] {
+        wait_until("the study ended", Duration::from_secs(300), || {
+            ended(addr.clone(), id)
+        })
+        .await;
+    }
+    let v = get_json(&addr, &format!("/api/v1/studies/{study}"));
+    assert_eq!(v["cases"]["failed"], 1, "{v}");
+    let models = || {
+        get_json(&addr, "/api/v1/models")["models"]
+            .as_array()
+            .map(Vec::len)
+    };
+    let dataset = |studies: serde_json::Value| json!({"dataset": {"format": "squatwatch-dataset/1", "name": "study", "studies": studies}});
+    for (studies, location, says) in [
+        (
+            json!([{"study_id": 999_999}]),
+            "body.dataset.studies[0].study_id",
+            "does not exist".to_owned(),
+        ),
+        (
+            json!([{"study_id": study}, {"study_id": short}]),
+            "body.dataset.studies[1].study_id",
+            "case 0: the squat".to_owned(),
+        ),
+        (
+            json!([{"study_id": study, "noise_rms_m_per_s2": -1}]),
+            "body.dataset.studies[0].noise_rms_m_per_s2",
+            "must be in".to_owned(),
+        ),
+    ] {
+        let (s, p) = json_of(&addr, "POST", "/api/v1/models", &dataset(studies));
+        assert_eq!(s, 422, "{p}");
+        let named = p["errors"].as_array().into_iter().flatten().any(|e| {
+            e["location"] == location && e["reason"].as_str().is_some_and(|r| r.contains(&says))
+        });
+        assert!(named, "{location}: {p}");
+    }
+    assert_eq!(models(), Some(0), "nothing created");
+    // The study alongside a small campaign, for the plain track and more defects.
+    let campaign = json!({
+        "format": "squatwatch-campaign/1", "name": "study-e2e", "seed": 77,
+        "line": "7002", "start_km": 3.0, "length_m": 500,
+        "contact": "hertz", "lateral_channels": false,
+        "squats": [
+            {"id": "S1", "position_m": 120.0, "rail": "right", "depth_mm": 1.0, "length_mm": 50, "width_mm": 40},
+            {"id": "S2", "position_m": 330.0, "rail": "left", "depth_mm": 0.6, "length_mm": 40, "width_mm": 30}
+        ],
+        "joints": [{"id": "J1", "position_m": 250.0}],
+        "welds": [{"id": "W1", "position_m": 400.0, "rail": "left", "height_mm": 0.25, "length_mm": 40}],
+        "runs": [{"recorded_at": "2026-05-01T08:00:00Z", "travel": "increasing", "orientation": "forward", "cruise_speed_kmh": 80}]
+    });
+    let mut body = dataset(json!([{"study_id": study, "seed": 3}]));
+    body["dataset"]["campaigns"] = json!([campaign]);
+    let (s, m) = json_of(&addr, "POST", "/api/v1/models", &body);
+    assert_eq!(s, 202, "{m}");
+    let model = m["id"].as_i64().expect("model id");
+    let a = addr.clone();
+    wait_until("the model trained", Duration::from_secs(600), || {
+        let a = a.clone();
+        async move {
+            let m = get_json(&a, &format!("/api/v1/models/{model}"));
+            assert_ne!(m["state"], "failed", "training failed: {m}");
+            m["state"] == "ready"
+        }
+    })
+    .await;
+    let m = get_json(&addr, &format!("/api/v1/models/{model}"));
+    let read = &m["provenance"]["studies"][0];
+    assert_eq!(read["study_id"], study, "{m}");
+    assert_eq!(
+        (read["cases"].as_u64(), read["cases_used"].as_u64()),
+        (Some(5), Some(4)),
+        "{read}"
+    );
+    assert_eq!(
+        read["defect_patches"],
+        json!({"squat": 2, "weld": 1, "insulated_joint": 1}),
+        "{read}"
+    );
+    let per_class = &m["provenance"]["patches_per_class"];
+    assert!(
+        per_class["squat"].as_u64() > Some(2),
+        "the campaign's too: {per_class}"
     );
     stop(up).await;
 }

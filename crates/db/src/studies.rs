@@ -202,6 +202,34 @@ pub async fn cases(db: impl PgExecutor<'_>, study_id: i64) -> Result<Vec<CaseRow
     .await?)
 }
 
+/// A case as training reads it: its scenario and, once it ran, its ABA's recording.
+#[derive(Debug, Clone, sqlx::FromRow)]
+pub struct TrainingCase {
+    pub simulation_id: i64,
+    pub case_index: i32,
+    /// The case's whole scenario (checked before it was queued).
+    pub scenario: Value,
+    /// Whether it ran to its end (its summary is stored).
+    pub done: bool,
+    #[sqlx(flatten)]
+    pub aba: crate::simulations::AbaColumns,
+}
+
+/// Every case of a study with its scenario and recording, in order.
+pub async fn training_cases(
+    db: impl PgExecutor<'_>,
+    study_id: i64,
+) -> Result<Vec<TrainingCase>, DbError> {
+    Ok(sqlx::query_as::<_, TrainingCase>(
+        "SELECT id AS simulation_id, case_index, scenario, summary IS NOT NULL AS done, \
+                aba_digest, aba_sample_rate_hz, aba_samples, aba_envelope_levels \
+           FROM simulation WHERE study_id = $1 ORDER BY case_index",
+    )
+    .bind(study_id)
+    .fetch_all(db)
+    .await?)
+}
+
 /// Records that a study's table is built, in its reduce job's completion transaction.
 pub async fn complete(tx: &mut PgConnection, id: i64, prefix: &str) -> Result<(), DbError> {
     sqlx::query("UPDATE study SET finished_at = now(), results_prefix = $2 WHERE id = $1")

@@ -74,7 +74,7 @@ struct Row<'a> {
 }
 
 /// A 64-bit FNV-1a hash of `bytes`, then mixed: stable across builds and platforms.
-fn stable_hash(parts: &[&[u8]]) -> u64 {
+pub(crate) fn stable_hash(parts: &[&[u8]]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for p in parts {
         for &b in *p {
@@ -311,6 +311,9 @@ pub struct DatasetDef {
     /// `synth` campaigns; every run of each is generated and labelled.
     #[serde(default)]
     pub campaigns: Vec<synth::Campaign>,
+    /// Parameter studies whose cases are labelled passages (`simulated`).
+    #[serde(default)]
+    pub studies: Vec<DatasetStudy>,
     /// The post-filter's peak floors (default: 40 m/s² for squats, 20 for joints and
     /// welds).
     #[serde(default)]
@@ -324,10 +327,44 @@ fn default_false_alarm_budget() -> f64 {
     TrainParams::default().max_false_alarms_per_channel_km
 }
 
+/// A study named by a dataset: each of its cases that ran is a labelled passage of
+/// the defects of its scenario, with the scenario's roughness and this sensor noise.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetStudy {
+    /// The study's id.
+    pub study_id: i64,
+    /// White sensor noise added to every case, rms, m/s² (default: `synth`'s
+    /// recorder, 0.3).
+    #[serde(default = "default_study_noise")]
+    pub noise_rms_m_per_s2: f64,
+    /// Seed of the noise.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_study_noise() -> f64 {
+    synth::campaign::RecorderSpec::default().noise_rms_m_per_s2
+}
+
+impl DatasetStudy {
+    /// The noise its cases are recorded with.
+    pub fn noise(&self) -> crate::simulated::SensorNoise {
+        crate::simulated::SensorNoise {
+            rms_m_per_s2: self.noise_rms_m_per_s2,
+            seed: self.seed,
+        }
+    }
+}
+
 /// Most trips one dataset may name.
 pub const MAX_DATASET_TRIPS: usize = 1000;
 /// Most campaigns one dataset may hold.
 pub const MAX_DATASET_CAMPAIGNS: usize = 16;
+/// Most studies one dataset may name.
+pub const MAX_DATASET_STUDIES: usize = 16;
+/// Largest sensor noise a study may be given, rms, m/s² (a hundred times `synth`'s).
+pub const MAX_STUDY_NOISE_M_PER_S2: f64 = 30.0;
 
 /// One thing wrong with a dataset definition.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
@@ -355,10 +392,10 @@ impl DatasetDef {
         } else if self.name.chars().any(char::is_control) {
             bad("name".into(), "must not contain control characters".into());
         }
-        if self.trips.is_empty() && self.campaigns.is_empty() {
+        if self.trips.is_empty() && self.campaigns.is_empty() && self.studies.is_empty() {
             bad(
                 "trips".into(),
-                "the dataset is empty: name trips or campaigns".into(),
+                "the dataset is empty: name trips, campaigns or studies".into(),
             );
         }
         if self.trips.len() > MAX_DATASET_TRIPS {
@@ -392,6 +429,36 @@ impl DatasetDef {
                 bad(
                     format!("campaigns[{i}]"),
                     "has no squats, joints or welds: nothing to learn a defect from".into(),
+                );
+            }
+        }
+        if self.studies.len() > MAX_DATASET_STUDIES {
+            bad(
+                "studies".into(),
+                format!(
+                    "at most {MAX_DATASET_STUDIES} studies, got {}",
+                    self.studies.len()
+                ),
+            );
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        for (i, st) in self.studies.iter().enumerate() {
+            if st.study_id < 1 {
+                bad(
+                    format!("studies[{i}].study_id"),
+                    format!("must be >= 1, got {}", st.study_id),
+                );
+            } else if !seen.insert(st.study_id) {
+                bad(
+                    format!("studies[{i}].study_id"),
+                    format!("study {} is named twice", st.study_id),
+                );
+            }
+            let n = st.noise_rms_m_per_s2;
+            if !(n.is_finite() && (0.0..=MAX_STUDY_NOISE_M_PER_S2).contains(&n)) {
+                bad(
+                    format!("studies[{i}].noise_rms_m_per_s2"),
+                    format!("must be in [0, {MAX_STUDY_NOISE_M_PER_S2}], got {n}"),
                 );
             }
         }
@@ -534,6 +601,22 @@ impl TrainingSet {
                 )))
         };
         self.add_trip(&trip, screen, params, &mut next)
+    }
+}
+
+impl TrainingSet {
+    /// Adds the labelled patches of a study case's passage (`simulated`), recorded
+    /// with `noise`.
+    pub fn add_simulated_passage(
+        &mut self,
+        p: &crate::simulated::SimulatedPassage<'_>,
+        noise: crate::simulated::SensorNoise,
+        screen: ScreenParams,
+        params: &ChannelParams,
+    ) -> Result<(), DetectError> {
+        let (trip, x) = crate::simulated::labelled_trip(p, noise, params)?;
+        let mut channel = |_: usize| Ok(std::borrow::Cow::Borrowed(x.as_slice()));
+        self.add_trip(&trip, screen, params, &mut channel)
     }
 }
 
@@ -724,5 +807,43 @@ mod tests {
         let (b, rb) = train(&capped.dataset(), &params, &|_| true).expect("trains");
         assert_eq!(a, b);
         assert_eq!(ra, rb);
+    }
+
+    /// A dataset of studies alone is not empty; each study field is checked and named.
+    #[test]
+    fn the_studies_of_a_dataset_are_checked_field_by_field() {
+        let def = |studies: serde_json::Value| -> DatasetDef {
+            serde_json::from_value(serde_json::json!({
+                "format": DATASET_FORMAT, "name": "s", "studies": studies
+            }))
+            .expect("definition")
+        };
+        let ok = def(serde_json::json!([{"study_id": 4}]));
+        assert!(ok.issues().is_empty(), "{:?}", ok.issues());
+        assert_eq!(
+            ok.studies[0].noise_rms_m_per_s2.to_bits(),
+            0.3f64.to_bits(),
+            "synth's recorder"
+        );
+        let bad = def(serde_json::json!([
+            {"study_id": 4}, {"study_id": 4}, {"study_id": 0},
+            {"study_id": 5, "noise_rms_m_per_s2": 31.0}
+        ]));
+        let fields: Vec<String> = bad.issues().into_iter().map(|i| i.field).collect();
+        assert_eq!(
+            fields,
+            [
+                "studies[1].study_id",
+                "studies[2].study_id",
+                "studies[3].noise_rms_m_per_s2"
+            ],
+        );
+        assert!(
+            serde_json::from_value::<DatasetDef>(serde_json::json!({
+                "format": DATASET_FORMAT, "name": "s", "studies": [{"study_id": 4, "noise": 1}]
+            }))
+            .is_err(),
+            "unknown fields are refused"
+        );
     }
 }

@@ -36,6 +36,7 @@ pub mod layout;
 pub mod lbfgs;
 pub mod leave_out;
 pub mod logistic;
+pub mod simulated;
 pub mod sites;
 pub mod size;
 pub mod train;

@@ -262,6 +262,12 @@ impl JobHandler for TrainModel {
                     "runs": campaign.runs.len(),
                 }));
             }
+            let mut studies_read = Vec::new();
+            for (si, st) in def.studies.iter().enumerate() {
+                let (next, read) = add_study(&ctx, set, si, *st, screen, &channel_params).await?;
+                set = next;
+                studies_read.push(read);
+            }
             let rows = set.rows_per_class();
             let none_channel_km = set.none_channel_km();
             let none_screened = set.none_rows_screened();
@@ -301,6 +307,7 @@ impl JobHandler for TrainModel {
                 "feature": detector.model.feature,
                 "trips": trips_read,
                 "campaigns": campaigns_read,
+                "studies": studies_read,
                 "patches_per_class": per_class,
                 "none_channel_km": none_channel_km,
                 "none_patches_screened": none_screened,
@@ -324,6 +331,99 @@ impl JobHandler for TrainModel {
             })))
         })
     }
+}
+
+/// Adds the cases of study `st` (number `index` in its dataset) that ran, each read
+/// from the recording store and labelled by its scenario (`detect::simulated`); the
+/// set, and the study's provenance: cases used and left out, and the rows they gave.
+async fn add_study(
+    ctx: &Arc<JobContext>,
+    mut set: TrainingSet,
+    index: usize,
+    st: detect::dataset::DatasetStudy,
+    screen: ScreenParams,
+    params: &detect::channel::ChannelParams,
+) -> Result<(TrainingSet, Value), JobFailure> {
+    let field = format!("{KIND}: dataset `studies[{index}]`");
+    let blobs = ctx
+        .blobs
+        .clone()
+        .ok_or_else(|| JobFailure::Permanent(format!("{KIND}: worker has no blob store")))?;
+    let cases = db::studies::training_cases(&ctx.pool, st.study_id)
+        .await
+        .map_err(|e| retry(KIND)(&e))?;
+    if cases.is_empty() {
+        return Err(JobFailure::Permanent(format!(
+            "{field}: study {} has no cases",
+            st.study_id
+        )));
+    }
+    let before = set.rows_per_class();
+    let total = cases.len();
+    let mut used = 0usize;
+    for (k, case) in cases.into_iter().enumerate() {
+        ctx.set_progress(json!({
+            "phase": "reading studies", "study": index, "done": k, "total": total
+        }));
+        if ctx.cancel.is_set() {
+            return Err(JobFailure::Stopped);
+        }
+        if !case.done {
+            continue;
+        }
+        let Some(rec) = case.aba.recording() else {
+            return Err(JobFailure::Permanent(format!(
+                "{field}: case {} has no stored ABA",
+                case.case_index
+            )));
+        };
+        let scenario: weran::Scenario = serde_json::from_value(case.scenario).map_err(|e| {
+            JobFailure::Permanent(format!("{field}: case {}: scenario: {e}", case.case_index))
+        })?;
+        let key =
+            bundle::layout::sample_key(&db::simulations::recording_prefix(case.simulation_id), 0);
+        let bytes = blobs.get(&key).await.map_err(|e| retry(KIND)(&e))?;
+        let aba = bundle::store::read_samples(&bytes, 0, rec.n_samples)
+            .map_err(|e| JobFailure::Permanent(format!("{KIND}: recording store {key}: {e}")))?;
+        let case_index = u32::try_from(case.case_index).unwrap_or(0);
+        let params = *params;
+        set = tokio::task::spawn_blocking(move || {
+            let p = detect::simulated::SimulatedPassage {
+                study_id: st.study_id,
+                case_index,
+                scenario: &scenario,
+                sample_rate_hz: rec.sample_rate_hz,
+                aba_m_per_s2: &aba,
+            };
+            set.add_simulated_passage(&p, st.noise(), screen, &params)
+                .map(|()| set)
+        })
+        .await
+        .map_err(|e| retry(KIND)(&e))?
+        .map_err(|e| refused(&e))?;
+        used += 1;
+    }
+    let after = set.rows_per_class();
+    // Defect rows are all kept; `none` rows may be displaced by later ones (the cap).
+    let rows: serde_json::Map<String, Value> = Class::ALL
+        .iter()
+        .filter(|c| **c != Class::None)
+        .map(|c| {
+            (
+                c.name().to_owned(),
+                json!(after[c.index()] - before[c.index()]),
+            )
+        })
+        .collect();
+    Ok((
+        set,
+        json!({
+            "study_id": st.study_id, "cases": total, "cases_used": used,
+            "cases_left_out": total - used,
+            "noise_rms_m_per_s2": st.noise_rms_m_per_s2, "seed": st.seed,
+            "defect_patches": rows,
+        }),
+    ))
 }
 
 /// The report's leave-one-defect-out: each held-out measured defect with its passages'
