@@ -28,6 +28,10 @@ fn main() {
         q.min_peak_to_background = r;
     }
     let mut params = ChannelParams::default();
+    if std::env::var_os("NO_OPPOSITE").is_some() {
+        // Welds opposite a joint left welds, for comparison.
+        params.welds_opposite_joints_are_joints = false;
+    }
     if std::env::var_os("NO_PAIRING").is_some() {
         // Every lone joint kept: the post-filter off, for comparison.
         params.unpaired_joint_min_score = 0.0;

@@ -109,6 +109,14 @@ pub struct ChannelParams {
     /// An insulated joint seen in one rail only needs this defect score (`1 − P(none)`).
     #[serde(default = "default_unpaired_joint_min_score")]
     pub unpaired_joint_min_score: f64,
+    /// A weld detection with a joint detection in the other rail within
+    /// ±`joint_pair_radius_m` is that joint's other rail: it becomes a joint.
+    #[serde(default = "default_welds_opposite_joints")]
+    pub welds_opposite_joints_are_joints: bool,
+}
+
+fn default_welds_opposite_joints() -> bool {
+    true
 }
 
 fn default_joint_pair_radius_m() -> f64 {
@@ -130,6 +138,7 @@ impl Default for ChannelParams {
             fusion_radius_m: 0.5,
             joint_pair_radius_m: default_joint_pair_radius_m(),
             unpaired_joint_min_score: default_unpaired_joint_min_score(),
+            welds_opposite_joints_are_joints: default_welds_opposite_joints(),
         }
     }
 }
@@ -449,6 +458,25 @@ pub fn fuse(detections: &mut [Detection], axle_of: &dyn Fn(usize) -> u32, radius
     );
     for (d, c) in detections.iter_mut().zip(confirmed) {
         d.confirmed = c;
+    }
+}
+
+/// Calls a joint each weld detection that has a joint detection in the other rail of
+/// the same line within ±`radius_m`: the two rails of a track circuit are insulated
+/// at one place, while a weld is in one rail. Its `probability` becomes its defect
+/// score (`1 − P(none)`): the class is the pair's, the evidence of a defect its own.
+pub fn relabel_welds_opposite_joints(detections: &mut [Detection], radius_m: f64) {
+    let pairs_of_kinds: Vec<usize> = (0..detections.len())
+        .filter(|&i| matches!(detections[i].class, Class::Weld | Class::InsulatedJoint))
+        .collect();
+    let opposite = has_partner(detections, pairs_of_kinds, radius_m, |a, b| {
+        a.place.rail != b.place.rail && a.class != b.class
+    });
+    for (d, o) in detections.iter_mut().zip(opposite) {
+        if o && d.class == Class::Weld {
+            d.class = Class::InsulatedJoint;
+            d.probability = d.defect_score;
+        }
     }
 }
 

@@ -16,6 +16,7 @@ use crate::DetectError;
 use crate::candidates::{Screen, ScreenParams};
 use crate::channel::{
     ChannelParams, Detection, chunk_margin, detect_chunk, drop_unpaired_joints, fuse,
+    relabel_welds_opposite_joints,
 };
 use crate::dataset::TrainingSet;
 use crate::features::PatchExtractor;
@@ -126,9 +127,12 @@ impl Detector {
     }
 
     /// Fuses the detections of every channel of a trip across the axles of a rail,
-    /// drops the weak insulated joints heard in one rail only, and orders them by
-    /// time, then channel.
+    /// calls joints the welds opposite a joint, drops the weak insulated joints heard
+    /// in one rail only, and orders them by time, then channel.
     pub fn finish(&self, layout: &TripLayout, mut detections: Vec<Detection>) -> Vec<Detection> {
+        if self.channel.welds_opposite_joints_are_joints {
+            relabel_welds_opposite_joints(&mut detections, self.channel.joint_pair_radius_m);
+        }
         drop_unpaired_joints(
             &mut detections,
             self.channel.joint_pair_radius_m,

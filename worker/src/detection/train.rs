@@ -411,7 +411,7 @@ async fn add_study(
         .map(|c| {
             (
                 c.name().to_owned(),
-                json!(after[c.index()] - before[c.index()]),
+                json!(after[c.index()].saturating_sub(before[c.index()])),
             )
         })
         .collect();

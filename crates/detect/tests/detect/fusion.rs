@@ -2,7 +2,7 @@
 
 use bundle::Rail;
 use detect::Class;
-use detect::channel::{Detection, drop_unpaired_joints, fuse};
+use detect::channel::{Detection, drop_unpaired_joints, fuse, relabel_welds_opposite_joints};
 use detect::layout::Place;
 
 fn det(channel: usize, line: &str, m: f64, rail: Rail, class: Class, score: f64) -> Detection {
@@ -86,4 +86,44 @@ fn two_axles_of_one_rail_confirm_a_detection_of_the_same_class() {
     want[0] = true;
     want[1] = true;
     assert_eq!(confirmed, want);
+}
+
+#[test]
+fn a_weld_opposite_a_joint_is_that_joints_other_rail() {
+    use Class::{InsulatedJoint as J, Squat as S, Weld as W};
+    let mut d = vec![
+        // 0, 1: a weld 0.7 m from a joint in the other rail: a joint, at its defect score.
+        det(0, "5510", 100.0, Rail::Left, J, 0.8),
+        det(1, "5510", 100.7, Rail::Right, W, 0.6),
+        // 2: a lone weld stays one. 3, 4: a weld beside a joint in its own rail too.
+        det(0, "5510", 200.0, Rail::Left, W, 0.6),
+        det(0, "5510", 300.0, Rail::Left, J, 0.8),
+        det(2, "5510", 300.3, Rail::Left, W, 0.6),
+        // 5, 6: 1.2 m from the other rail's joint: stays. 7, 8: a squat opposite a
+        // joint stays a squat. 9, 10: another line's joint is no partner.
+        det(0, "5510", 400.0, Rail::Left, J, 0.8),
+        det(1, "5510", 401.2, Rail::Right, W, 0.6),
+        det(0, "5510", 500.0, Rail::Left, J, 0.8),
+        det(1, "5510", 500.1, Rail::Right, S, 0.6),
+        det(0, "5510", 600.0, Rail::Left, J, 0.8),
+        det(1, "5511", 600.0, Rail::Right, W, 0.6),
+    ];
+    for x in &mut d {
+        // P(class) below the defect score, to see which one a relabelled weld keeps.
+        x.probability = 0.5;
+    }
+    relabel_welds_opposite_joints(&mut d, 1.0);
+    let classes: Vec<Class> = d.iter().map(|x| x.class).collect();
+    assert_eq!(classes, [J, J, W, J, W, J, W, J, S, J, W]);
+    // Exact: the value is copied, not computed.
+    assert_eq!(
+        d[1].probability.to_bits(),
+        0.6f64.to_bits(),
+        "the relabelled weld's defect score"
+    );
+    assert!(
+        d.iter()
+            .enumerate()
+            .all(|(i, x)| i == 1 || x.probability.to_bits() == 0.5f64.to_bits())
+    );
 }
