@@ -104,6 +104,9 @@ fn main() {
         if std::env::var_os("LOWFREQ").is_some() {
             low_frequency_ratios(&trips, screen_params);
         }
+        if std::env::var_os("WELD_WITHOUT").is_some() {
+            weld_detectability(test, &trips, screen_params, &detector.model);
+        }
         if std::env::var_os("WELD_CALLS").is_some() {
             weld_calls(test, &trips, screen_params, &params, &detector.model);
         }
@@ -336,6 +339,97 @@ fn weld_calls(
             length + 100,
             ratio + 2
         );
+    }
+}
+
+/// `WELD_WITHOUT=1`: how far each weld passage stands out of the same runs made
+/// without the campaign's welds (its `random_welds` and `welds` removed: the roughness,
+/// motion and noise are drawn from streams of their own, so the runs are the same but
+/// for the welds). For each weld passage: the peak of the high-passed ABA within the
+/// passage radius with the weld over the peak at the same place without it, and
+/// what the model calls each patch, by speed band: whether a miss is physics.
+fn weld_detectability(
+    campaign_file: &str,
+    trips: &[support::Trip],
+    screen_params: ScreenParams,
+    model: &detect::logistic::Model,
+) {
+    let mut campaign: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(campaign_file).expect("campaign"))
+            .expect("json");
+    let obj = campaign.as_object_mut().expect("object");
+    obj.remove("random_welds");
+    obj.remove("welds");
+    let without_file = std::env::temp_dir().join(format!(
+        "{}-without-welds.json",
+        std::path::Path::new(campaign_file)
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("campaign")
+    ));
+    std::fs::write(&without_file, campaign.to_string()).expect("write");
+    let without = support::runs(without_file.to_str().expect("path"));
+    let params = ChannelParams::default();
+    // By band: passages, ratio >= 1.5, >= 2, and calls (with, without) of weld / none.
+    let mut by_band = std::collections::BTreeMap::<String, [usize; 7]>::new();
+    let mut work = Vec::new();
+    let mut out = vec![0.0f32; detect::features::N_FEATURES];
+    for (trip, bare) in trips.iter().zip(&without) {
+        let screen = Screen::new(trip.fs, screen_params).expect("screen");
+        let ex = PatchExtractor::new(trip.fs).expect("extractor");
+        for ch in trip.layout.vertical_channels() {
+            let (x, y) = (&trip.channels[ch], &bare.channels[ch]);
+            let mut px = ex.over(x, 0);
+            let mut py = ex.over(y, 0);
+            for p in trip.layout.passages(ch, &trip.defects) {
+                if trip.defects[p.defect].kind != bundle::DefectKind::Weld {
+                    continue;
+                }
+                #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+                let centre = (p.t_s * trip.fs).round() as u64;
+                #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+                let r = (params.passage_radius_m / p.speed_m_per_s * trip.fs).ceil() as u64;
+                let m = screen.margin() as u64;
+                let (a, b) = (
+                    centre.saturating_sub(r + m) as usize,
+                    ((centre + r + m + 1) as usize).min(x.len()),
+                );
+                let range = centre.saturating_sub(r)..centre + r + 1;
+                let (Some(cx), Some(cy)) = (
+                    screen.peak_in(&x[a..b], a as u64, range.clone(), p.speed_m_per_s),
+                    screen.peak_in(&y[a..b], a as u64, range, p.speed_m_per_s),
+                ) else {
+                    continue;
+                };
+                let ratio = f64::from(cx.peak_m_per_s2) / f64::from(cy.peak_m_per_s2).max(1e-9);
+                let mut call = |patches: &mut detect::features::SignalPatches<'_>, sample| {
+                    patches
+                        .patch_at_sample(sample, &mut out)
+                        .ok()
+                        .map(|()| model.decide(&out, &mut work).class)
+                };
+                let (kx, ky) = (call(&mut px, cx.sample), call(&mut py, cy.sample));
+                #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
+                let band = (p.speed_m_per_s * 3.6 / 20.0).floor() as u32 * 20;
+                let e = by_band
+                    .entry(format!("{band:3}-{:3}", band + 20))
+                    .or_default();
+                e[0] += 1;
+                e[1] += usize::from(ratio >= 1.5);
+                e[2] += usize::from(ratio >= 2.0);
+                e[3] += usize::from(kx == Some(detect::Class::Weld));
+                e[4] += usize::from(kx == Some(detect::Class::None));
+                e[5] += usize::from(ky == Some(detect::Class::None));
+                e[6] += usize::from(kx == Some(detect::Class::None) && ratio < 1.5);
+            }
+        }
+    }
+    eprintln!(
+        "weld passages against the same runs without welds, by km/h: passages, peak ratio >= 1.5, >= 2; \
+         called weld, called none; the bare place called none; called none with ratio < 1.5"
+    );
+    for (band, e) in by_band {
+        eprintln!("  {band}: {e:?}");
     }
 }
 
