@@ -86,7 +86,8 @@ async fn a_killed_ingest_leaves_nothing_behind() {
 }
 
 /// A worker process SIGKILLed at twenty seeded points while it works through seventeen
-/// bundles (sixteen valid, one invalid): on restart each bundle ends exactly once,
+/// bundles (sixteen valid, one invalid; one more valid bundle whenever the work runs
+/// out before the twentieth kill): on restart each bundle ends exactly once,
 /// accepted with one trip or rejected with its reason, and the blob store holds the
 /// trips' recordings and nothing else (counted: no upload part, no staging file, no
 /// recording of a bundle without a trip).
@@ -106,7 +107,7 @@ async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once
         .collect();
     let mut valid = Vec::new();
     for spec in &specs {
-        valid.push((app.submit(&spec.build()).await, spec));
+        valid.push((app.submit(&spec.build()).await, spec.clone()));
     }
     let mut bad = specs[0].build();
     let pos = String::from_utf8(bad.files["position.csv"].clone()).expect("utf8");
@@ -173,6 +174,22 @@ async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once
             "kill {kills}: no ingest to kill for a minute (the work ran out?)"
         );
         if running.is_none_or(|attempt| attempt > 3) {
+            // Kills that land after a conversion use bundles up; a loaded host can
+            // run out of them before the twentieth kill. Then one more valid bundle.
+            let waiting: i64 = sqlx::query_scalar(
+                "SELECT count(*) FROM job WHERE kind = 'ingest'
+                    AND state IN ('available', 'running')",
+            )
+            .fetch_one(&app.db.pool)
+            .await
+            .expect("ingests left");
+            if waiting == 0 {
+                let spec = FixtureSpec {
+                    km0: 20.0 + valid.len() as f64,
+                    ..specs[0].clone()
+                };
+                valid.push((app.submit(&spec.build()).await, spec));
+            }
             tokio::time::sleep(Duration::from_millis(5)).await;
             continue;
         }
@@ -217,7 +234,10 @@ async fn a_worker_killed_at_twenty_seeded_points_leaves_each_bundle_decided_once
             spec.n_frames() as u64,
         ));
     }
-    assert_eq!(db::trips::count_trips(&app.db.pool).await.expect("db"), 16);
+    assert_eq!(
+        db::trips::count_trips(&app.db.pool).await.expect("db"),
+        valid.len() as i64
+    );
     let v = app.bundle(invalid).await;
     assert_eq!(v["state"], "rejected", "{v}");
     assert!(v["issues"].to_string().contains("speed_kmh"), "{v}");
