@@ -346,13 +346,13 @@ pub async fn get_spectrum(
     })
 }
 
-/// A done simulation's ABA as a recorded channel, and where its passage starts and how
-/// fast it goes; 409 while it is not done, or when it was done before its ABA was
-/// stored as a recording.
+/// A done simulation's ABA as a recorded channel, and the simulation's id and
+/// scenario; 409 while it is not done, or when it was done before its ABA was stored
+/// as a recording.
 async fn recorded_aba(
     state: &AppState,
     raw: &str,
-) -> Result<(RecordedChannel, TracePositions), ApiError> {
+) -> Result<(RecordedChannel, i64, Value), ApiError> {
     let id = positive_id(raw, "simulation")?;
     let rec = find(state, id).await?;
     let Some(aba) = rec.aba.recording() else {
@@ -365,11 +365,6 @@ async fn recorded_aba(
             format!("simulation {id} is {st}: no recording")
         }));
     };
-    let scenario: weran::Scenario = serde_json::from_value(rec.scenario).map_err(|e| {
-        ApiError::Db(db::DbError::Invalid(format!(
-            "simulation {id}: scenario: {e}"
-        )))
-    })?;
     let channel = RecordedChannel {
         digest: aba.digest,
         prefix: simulations::recording_prefix(id),
@@ -380,12 +375,21 @@ async fn recorded_aba(
         spectro_base_frames: 0,
         envelope_levels: aba.envelope_levels,
     };
-    let positions = TracePositions::Passage {
+    Ok((channel, id, rec.scenario))
+}
+
+/// Where simulation `id`'s passage starts and how fast it goes (its trace's fixes).
+fn passage_of(id: i64, scenario: Value) -> Result<TracePositions, ApiError> {
+    let scenario: weran::Scenario = serde_json::from_value(scenario).map_err(|e| {
+        ApiError::Db(db::DbError::Invalid(format!(
+            "simulation {id}: scenario: {e}"
+        )))
+    })?;
+    Ok(TracePositions::Passage {
         line: "simulation",
         start_m: scenario.run.start_m,
         speed_m_s: scenario.speed_kmh / 3.6,
-    };
-    Ok((channel, positions))
+    })
 }
 
 /// One spectrogram tile of the ABA, as a trip channel's (`docs/upload.md`).
@@ -404,7 +408,8 @@ pub async fn get_tile(
     Query(q): Query<TileQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let (channel, _) = recorded_aba(&state, &raw).await?;
+    // A tile needs no positions: the scenario is not parsed.
+    let (channel, _, _) = recorded_aba(&state, &raw).await?;
     tile_of(&state, &channel, &z_raw, &x_raw, &q, &headers).await
 }
 
@@ -423,8 +428,8 @@ pub async fn get_trace(
     Query(q): Query<TraceQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
-    let (channel, positions) = recorded_aba(&state, &raw).await?;
-    trace_of(&state, &channel, &q, &headers, positions).await
+    let (channel, id, scenario) = recorded_aba(&state, &raw).await?;
+    trace_of(&state, &channel, &q, &headers, passage_of(id, scenario)?).await
 }
 
 #[cfg(test)]
