@@ -125,6 +125,9 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     stop_cluster(pg).await
 }
 
+/// A worker's Green's functions kept in memory: 128 of the default track's (0.5 MB).
+const GREEN_MEMORY_BYTES: usize = 64 << 20;
+
 async fn work(a: WorkArgs) -> anyhow::Result<()> {
     let config = a.work.to_config()?;
     let (url, pg) = resolve_database(&a.store).await?;
@@ -137,14 +140,17 @@ async fn work(a: WorkArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| a.store.data_dir.join("green-cache"));
     let registry = worker::Registry::standard_with(worker::detection::Settings {
-        // Green's functions from this machine's disk cache, then the store every
-        // worker shares through the blob store.
-        green: std::sync::Arc::new(worker::green::GreenStore::shared(
-            Some(green),
-            blobs.clone(),
-            pool.clone(),
-            tokio::runtime::Handle::current(),
-        )),
+        // Green's functions from this process's recent entries, this machine's disk
+        // cache, then the store every worker shares through the blob store.
+        green: std::sync::Arc::new(
+            worker::green::GreenStore::shared(
+                Some(green),
+                blobs.clone(),
+                pool.clone(),
+                tokio::runtime::Handle::current(),
+            )
+            .with_memory(GREEN_MEMORY_BYTES),
+        ),
         sites: detect::sites::SiteParams {
             tolerance_m: a.site_tolerance_m,
         }

@@ -17,6 +17,8 @@ use crate::config::{StudyArgs, read_text};
 
 /// Cases a local study may have (the server's default bound too).
 const MAX_LOCAL_CASES: usize = 10_000;
+/// Green's functions kept in memory by a local run: 512 of the default track's.
+const LOCAL_GREEN_MEMORY_BYTES: usize = 256 << 20;
 
 pub async fn run(a: StudyArgs) -> anyhow::Result<()> {
     let text = read_text(&a.study)?;
@@ -64,7 +66,21 @@ fn local(def: &Value, green_dir: &std::path::Path) -> anyhow::Result<String> {
         .map_err(|e| anyhow::anyhow!("invalid study at `{}`: {}", e.path(), e.inner()))?;
     let cases = grid::expand(&spec, &weran::RunLimits::default(), MAX_LOCAL_CASES)
         .map_err(|e| anyhow::anyhow!("invalid study:\n{}", findings(&e)))?;
-    let store = worker::green::GreenStore::disk(green_dir);
+    // Each distinct track's Green's functions once, before the cases (their computation
+    // is itself parallel), kept in memory for the cases.
+    let mut distinct: Vec<(String, weran::GreenInputs)> = Vec::new();
+    for c in &cases {
+        let inputs = c.valid.green_inputs();
+        let key = weran::GreenFunctions::cache_key(&inputs);
+        if !distinct.iter().any(|(k, _)| *k == key) {
+            distinct.push((key, inputs));
+        }
+    }
+    let store = worker::green::GreenStore::disk(green_dir).with_memory(LOCAL_GREEN_MEMORY_BYTES);
+    for (_, inputs) in &distinct {
+        // A failure here is the cases' own, reported per case below.
+        let _ = store.green(inputs);
+    }
     let done = AtomicUsize::new(0);
     let progress = bar(cases.len() as u64, "simulating");
     let outcomes: Vec<CaseOutcome> = cases

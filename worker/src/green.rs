@@ -1,11 +1,13 @@
-//! Green's functions by tiers: this machine's disk cache, then the store every worker
-//! shares (the blob store, `green/<key>.green`), then a computation, whose result is
-//! put in both. Keys are `weran::GreenFunctions::cache_key` of the inputs. On the
+//! Green's functions by tiers: the process's recent entries in memory (when enabled),
+//! this machine's disk cache, then the store every worker shares (the blob store,
+//! `green/<key>.green`), then a computation, whose result is put in every tier. Keys are `weran::GreenFunctions::cache_key` of the inputs. On the
 //! shared tier one computation per key: whoever misses takes a PostgreSQL advisory lock
 //! on the key and looks again before computing, so workers on many machines starting
 //! the same study pay once, and the others read what it put.
 
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 
 use synth::{GreenOrigin, GreenSource, GreenSourceError};
 use tokio::runtime::Handle;
@@ -19,9 +21,49 @@ struct Shared {
     rt: Handle,
 }
 
-/// Green's functions from the disk cache, the shared store (when given) or computed.
+/// The entries this process used last, most recent first, within a byte budget: the
+/// cases of a study on one track then skip the disk cache's read and checksum (about
+/// 1 ms of a 20 ms case at the default track's 0.5 MB).
+#[derive(Debug)]
+struct Recent {
+    budget_bytes: usize,
+    entries: Mutex<VecDeque<(String, GreenFunctions)>>,
+}
+
+impl Recent {
+    fn get(&self, key: &str) -> Option<GreenFunctions> {
+        let mut e = self.entries.lock().ok()?;
+        let at = e.iter().position(|(k, _)| k == key)?;
+        let hit = e.remove(at)?;
+        let g = hit.1.clone();
+        e.push_front(hit);
+        Some(g)
+    }
+
+    /// Keeps `g` unless it alone is over the budget, dropping the least recent
+    /// entries beyond it.
+    fn put(&self, key: &str, g: &GreenFunctions) {
+        if g.track().bytes() > self.budget_bytes {
+            return;
+        }
+        let Ok(mut e) = self.entries.lock() else {
+            return;
+        };
+        e.retain(|(k, _)| k != key);
+        e.push_front((key.to_owned(), g.clone()));
+        let mut total = 0;
+        e.retain(|(_, g)| {
+            total += g.track().bytes();
+            total <= self.budget_bytes
+        });
+    }
+}
+
+/// Green's functions from memory (when enabled), the disk cache, the shared store
+/// (when given) or computed.
 #[derive(Debug, Clone)]
 pub struct GreenStore {
+    recent: Option<Arc<Recent>>,
     disk: Option<PathBuf>,
     shared: Option<Shared>,
 }
@@ -30,6 +72,7 @@ impl GreenStore {
     /// This machine's disk cache in `dir` only (the CLI).
     pub fn disk(dir: impl Into<PathBuf>) -> Self {
         GreenStore {
+            recent: None,
             disk: Some(dir.into()),
             shared: None,
         }
@@ -45,9 +88,21 @@ impl GreenStore {
         rt: Handle,
     ) -> Self {
         GreenStore {
+            recent: None,
             disk: dir,
             shared: Some(Shared { blobs, pool, rt }),
         }
+    }
+
+    /// Keeps the entries used last in memory, up to `budget_bytes` of kernels, in
+    /// front of the other tiers (a hit there is [`GreenOrigin::LocalCache`]).
+    #[must_use]
+    pub fn with_memory(mut self, budget_bytes: usize) -> Self {
+        self.recent = Some(Arc::new(Recent {
+            budget_bytes,
+            entries: Mutex::new(VecDeque::new()),
+        }));
+        self
     }
 }
 
@@ -129,7 +184,13 @@ impl GreenSource for GreenStore {
         inputs: &GreenInputs,
     ) -> Result<(GreenFunctions, GreenOrigin), GreenSourceError> {
         let key = GreenFunctions::cache_key(inputs);
+        if let Some(g) = self.recent.as_deref().and_then(|r| r.get(&key)) {
+            return Ok((g, GreenOrigin::LocalCache));
+        }
         if let Some(g) = self.disk.as_deref().and_then(|d| read_disk(d, &key)) {
+            if let Some(r) = &self.recent {
+                r.put(&key, &g);
+            }
             return Ok((g, GreenOrigin::LocalCache));
         }
         let (g, origin) = match &self.shared {
@@ -138,6 +199,9 @@ impl GreenSource for GreenStore {
         };
         if let Some(d) = &self.disk {
             write_disk(d, &key, &g);
+        }
+        if let Some(r) = &self.recent {
+            r.put(&key, &g);
         }
         Ok((g, origin))
     }
@@ -187,5 +251,57 @@ mod tests {
         let mut other = inputs.clone();
         other.speed_m_per_s *= 1.5;
         assert_ne!(GreenFunctions::cache_key(&other), key);
+    }
+
+    /// Truth: `GreenFunctions::compute` and the budget's arithmetic. A memory hit
+    /// needs no disk entry; the least recent entry beyond the budget is dropped and
+    /// computed again; an entry alone above the budget is never kept.
+    #[test]
+    fn the_memory_tier_keeps_the_most_recent_entries_within_its_budget() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let sc = weran::Scenario::default()
+            .validate(&weran::RunLimits::default())
+            .expect("default scenario is valid");
+        let a = sc.green_inputs();
+        let mut b = a.clone();
+        b.speed_m_per_s *= 1.25;
+        let truth_a = GreenFunctions::compute(&a).expect("truth");
+        let one = truth_a.track().bytes();
+        let clear_disk = || {
+            for e in std::fs::read_dir(dir.path()).expect("dir") {
+                std::fs::remove_file(e.expect("entry").path()).expect("rm");
+            }
+        };
+        // Room for one entry of this size, not two.
+        let store = GreenStore::disk(dir.path()).with_memory(one + one / 2);
+        let (first, origin) = store.green_from(&a).expect("computed");
+        assert_eq!(origin, GreenOrigin::Computed);
+        clear_disk();
+        let (hit, origin) = store.green_from(&a).expect("memory");
+        assert_eq!(origin, GreenOrigin::LocalCache);
+        assert_eq!(hit.to_bytes(), truth_a.to_bytes());
+        assert_eq!(first.to_bytes(), truth_a.to_bytes());
+        let (_, origin) = store.green_from(&b).expect("computed");
+        assert_eq!(origin, GreenOrigin::Computed);
+        clear_disk();
+        let (_, origin) = store.green_from(&b).expect("memory");
+        assert_eq!(origin, GreenOrigin::LocalCache, "b is the most recent");
+        let (again, origin) = store.green_from(&a).expect("recomputed");
+        assert_eq!(
+            origin,
+            GreenOrigin::Computed,
+            "b pushed a out of the budget"
+        );
+        assert_eq!(again.to_bytes(), truth_a.to_bytes());
+
+        let small = GreenStore::disk(dir.path()).with_memory(one - 1);
+        small.green_from(&a).expect("from disk");
+        clear_disk();
+        let (_, origin) = small.green_from(&a).expect("computed");
+        assert_eq!(
+            origin,
+            GreenOrigin::Computed,
+            "above the budget, never kept"
+        );
     }
 }

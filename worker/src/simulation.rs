@@ -141,6 +141,26 @@ impl JobHandler for Simulate {
     }
 }
 
+/// The series as JSON columns, SI, the unit in every name (serialised from the
+/// solver's own vectors, without a `Value` per sample).
+#[derive(serde::Serialize)]
+struct SeriesColumns<'a> {
+    sample_rate_hz: f64,
+    t_s: &'a [f64],
+    x_m: &'a [f64],
+    contact_force_n: &'a [f64],
+    wheel_displacement_m: &'a [f64],
+    rail_displacement_m: &'a [f64],
+    aba_m_per_s2: &'a [f64],
+}
+
+/// The ABA spectrum as JSON columns.
+#[derive(serde::Serialize)]
+struct SpectrumColumns<'a> {
+    frequency_hz: &'a [f64],
+    psd_m2_per_s4_per_hz: &'a [f64],
+}
+
 /// What a simulation stores.
 struct Outputs {
     summary: Value,
@@ -192,27 +212,26 @@ impl Outputs {
         sim.write_spectrum_csv(&mut spectrum_csv)
             .map_err(|e| e.to_string())?;
         let r = &sim.recorded;
-        // SI inside and here too, the unit in every name.
-        let series = json!({
-            "sample_rate_hz": r.sample_rate_hz,
-            "t_s": r.t_s,
-            "x_m": r.x_m,
-            "contact_force_n": r.force_n,
-            "wheel_displacement_m": r.wheel_displacement_m,
-            "rail_displacement_m": r.rail_displacement_m,
-            "aba_m_per_s2": r.aba_m_per_s2,
-        });
+        let series = SeriesColumns {
+            sample_rate_hz: r.sample_rate_hz,
+            t_s: &r.t_s,
+            x_m: &r.x_m,
+            contact_force_n: &r.force_n,
+            wheel_displacement_m: &r.wheel_displacement_m,
+            rail_displacement_m: &r.rail_displacement_m,
+            aba_m_per_s2: &r.aba_m_per_s2,
+        };
         let s = &sim.spectrum;
-        let spectrum = json!({
-            "frequency_hz": (0..s.values.len()).map(|k| s.bin_hz(k)).collect::<Vec<_>>(),
-            "psd_m2_per_s4_per_hz": s.values,
-        });
-        let to_vec = |v: &Value| serde_json::to_vec(v).map_err(|e| e.to_string());
+        let frequency_hz: Vec<f64> = (0..s.values.len()).map(|k| s.bin_hz(k)).collect();
+        let spectrum = SpectrumColumns {
+            frequency_hz: &frequency_hz,
+            psd_m2_per_s4_per_hz: &s.values,
+        };
         Ok(Outputs {
             aba: AbaChannel::of(r.sample_rate_hz, &r.aba_m_per_s2)?,
             summary: serde_json::to_value(sim.summary()).map_err(|e| e.to_string())?,
-            series_json: to_vec(&series)?,
-            spectrum_json: to_vec(&spectrum)?,
+            series_json: serde_json::to_vec(&series).map_err(|e| e.to_string())?,
+            spectrum_json: serde_json::to_vec(&spectrum).map_err(|e| e.to_string())?,
             series_csv,
             spectrum_csv,
         })

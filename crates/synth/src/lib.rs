@@ -68,7 +68,7 @@ pub type GreenSourceError = Box<dyn std::error::Error + Send + Sync>;
 pub enum GreenOrigin {
     /// Computed for this request.
     Computed,
-    /// Read from this machine's disk cache.
+    /// Read from this worker's own cache: its memory or this machine's disk.
     LocalCache,
     /// Read from the store shared by every worker.
     SharedStore,

@@ -149,6 +149,10 @@ impl TrackKernels {
     pub fn static_compliance(&self, j: usize) -> f64 {
         self.static_compliance[j]
     }
+    /// Bytes the kernels and compliances take in memory.
+    pub fn bytes(&self) -> usize {
+        std::mem::size_of::<f64>() * (self.data.len() + self.static_compliance.len())
+    }
 }
 
 /// Pre-computed Green's functions of one track, wheelset, speed and time step.

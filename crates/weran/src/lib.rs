@@ -49,6 +49,7 @@ pub mod contact_law;
 pub mod error;
 pub mod fe;
 pub mod fit;
+pub mod fixed;
 pub mod green;
 pub mod grid;
 pub mod scenario;

@@ -538,18 +538,23 @@ impl Simulation {
             "t_s,x_m,contact_force_kn,wheel_displacement_um,rail_displacement_um,aba_m_per_s2"
         )
         .map_err(io)?;
+        // As "{:.7},{:.6},{:.6},{:.4},{:.4},{:.5}" writes them.
         for i in 0..r.t_s.len() {
-            writeln!(
-                w,
-                "{:.7},{:.6},{:.6},{:.4},{:.4},{:.5}",
-                r.t_s[i],
-                r.x_m[i],
-                r.force_n[i] * 1e-3,
-                r.wheel_displacement_m[i] * 1e6,
-                r.rail_displacement_m[i] * 1e6,
-                r.aba_m_per_s2[i]
-            )
-            .map_err(io)?;
+            let row = [
+                (r.t_s[i], 7),
+                (r.x_m[i], 6),
+                (r.force_n[i] * 1e-3, 6),
+                (r.wheel_displacement_m[i] * 1e6, 4),
+                (r.rail_displacement_m[i] * 1e6, 4),
+                (r.aba_m_per_s2[i], 5),
+            ];
+            for (k, (v, decimals)) in row.into_iter().enumerate() {
+                if k > 0 {
+                    w.write_all(b",").map_err(io)?;
+                }
+                crate::fixed::write_fixed(&mut w, v, decimals).map_err(io)?;
+            }
+            w.write_all(b"\n").map_err(io)?;
         }
         Ok(())
     }
