@@ -533,15 +533,7 @@ pub fn parse_run(run: synth::RunBundle) -> Result<(LabelledTrip, Vec<Vec<f32>>),
         duration,
         bundle::trajectory::SmoothingParams::default(),
     )?;
-    Ok((
-        LabelledTrip {
-            layout,
-            defects,
-            plain: PlainTrack::AwayFromDefects,
-            sample_rate_hz: fs,
-        },
-        run.channels,
-    ))
+    Ok((LabelledTrip::generated(layout, defects, fs), run.channels))
 }
 
 impl TrainingSet {
@@ -658,6 +650,17 @@ fn kind_of(c: Class) -> Option<bundle::DefectKind> {
 }
 
 impl LabelledTrip {
+    /// A generated recording's: its ground truth lists every defect, so plain track
+    /// is anywhere away from them.
+    pub fn generated(layout: TripLayout, defects: Vec<Defect>, sample_rate_hz: f64) -> Self {
+        Self {
+            layout,
+            defects,
+            plain: PlainTrack::AwayFromDefects,
+            sample_rate_hz,
+        }
+    }
+
     /// Engineers' verdicts override the ground truth within ±`tolerance_m`: a confirmed
     /// site is a known defect of its kind (added when `defects.csv` has none there); a
     /// rejected one is plain track (a `defects.csv` row there is dropped, and its

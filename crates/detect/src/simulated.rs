@@ -18,7 +18,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::DetectError;
-use crate::channel::{ChannelParams, PlainTrack};
+use crate::channel::ChannelParams;
 use crate::dataset::LabelledTrip;
 use crate::features::half_span_s;
 use crate::layout::TripLayout;
@@ -214,15 +214,7 @@ pub fn labelled_trip(
         .iter()
         .map(|&a| (f64::from(a) + sigma * synth::line::gauss(&mut rng)) as f32)
         .collect();
-    Ok((
-        LabelledTrip {
-            layout,
-            defects,
-            plain: PlainTrack::AwayFromDefects,
-            sample_rate_hz: fs,
-        },
-        x,
-    ))
+    Ok((LabelledTrip::generated(layout, defects, fs), x))
 }
 
 #[cfg(test)]
