@@ -104,8 +104,11 @@ fn main() {
         if std::env::var_os("LOWFREQ").is_some() {
             low_frequency_ratios(&trips, screen_params);
         }
-        if std::env::var_os("WELD_WITHOUT").is_some() {
-            weld_detectability(test, &trips, screen_params, &detector.model);
+        match std::env::var("WITHOUT").as_deref() {
+            Ok("weld") => detectability(test, &trips, screen_params, &detector.model, Kind::Weld),
+            Ok("joint") => detectability(test, &trips, screen_params, &detector.model, Kind::Joint),
+            Ok(other) => eprintln!("WITHOUT={other}: weld or joint"),
+            Err(_) => {}
         }
         if std::env::var_os("WELD_CALLS").is_some() {
             weld_calls(test, &trips, screen_params, &params, &detector.model);
@@ -342,26 +345,50 @@ fn weld_calls(
     }
 }
 
-/// `WELD_WITHOUT=1`: how far each weld passage stands out of the same runs made
-/// without the campaign's welds (its `random_welds` and `welds` removed: the roughness,
-/// motion and noise are drawn from streams of their own, so the runs are the same but
-/// for the welds). For each weld passage: the peak of the high-passed ABA within the
-/// passage radius with the weld over the peak at the same place without it, and
-/// what the model calls each patch, by speed band: whether a miss is physics.
-fn weld_detectability(
+/// The defect kind of a `WITHOUT` comparison.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    Weld,
+    Joint,
+}
+
+/// `WITHOUT=weld` or `WITHOUT=joint`: how far each passage of that kind stands out of
+/// the same runs made without the campaign's defects of that kind (`random_welds` and
+/// `welds`, or `random_joints` and `joints`, removed: the roughness, motion and noise
+/// are drawn from streams of their own, so the runs are the same but for them). For
+/// each passage: the peak of the high-passed ABA within the passage radius with the
+/// defect over the peak at the same place without it, and what the model calls each
+/// patch, by speed band: whether a miss is physics.
+fn detectability(
     campaign_file: &str,
     trips: &[support::Trip],
     screen_params: ScreenParams,
     model: &detect::logistic::Model,
+    kind: Kind,
 ) {
+    let (keys, defect_kind, class, name) = match kind {
+        Kind::Weld => (
+            ["random_welds", "welds"],
+            bundle::DefectKind::Weld,
+            detect::Class::Weld,
+            "weld",
+        ),
+        Kind::Joint => (
+            ["random_joints", "joints"],
+            bundle::DefectKind::InsulatedJoint,
+            detect::Class::InsulatedJoint,
+            "joint",
+        ),
+    };
     let mut campaign: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(campaign_file).expect("campaign"))
             .expect("json");
     let obj = campaign.as_object_mut().expect("object");
-    obj.remove("random_welds");
-    obj.remove("welds");
+    for k in keys {
+        obj.remove(k);
+    }
     let without_file = std::env::temp_dir().join(format!(
-        "{}-without-welds.json",
+        "{}-without-{name}s.json",
         std::path::Path::new(campaign_file)
             .file_stem()
             .and_then(|s| s.to_str())
@@ -382,7 +409,7 @@ fn weld_detectability(
             let mut px = ex.over(x, 0);
             let mut py = ex.over(y, 0);
             for p in trip.layout.passages(ch, &trip.defects) {
-                if trip.defects[p.defect].kind != bundle::DefectKind::Weld {
+                if trip.defects[p.defect].kind != defect_kind {
                     continue;
                 }
                 #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
@@ -417,7 +444,7 @@ fn weld_detectability(
                 e[0] += 1;
                 e[1] += usize::from(ratio >= 1.5);
                 e[2] += usize::from(ratio >= 2.0);
-                e[3] += usize::from(kx == Some(detect::Class::Weld));
+                e[3] += usize::from(kx == Some(class));
                 e[4] += usize::from(kx == Some(detect::Class::None));
                 e[5] += usize::from(ky == Some(detect::Class::None));
                 e[6] += usize::from(kx == Some(detect::Class::None) && ratio < 1.5);
@@ -425,8 +452,8 @@ fn weld_detectability(
         }
     }
     eprintln!(
-        "weld passages against the same runs without welds, by km/h: passages, peak ratio >= 1.5, >= 2; \
-         called weld, called none; the bare place called none; called none with ratio < 1.5"
+        "{name} passages against the same runs without {name}s, by km/h: passages, peak ratio >= 1.5, >= 2; \
+         called {name}, called none; the bare place called none; called none with ratio < 1.5"
     );
     for (band, e) in by_band {
         eprintln!("  {band}: {e:?}");
