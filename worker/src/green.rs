@@ -1,9 +1,10 @@
 //! Green's functions by tiers: the process's recent entries in memory (when enabled),
 //! this machine's disk cache, then the store every worker shares (the blob store,
-//! `green/<key>.green`), then a computation, whose result is put in every tier. Keys are `weran::GreenFunctions::cache_key` of the inputs. On the
-//! shared tier one computation per key: whoever misses takes a PostgreSQL advisory lock
-//! on the key and looks again before computing, so workers on many machines starting
-//! the same study pay once, and the others read what it put.
+//! `green/<key>.green`), then a computation, whose result is put in every tier. Keys
+//! are `weran::GreenFunctions::cache_key` of the inputs. On the shared tier one
+//! computation per key: whoever misses takes a PostgreSQL advisory lock on the key and
+//! looks again before computing, so workers on many machines starting the same study
+//! pay once, and the others read what it put.
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};

@@ -355,8 +355,9 @@ enum Kind {
 /// `WITHOUT=weld` or `WITHOUT=joint`: how far each passage of that kind stands out of
 /// the same runs made without the campaign's defects of that kind (`random_welds` and
 /// `welds`, or `random_joints` and `joints`, removed: the roughness, motion and noise
-/// are drawn from streams of their own, so the runs are the same but for them). For
-/// each passage: the peak of the high-passed ABA within the passage radius with the
+/// are drawn from streams of their own; the other kinds' random places, which avoid
+/// this kind's, may move, and a passage where the bare run has a defect within two
+/// passage radii is left out). For each passage: the peak of the high-passed ABA within the passage radius with the
 /// defect over the peak at the same place without it, and what the model calls each
 /// patch, by speed band: whether a miss is physics.
 fn detectability(
@@ -399,6 +400,7 @@ fn detectability(
     let params = ChannelParams::default();
     // By band: passages, ratio >= 1.5, >= 2, and calls (with, without) of weld / none.
     let mut by_band = std::collections::BTreeMap::<String, [usize; 7]>::new();
+    let mut occupied = 0;
     let mut work = Vec::new();
     let mut out = vec![0.0f32; detect::features::N_FEATURES];
     for (trip, bare) in trips.iter().zip(&without) {
@@ -409,7 +411,18 @@ fn detectability(
             let mut px = ex.over(x, 0);
             let mut py = ex.over(y, 0);
             for p in trip.layout.passages(ch, &trip.defects) {
-                if trip.defects[p.defect].kind != defect_kind {
+                let d = &trip.defects[p.defect];
+                if d.kind != defect_kind {
+                    continue;
+                }
+                // The other kinds' random places avoid this kind's, so without it they
+                // may differ: a place where the bare run has a defect of its own is no
+                // bare track.
+                if bare.defects.iter().any(|o| {
+                    o.line == d.line
+                        && (o.chainage_m - d.chainage_m).abs() < 2.0 * params.passage_radius_m
+                }) {
+                    occupied += 1;
                     continue;
                 }
                 #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
@@ -458,6 +471,7 @@ fn detectability(
     for (band, e) in by_band {
         eprintln!("  {band}: {e:?}");
     }
+    eprintln!("  left out: {occupied} passages where the run without {name}s has a defect");
 }
 
 /// `LOWFREQ=1`: the screen's long-wave measure (`Screen::long_wave_stand_out`, step 5
