@@ -87,6 +87,10 @@ pub const BACKGROUND_NEAR_S: f64 = 0.1;
 pub const BACKGROUND_FAR_S: f64 = 1.0;
 /// Most background frames of one patch: `2·(⌊0.9 s / 125 ms⌋ + 1)`.
 const MAX_BACKGROUND: usize = 16;
+const _: () = assert!(
+    MAX_BACKGROUND.is_power_of_two(),
+    "the median's sorting network is Batcher's, of a power of two"
+);
 /// Interpolation kernel: cut-off, half width and Kaiser β.
 const CUTOFF_HZ: f64 = PATCH_RATE_HZ / 2.0;
 const KERNEL_HALF_WIDTH_S: f64 = 1.4e-3;
@@ -227,6 +231,66 @@ fn sinc(x: f64) -> f64 {
     }
 }
 
+/// Each bin's median over the first `n` rows of `levels` (of an even count, the mean
+/// of the middle two; the levels are finite). Every bin at once: the rows go through
+/// Batcher's odd–even merge sorting network of [`MAX_BACKGROUND`] inputs, each
+/// comparator a min and a max of two whole rows (which vectorise), the rows beyond `n`
+/// padded with −∞ and +∞ in equal numbers (one more +∞ when `16 − n` is odd), so that
+/// the `n` levels sit in order from row ⌊(16 − n)/2⌋.
+fn bin_medians(levels: &mut [[f32; N_BINS]; MAX_BACKGROUND], n: usize) -> [f32; N_BINS] {
+    let pad = MAX_BACKGROUND - n;
+    for (i, row) in levels[n..].iter_mut().enumerate() {
+        row.fill(if i < pad / 2 {
+            f32::NEG_INFINITY
+        } else {
+            f32::INFINITY
+        });
+    }
+    for &(a, b) in SORTING_NETWORK.iter() {
+        let (lo, hi) = levels.split_at_mut(b);
+        for (x, y) in lo[a].iter_mut().zip(hi[0].iter_mut()) {
+            let (min, max) = (x.min(*y), x.max(*y));
+            *x = min;
+            *y = max;
+        }
+    }
+    let first = pad / 2;
+    let mut median = [0.0f32; N_BINS];
+    for (k, m) in median.iter_mut().enumerate() {
+        *m = if n % 2 == 1 {
+            levels[first + n / 2][k]
+        } else {
+            0.5 * (levels[first + n / 2 - 1][k] + levels[first + n / 2][k])
+        };
+    }
+    median
+}
+
+/// The comparators (a, b), a < b, of Batcher's odd–even merge sort of
+/// [`MAX_BACKGROUND`] (a power of two) inputs: 63 of them (Knuth, TAOCP 5.3.4).
+static SORTING_NETWORK: std::sync::LazyLock<Vec<(usize, usize)>> = std::sync::LazyLock::new(|| {
+    let n = MAX_BACKGROUND;
+    let mut out = Vec::new();
+    let mut p = 1;
+    while p < n {
+        let mut k = p;
+        while k >= 1 {
+            let mut j = k % p;
+            while j + k < n {
+                for i in 0..k.min(n - j - k) {
+                    if (i + j) / (2 * p) == (i + j + k) / (2 * p) {
+                        out.push((i + j, i + j + k));
+                    }
+                }
+                j += 2 * k;
+            }
+            k /= 2;
+        }
+        p *= 2;
+    }
+    out
+});
+
 impl SignalPatches<'_> {
     /// The patch around `centre_s` (seconds after `x[0]`) into `out`
     /// ([`N_FEATURES`] values): steps 1–7. `x` must hold [`half_span_s`] of signal on
@@ -261,7 +325,8 @@ impl SignalPatches<'_> {
         self.lattice.retain(|(i, _)| {
             *i + MAX_BACKGROUND as u64 >= first && *i <= last + MAX_BACKGROUND as u64
         });
-        let mut levels = [[0.0f32; MAX_BACKGROUND]; N_BINS];
+        // Row `i`: background frame `i`'s level in every bin.
+        let mut levels = [[0.0f32; N_BINS]; MAX_BACKGROUND];
         let mut n = 0;
         for i in before.chain(after).take(MAX_BACKGROUND) {
             let at = match self.lattice.iter().position(|(j, _)| *j == i) {
@@ -272,9 +337,7 @@ impl SignalPatches<'_> {
                     self.lattice.len() - 1
                 }
             };
-            for (k, v) in self.lattice[at].1.iter().enumerate() {
-                levels[k][n] = *v;
-            }
+            levels[n] = self.lattice[at].1;
             n += 1;
         }
         if n == 0 {
@@ -283,16 +346,10 @@ impl SignalPatches<'_> {
                 needed_s: half_span_s(),
             });
         }
-        for (k, bin) in levels.iter_mut().enumerate() {
-            let bin = &mut bin[..n];
-            bin.sort_unstable_by(f32::total_cmp);
-            let median = if n % 2 == 1 {
-                bin[n / 2]
-            } else {
-                0.5 * (bin[n / 2 - 1] + bin[n / 2])
-            };
-            for j in 0..N_FRAMES {
-                out[j * N_BINS + k] -= median;
+        let median = bin_medians(&mut levels, n);
+        for frame in out[..N_FRAMES * N_BINS].chunks_exact_mut(N_BINS) {
+            for (v, m) in frame.iter_mut().zip(&median) {
+                *v -= m;
             }
         }
         Ok(())
@@ -622,4 +679,60 @@ pub fn frame_offset_s(j: usize) -> f64 {
     #[allow(clippy::cast_precision_loss)]
     let hop = HOP as f64;
     steps * hop / PATCH_RATE_HZ
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Truth: the 0–1 principle (a comparator network sorts every input if and only if
+    /// it sorts every input of 0s and 1s), over all 2^16 of them.
+    #[test]
+    fn the_network_sorts_every_input() {
+        assert_eq!(SORTING_NETWORK.len(), 63);
+        for bits in 0u32..1 << MAX_BACKGROUND {
+            let mut v: Vec<u32> = (0..MAX_BACKGROUND).map(|i| (bits >> i) & 1).collect();
+            for &(a, b) in SORTING_NETWORK.iter() {
+                if v[a] > v[b] {
+                    v.swap(a, b);
+                }
+            }
+            assert!(v.windows(2).all(|w| w[0] <= w[1]), "{bits:016b}");
+        }
+    }
+
+    /// Truth: a sort of each bin's values, for every count of rows 1–16, on values
+    /// with ties.
+    #[test]
+    fn the_bin_medians_are_the_sorted_medians() {
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        for n in 1..=MAX_BACKGROUND {
+            for _ in 0..20 {
+                let mut levels = [[0.0f32; N_BINS]; MAX_BACKGROUND];
+                for row in &mut levels[..n] {
+                    for v in row.iter_mut() {
+                        state ^= state << 13;
+                        state ^= state >> 7;
+                        state ^= state << 17;
+                        #[allow(clippy::cast_precision_loss)]
+                        let q = (state % 64) as f32;
+                        *v = q * 0.5 - 40.0;
+                    }
+                }
+                let want: Vec<f32> = (0..N_BINS)
+                    .map(|k| {
+                        let mut b: Vec<f32> = levels[..n].iter().map(|r| r[k]).collect();
+                        b.sort_by(f32::total_cmp);
+                        if n % 2 == 1 {
+                            b[n / 2]
+                        } else {
+                            0.5 * (b[n / 2 - 1] + b[n / 2])
+                        }
+                    })
+                    .collect();
+                let got = bin_medians(&mut levels, n);
+                assert_eq!(got.to_vec(), want, "{n} rows");
+            }
+        }
+    }
 }
