@@ -13,7 +13,10 @@ use bytes::Bytes;
 use serde::{Deserialize, Serialize};
 use signal::{Stft, StftParams};
 
-use super::*;
+use super::{
+    BLOCK_FRAMES, DEFAULT_BAND_HI_HZ, RENDER_VERSION, RecordedChannel, TILE_HEIGHT_PX, TileCaches,
+    bad, etag_of, immutable, not_modified, parse_pos,
+};
 use crate::{ApiError, AppState};
 
 /// Colour maps (perceptually uniform).
