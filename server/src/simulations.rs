@@ -10,7 +10,8 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use chrono::{DateTime, Utc};
 use db::simulations::{
-    self, SERIES_CSV, SERIES_JSON, SPECTRUM_CSV, SPECTRUM_JSON, SimulationRecord,
+    self, RESULTS_COLUMNS, ResultsLayout, SERIES_CSV, SERIES_JSON, SPECTRUM_CSV, SPECTRUM_JSON,
+    SimulationRecord,
 };
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -22,6 +23,8 @@ use crate::tiles::{
     RecordedChannel, TileGeometry, TileQuery, TracePositions, TraceQuery, tile_of, trace_of,
 };
 use crate::{ApiError, AppState, ProblemItem};
+
+mod columns;
 
 /// A simulation as clients see it.
 #[derive(Debug, Serialize, ToSchema)]
@@ -224,12 +227,13 @@ pub(crate) fn wants_csv(format: Option<&str>) -> Result<bool, ApiError> {
     }
 }
 
-/// The results folder of a simulation that is done; 409 while it is not.
-async fn results_of(state: &AppState, raw: &str) -> Result<String, ApiError> {
+/// The results folder of a simulation that is done and their layout; 409 while it is
+/// not.
+async fn results_of(state: &AppState, raw: &str) -> Result<(String, ResultsLayout), ApiError> {
     let id = positive_id(raw, "simulation")?;
     let rec = find(state, id).await?;
-    match rec.results_prefix.clone() {
-        Some(p) => Ok(p),
+    match rec.results.folder() {
+        Some((p, layout)) => Ok((p.to_owned(), layout)),
         None => {
             let v = view(state, rec).await?;
             Err(ApiError::Conflict(format!(
@@ -267,14 +271,22 @@ pub async fn get_series(
     {
         return Err(ApiError::invalid_at("query.max_points", "2 to 10000000"));
     }
-    let prefix = results_of(&state, &raw).await?;
+    if csv && q.max_points.is_some() {
+        return Err(ApiError::invalid_at(
+            "query.max_points",
+            "the CSV is the whole series; decimate the JSON",
+        ));
+    }
+    let (prefix, layout) = results_of(&state, &raw).await?;
+    if layout == ResultsLayout::Columns {
+        let results = results_blob(&state, &prefix).await?;
+        return match (csv, q.max_points) {
+            (true, _) => results.series_csv(),
+            (false, None) => results.series_json(),
+            (false, Some(max)) => results.series_json_decimated(max),
+        };
+    }
     if csv {
-        if q.max_points.is_some() {
-            return Err(ApiError::invalid_at(
-                "query.max_points",
-                "the CSV is the whole series; decimate the JSON",
-            ));
-        }
         let b = state.blobs.get(&format!("{prefix}/{SERIES_CSV}")).await?;
         return Ok(stored("text/csv; charset=utf-8", b));
     }
@@ -297,6 +309,13 @@ pub async fn get_series(
         }
     }
     Ok(Json(Value::Object(series)).into_response())
+}
+
+/// The checked results blob under `prefix` ([`ResultsLayout::Columns`]).
+async fn results_blob(state: &AppState, prefix: &str) -> Result<columns::Results, ApiError> {
+    let key = format!("{prefix}/{RESULTS_COLUMNS}");
+    let bytes = state.blobs.get(&key).await?;
+    columns::Results::check(bytes, key)
 }
 
 /// Indices of at most `max` samples of `y`, in order: `y` cut into runs of
@@ -333,7 +352,10 @@ pub async fn get_spectrum(
 ) -> Result<Response, ApiError> {
     let Query(q) = q.map_err(|e| ApiError::invalid_at("query", e.body_text()))?;
     let csv = wants_csv(q.format.as_deref())?;
-    let prefix = results_of(&state, &raw).await?;
+    let (prefix, layout) = results_of(&state, &raw).await?;
+    if layout == ResultsLayout::Columns {
+        return results_blob(&state, &prefix).await?.spectrum(csv);
+    }
     Ok(if csv {
         let b = state.blobs.get(&format!("{prefix}/{SPECTRUM_CSV}")).await?;
         stored("text/csv; charset=utf-8", b)
@@ -355,7 +377,7 @@ async fn recorded_aba(
 ) -> Result<(RecordedChannel, i64, Value), ApiError> {
     let id = positive_id(raw, "simulation")?;
     let rec = find(state, id).await?;
-    let Some(aba) = rec.aba.recording() else {
+    let (Some(aba), Some(prefix)) = (rec.aba.recording(), rec.results.recording_prefix()) else {
         let st = view(state, rec).await?.state;
         return Err(ApiError::Conflict(if st == "done" {
             format!(
@@ -367,7 +389,7 @@ async fn recorded_aba(
     };
     let channel = RecordedChannel {
         digest: aba.digest,
-        prefix: simulations::recording_prefix(id),
+        prefix,
         ch: 0,
         sample_rate_hz: aba.sample_rate_hz,
         n_samples: aba.n_samples,

@@ -1,18 +1,16 @@
-//! The `simulate` job: one WERAN passage of a scenario submitted through the API. The
-//! results go to the blob store under the simulation's prefix (the CSVs exactly as
-//! `squatwatch simulate` writes them, and the same series and spectrum as JSON
-//! columns), its ABA as a channel of the recording store (samples and envelope
-//! pyramid under `simulations::recording_prefix`, so tiles and traces are drawn as a
-//! trip's), the summary to the database in the completion transaction.
+//! The `simulate` job: one WERAN passage of a scenario submitted through the API. Its
+//! results go to the blob store in one folder, laid out as
+//! [`db::simulations::ResultsLayout::Columns`]: the series and spectrum as one blob of f64 columns
+//! (`weran::stored`; the server writes the CSV and JSON from it), and its ABA as a
+//! channel of the recording store beside it (samples and envelope pyramid, so tiles
+//! and traces are drawn as a trip's). The summary goes to the database in the
+//! completion transaction.
 
 use std::ops::ControlFlow;
 use std::sync::Arc;
 
 use bundle::layout;
-use db::simulations::{
-    self, SERIES_CSV, SERIES_JSON, SIMULATE_KIND, SPECTRUM_CSV, SPECTRUM_JSON, SimulateJob,
-    SimulationRecording,
-};
+use db::simulations::{self, RESULTS_COLUMNS, SIMULATE_KIND, SimulateJob, SimulationRecording};
 use db::{DbError, PgConnection};
 use futures_util::future::BoxFuture;
 use serde_json::{Value, json};
@@ -117,16 +115,14 @@ impl JobHandler for Simulate {
                 .await
                 .map_err(transient)??;
             let prefix = simulations::results_prefix(args.simulation_id);
-            let recording = simulations::recording_prefix(args.simulation_id);
+            // One folder: the recording store's names (`ch0.f32`, `ch0.envN`) are not
+            // the results blob's.
             let mut blobs_out = vec![
-                (format!("{prefix}/{SERIES_CSV}"), outputs.series_csv),
-                (format!("{prefix}/{SERIES_JSON}"), outputs.series_json),
-                (format!("{prefix}/{SPECTRUM_CSV}"), outputs.spectrum_csv),
-                (format!("{prefix}/{SPECTRUM_JSON}"), outputs.spectrum_json),
-                (layout::sample_key(&recording, 0), outputs.aba.samples),
+                (format!("{prefix}/{RESULTS_COLUMNS}"), outputs.results),
+                (layout::sample_key(&prefix, 0), outputs.aba.samples),
             ];
             for (level, b) in (1u32..).zip(outputs.aba.envelope) {
-                blobs_out.push((layout::envelope_key(&recording, 0, level), b));
+                blobs_out.push((layout::envelope_key(&prefix, 0, level), b));
             }
             for (key, bytes) in blobs_out {
                 blobs.put(&key, bytes.into()).await.map_err(transient)?;
@@ -141,33 +137,11 @@ impl JobHandler for Simulate {
     }
 }
 
-/// The series as JSON columns, SI, the unit in every name (serialised from the
-/// solver's own vectors, without a `Value` per sample).
-#[derive(serde::Serialize)]
-struct SeriesColumns<'a> {
-    sample_rate_hz: f64,
-    t_s: &'a [f64],
-    x_m: &'a [f64],
-    contact_force_n: &'a [f64],
-    wheel_displacement_m: &'a [f64],
-    rail_displacement_m: &'a [f64],
-    aba_m_per_s2: &'a [f64],
-}
-
-/// The ABA spectrum as JSON columns.
-#[derive(serde::Serialize)]
-struct SpectrumColumns<'a> {
-    frequency_hz: &'a [f64],
-    psd_m2_per_s4_per_hz: &'a [f64],
-}
-
 /// What a simulation stores.
 struct Outputs {
     summary: Value,
-    series_csv: Vec<u8>,
-    series_json: Vec<u8>,
-    spectrum_csv: Vec<u8>,
-    spectrum_json: Vec<u8>,
+    /// `weran::stored::encode`.
+    results: Vec<u8>,
     aba: AbaChannel,
 }
 
@@ -205,35 +179,11 @@ impl AbaChannel {
 
 impl Outputs {
     fn of(sim: &weran::Simulation) -> Result<Self, String> {
-        let mut series_csv = Vec::new();
-        sim.write_series_csv(&mut series_csv)
-            .map_err(|e| e.to_string())?;
-        let mut spectrum_csv = Vec::new();
-        sim.write_spectrum_csv(&mut spectrum_csv)
-            .map_err(|e| e.to_string())?;
         let r = &sim.recorded;
-        let series = SeriesColumns {
-            sample_rate_hz: r.sample_rate_hz,
-            t_s: &r.t_s,
-            x_m: &r.x_m,
-            contact_force_n: &r.force_n,
-            wheel_displacement_m: &r.wheel_displacement_m,
-            rail_displacement_m: &r.rail_displacement_m,
-            aba_m_per_s2: &r.aba_m_per_s2,
-        };
-        let s = &sim.spectrum;
-        let frequency_hz: Vec<f64> = (0..s.values.len()).map(|k| s.bin_hz(k)).collect();
-        let spectrum = SpectrumColumns {
-            frequency_hz: &frequency_hz,
-            psd_m2_per_s4_per_hz: &s.values,
-        };
         Ok(Outputs {
             aba: AbaChannel::of(r.sample_rate_hz, &r.aba_m_per_s2)?,
             summary: serde_json::to_value(sim.summary()).map_err(|e| e.to_string())?,
-            series_json: serde_json::to_vec(&series).map_err(|e| e.to_string())?,
-            spectrum_json: serde_json::to_vec(&spectrum).map_err(|e| e.to_string())?,
-            series_csv,
-            spectrum_csv,
+            results: weran::stored::encode(sim),
         })
     }
 }

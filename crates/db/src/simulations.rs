@@ -34,8 +34,9 @@ pub struct SimulationRecord {
     pub finished_at: Option<DateTime<Utc>>,
     /// `weran::Summary` once done.
     pub summary: Option<Value>,
-    /// The blob folder of its results once done.
-    pub results_prefix: Option<String>,
+    /// Where its results are once done.
+    #[sqlx(flatten)]
+    pub results: ResultsAt,
     /// Its ABA in the recording-store layout, once done (`None` for simulations
     /// completed before it was stored).
     #[sqlx(flatten)]
@@ -52,7 +53,8 @@ pub struct AbaColumns {
 }
 
 /// A simulation's ABA stored as one recording-store channel (channel 0 under
-/// [`recording_prefix`]): its samples and envelope pyramid, no spectrogram pyramid.
+/// [`ResultsAt::recording_prefix`]): its samples and envelope pyramid, no spectrogram
+/// pyramid.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SimulationRecording {
     /// SHA-256 of the sample blob, hex: the recording's content identity.
@@ -74,22 +76,54 @@ impl AbaColumns {
     }
 }
 
-/// The blobs of a simulation's results, under its [`results_prefix`]: the CSVs exactly
-/// as `squatwatch simulate` writes them, and the same series and spectrum as JSON
-/// columns.
+/// How a done simulation's results are laid out under its results prefix.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::Type)]
+#[sqlx(type_name = "results_layout", rename_all = "lowercase")]
+pub enum ResultsLayout {
+    /// [`RESULTS_COLUMNS`] (`weran::stored`: the series and spectrum as f64 columns,
+    /// rendered as CSV or JSON when asked), and the ABA recording beside it.
+    Columns,
+    /// Simulations done before [`ResultsLayout::Columns`]: [`SERIES_CSV`],
+    /// [`SERIES_JSON`], [`SPECTRUM_CSV`] and [`SPECTRUM_JSON`], and the ABA recording in
+    /// `recording/`.
+    Text,
+}
+
+/// The results blob of [`ResultsLayout::Columns`].
+pub const RESULTS_COLUMNS: &str = "results.f64";
+/// The result files of [`ResultsLayout::Text`]: the CSVs as `squatwatch simulate`
+/// writes them, and the same series and spectrum as JSON columns.
 pub const SERIES_CSV: &str = "series.csv";
 pub const SERIES_JSON: &str = "series.json";
 pub const SPECTRUM_CSV: &str = "spectrum.csv";
 pub const SPECTRUM_JSON: &str = "spectrum.json";
 
+/// Where a simulation's results are: NULL together until it is done.
+#[derive(Debug, Clone, Default, sqlx::FromRow)]
+pub struct ResultsAt {
+    results_prefix: Option<String>,
+    results_layout: Option<ResultsLayout>,
+}
+
+impl ResultsAt {
+    /// The blob folder of its results and their layout, once done.
+    pub fn folder(&self) -> Option<(&str, ResultsLayout)> {
+        Some((self.results_prefix.as_deref()?, self.results_layout?))
+    }
+
+    /// The recording-store prefix of its ABA (channel 0), once done.
+    pub fn recording_prefix(&self) -> Option<String> {
+        let (folder, layout) = self.folder()?;
+        Some(match layout {
+            ResultsLayout::Columns => folder.to_owned(),
+            ResultsLayout::Text => format!("{folder}/recording"),
+        })
+    }
+}
+
 /// The blob folder of simulation `id`'s results.
 pub fn results_prefix(id: i64) -> String {
     format!("simulations/{id}")
-}
-
-/// The recording-store prefix of simulation `id`'s ABA (channel 0).
-pub fn recording_prefix(id: i64) -> String {
-    format!("{}/recording", results_prefix(id))
 }
 
 /// Stores a simulation and queues its job, in the caller's transaction; its id and
@@ -121,7 +155,7 @@ pub async fn create(
 pub async fn get(db: impl PgExecutor<'_>, id: i64) -> Result<Option<SimulationRecord>, DbError> {
     Ok(sqlx::query_as::<_, SimulationRecord>(
         "SELECT id, scenario, job_id, owner_token_id, created_at, finished_at, summary, \
-                results_prefix, aba_digest, aba_sample_rate_hz, aba_samples, \
+                results_prefix, results_layout, aba_digest, aba_sample_rate_hz, aba_samples, \
                 aba_envelope_levels FROM simulation WHERE id = $1",
     )
     .bind(id)
@@ -139,8 +173,9 @@ pub async fn green_origin_counts(db: impl PgExecutor<'_>) -> Result<Vec<(String,
     .await?)
 }
 
-/// Records a simulation's results, in its job's completion transaction (a re-run
-/// after a crash writes the same, once).
+/// Records a simulation's results, laid out as [`ResultsLayout::Columns`] under
+/// `prefix`, in its job's completion transaction (a re-run after a crash writes the
+/// same, once).
 pub async fn complete(
     tx: &mut PgConnection,
     id: i64,
@@ -152,8 +187,8 @@ pub async fn complete(
     let n = i64::try_from(aba.n_samples)
         .map_err(|_| DbError::Invalid(format!("simulation {id}: too many ABA samples")))?;
     sqlx::query(
-        "UPDATE simulation SET summary = $2, results_prefix = $3, finished_at = now(), \
-                green_origin = $4, aba_digest = $5, aba_sample_rate_hz = $6, \
+        "UPDATE simulation SET summary = $2, results_prefix = $3, results_layout = $9, \
+                finished_at = now(), green_origin = $4, aba_digest = $5, aba_sample_rate_hz = $6, \
                 aba_samples = $7, aba_envelope_levels = $8 WHERE id = $1",
     )
     .bind(id)
@@ -164,6 +199,7 @@ pub async fn complete(
     .bind(aba.sample_rate_hz)
     .bind(n)
     .bind(i32::try_from(aba.envelope_levels).unwrap_or(i32::MAX))
+    .bind(ResultsLayout::Columns)
     .execute(&mut *tx)
     .await?;
     Ok(())

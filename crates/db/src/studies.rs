@@ -213,6 +213,8 @@ pub struct TrainingCase {
     pub done: bool,
     #[sqlx(flatten)]
     pub aba: crate::simulations::AbaColumns,
+    #[sqlx(flatten)]
+    pub results: crate::simulations::ResultsAt,
 }
 
 /// Every case of a study with its scenario and recording, in order.
@@ -222,7 +224,8 @@ pub async fn training_cases(
 ) -> Result<Vec<TrainingCase>, DbError> {
     Ok(sqlx::query_as::<_, TrainingCase>(
         "SELECT id AS simulation_id, case_index, scenario, summary IS NOT NULL AS done, \
-                aba_digest, aba_sample_rate_hz, aba_samples, aba_envelope_levels \
+                aba_digest, aba_sample_rate_hz, aba_samples, aba_envelope_levels, \
+                results_prefix, results_layout \
            FROM simulation WHERE study_id = $1 ORDER BY case_index",
     )
     .bind(study_id)

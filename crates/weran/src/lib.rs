@@ -54,6 +54,7 @@ pub mod green;
 pub mod grid;
 pub mod scenario;
 pub mod sim;
+pub mod stored;
 pub mod study;
 pub mod surface;
 pub mod track;

@@ -533,28 +533,18 @@ impl Simulation {
     pub fn write_series_csv(&self, mut w: impl Write) -> Result<(), WeranError> {
         let io = |e: std::io::Error| WeranError::Io(e.to_string());
         let r = &self.recorded;
-        writeln!(
-            w,
-            "t_s,x_m,contact_force_kn,wheel_displacement_um,rail_displacement_um,aba_m_per_s2"
-        )
-        .map_err(io)?;
-        // As "{:.7},{:.6},{:.6},{:.4},{:.4},{:.5}" writes them.
+        w.write_all(crate::stored::SERIES_CSV_HEADER.as_bytes())
+            .map_err(io)?;
         for i in 0..r.t_s.len() {
-            let row = [
-                (r.t_s[i], 7),
-                (r.x_m[i], 6),
-                (r.force_n[i] * 1e-3, 6),
-                (r.wheel_displacement_m[i] * 1e6, 4),
-                (r.rail_displacement_m[i] * 1e6, 4),
-                (r.aba_m_per_s2[i], 5),
+            let si = [
+                r.t_s[i],
+                r.x_m[i],
+                r.force_n[i],
+                r.wheel_displacement_m[i],
+                r.rail_displacement_m[i],
+                r.aba_m_per_s2[i],
             ];
-            for (k, (v, decimals)) in row.into_iter().enumerate() {
-                if k > 0 {
-                    w.write_all(b",").map_err(io)?;
-                }
-                crate::fixed::write_fixed(&mut w, v, decimals).map_err(io)?;
-            }
-            w.write_all(b"\n").map_err(io)?;
+            crate::stored::write_series_csv_row(&mut w, si).map_err(io)?;
         }
         Ok(())
     }
@@ -562,9 +552,11 @@ impl Simulation {
     /// Writes the ABA spectrum as CSV: `frequency_hz,psd_m2_per_s4_per_hz`.
     pub fn write_spectrum_csv(&self, mut w: impl Write) -> Result<(), WeranError> {
         let io = |e: std::io::Error| WeranError::Io(e.to_string());
-        writeln!(w, "frequency_hz,psd_m2_per_s4_per_hz").map_err(io)?;
-        for (k, v) in self.spectrum.values.iter().enumerate() {
-            writeln!(w, "{},{:.6e}", self.spectrum.bin_hz(k), v).map_err(io)?;
+        w.write_all(crate::stored::SPECTRUM_CSV_HEADER.as_bytes())
+            .map_err(io)?;
+        for (k, &v) in self.spectrum.values.iter().enumerate() {
+            crate::stored::write_spectrum_csv_row(&mut w, self.spectrum.bin_hz(k), v)
+                .map_err(io)?;
         }
         Ok(())
     }

@@ -104,21 +104,38 @@ async fn a_scenario_runs_on_a_worker_and_its_results_are_the_solvers() {
     let (_, ct, b) = fetch(&app, links["series"].as_str().expect("link")).await;
     assert!(ct.starts_with("application/json"));
     let series: Value = serde_json::from_slice(&b).expect("json");
-    let aba: Vec<f64> = series["aba_m_per_s2"]
-        .as_array()
-        .expect("aba")
-        .iter()
-        .filter_map(Value::as_f64)
+    let column = |v: &Value, name: &str| -> Vec<f64> {
+        v[name]
+            .as_array()
+            .unwrap_or_else(|| panic!("{name}"))
+            .iter()
+            .map(|x| x.as_f64().unwrap_or(f64::NAN))
+            .collect()
+    };
+    let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    // Exactly: a JSON number is the shortest text that reads back as the same f64.
+    let r = &sim.recorded;
+    for (name, truth) in [
+        ("t_s", &r.t_s),
+        ("x_m", &r.x_m),
+        ("contact_force_n", &r.force_n),
+        ("wheel_displacement_m", &r.wheel_displacement_m),
+        ("rail_displacement_m", &r.rail_displacement_m),
+        ("aba_m_per_s2", &r.aba_m_per_s2),
+    ] {
+        assert!(
+            bits(&column(&series, name)) == bits(truth),
+            "{name} is not the solver's"
+        );
+    }
+    let aba = column(&series, "aba_m_per_s2");
+    let (_, _, b) = fetch(&app, links["spectrum"].as_str().expect("link")).await;
+    let spectrum: Value = serde_json::from_slice(&b).expect("json");
+    let frequency: Vec<f64> = (0..sim.spectrum.values.len())
+        .map(|k| sim.spectrum.bin_hz(k))
         .collect();
-    assert_eq!(aba.len(), sim.recorded.aba_m_per_s2.len());
-    let off = aba
-        .iter()
-        .zip(&sim.recorded.aba_m_per_s2)
-        .position(|(a, b)| !close(*a, *b));
-    assert!(
-        off.is_none(),
-        "ABA differs from the solver's at sample {off:?}"
-    );
+    assert!(bits(&column(&spectrum, "frequency_hz")) == bits(&frequency));
+    assert!(bits(&column(&spectrum, "psd_m2_per_s4_per_hz")) == bits(&sim.spectrum.values));
     assert_eq!(series["sample_rate_hz"], sim.recorded.sample_rate_hz);
     let peak = aba.iter().fold(0.0f64, |m, v| m.max(v.abs()));
     // Decimated: at most 100 samples in every column, time ascending, the peak kept.
@@ -272,6 +289,83 @@ async fn a_simulations_aba_is_drawn_as_a_trip_channel_is() {
     let r = app.get(&tile, Some(&etag)).await;
     assert_eq!(r.status(), StatusCode::NOT_MODIFIED);
     assert!(frames >= 16, "{frames} frames: the loudest one tells");
+    app.stop().await;
+}
+
+/// A simulation done before the columns layout (its series and spectrum stored as CSV
+/// and JSON files, its recording in `recording/`) is served from those files. Truth:
+/// what the same simulation served in the columns layout (which the first test holds to
+/// the solver), asked again of a fresh server once its folder is laid out as text and
+/// its results blob is gone.
+#[tokio::test]
+async fn a_simulation_stored_as_text_is_served_from_its_files() {
+    let mut app = App::new().await;
+    let scenario: Value = serde_json::from_str(SCENARIO).expect("scenario");
+    let (s, v) = app.post_json("/api/v1/simulations", &scenario).await;
+    assert_eq!(s, StatusCode::ACCEPTED, "{v}");
+    let id = v["id"].as_i64().expect("id");
+    let done = wait_for(&app, id, "done").await;
+    let duration = done["recording"]["duration_s"].as_f64().expect("duration");
+    let base = format!("/api/v1/simulations/{id}");
+    let uris = [
+        format!("{base}/series?format=csv"),
+        format!("{base}/series"),
+        format!("{base}/spectrum?format=csv"),
+        format!("{base}/spectrum"),
+        format!("{base}/series?max_points=100"),
+        format!("{base}/trace?t0_s=0&t1_s={duration}&px=20000"),
+        format!("{base}/trace?t0_s=0&t1_s={duration}&px=8"),
+    ];
+    let mut before = Vec::new();
+    for u in &uris {
+        let (s, _, b) = fetch(&app, u).await;
+        assert_eq!(s, StatusCode::OK, "{u}");
+        before.push(b);
+    }
+
+    let folder = app.dir.path().join(format!("simulations/{id}"));
+    for (name, body) in [
+        ("series.csv", &before[0]),
+        ("series.json", &before[1]),
+        ("spectrum.csv", &before[2]),
+        ("spectrum.json", &before[3]),
+    ] {
+        std::fs::write(folder.join(name), body).expect("write");
+    }
+    std::fs::create_dir(folder.join("recording")).expect("mkdir");
+    for e in std::fs::read_dir(&folder).expect("folder") {
+        let path = e.expect("entry").path();
+        let name = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("")
+            .to_owned();
+        if name.starts_with("ch0.") {
+            std::fs::rename(&path, folder.join("recording").join(&name)).expect("move");
+        }
+    }
+    std::fs::remove_file(folder.join(db::simulations::RESULTS_COLUMNS)).expect("rm");
+    sqlx::query("UPDATE simulation SET results_layout = 'text' WHERE id = $1")
+        .bind(id)
+        .execute(&app.db.pool)
+        .await
+        .expect("layout");
+    // A fresh server: nothing it read before is cached.
+    app.router = server::router(server::AppState::new(
+        app.db.pool.clone(),
+        crate::support::blob_store(&app.dir),
+    ));
+    for (u, want) in uris.iter().zip(&before) {
+        let (s, _, b) = fetch(&app, u).await;
+        assert_eq!(s, StatusCode::OK, "{u}");
+        if u.contains("csv") {
+            assert!(&b == want, "{u} differs");
+        } else {
+            let got: Value = serde_json::from_slice(&b).expect("json");
+            let want: Value = serde_json::from_slice(want).expect("json");
+            assert_eq!(got, want, "{u} differs");
+        }
+    }
     app.stop().await;
 }
 

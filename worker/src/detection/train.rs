@@ -371,7 +371,8 @@ async fn add_study(
         if !case.done {
             continue;
         }
-        let Some(rec) = case.aba.recording() else {
+        let (Some(rec), Some(prefix)) = (case.aba.recording(), case.results.recording_prefix())
+        else {
             return Err(JobFailure::Permanent(format!(
                 "{field}: case {} has no stored ABA",
                 case.case_index
@@ -380,8 +381,7 @@ async fn add_study(
         let scenario: weran::Scenario = serde_json::from_value(case.scenario).map_err(|e| {
             JobFailure::Permanent(format!("{field}: case {}: scenario: {e}", case.case_index))
         })?;
-        let key =
-            bundle::layout::sample_key(&db::simulations::recording_prefix(case.simulation_id), 0);
+        let key = bundle::layout::sample_key(&prefix, 0);
         let bytes = blobs.get(&key).await.map_err(|e| retry(KIND)(&e))?;
         let aba = bundle::store::read_samples(&bytes, 0, rec.n_samples)
             .map_err(|e| JobFailure::Permanent(format!("{KIND}: recording store {key}: {e}")))?;
