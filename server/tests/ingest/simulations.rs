@@ -209,6 +209,23 @@ async fn a_simulations_aba_is_drawn_as_a_trip_channel_is() {
         .collect();
     let fs = sim.recorded.sample_rate_hz;
     let n = want.len();
+    // More rows than one streamed chunk (4096): the series is whole and exact across
+    // the chunks' seams.
+    assert!(n > 4096, "{n} samples");
+    let mut csv = Vec::new();
+    sim.write_series_csv(&mut csv).expect("csv");
+    let (_, _, b) = fetch(&app, done["links"]["series_csv"].as_str().expect("link")).await;
+    assert!(b == csv, "the series CSV is the solver's");
+    let (_, _, b) = fetch(&app, done["links"]["series"].as_str().expect("link")).await;
+    let series: Value = serde_json::from_slice(&b).expect("json");
+    let x: Vec<u64> = series["x_m"]
+        .as_array()
+        .expect("x")
+        .iter()
+        .map(|v| v.as_f64().unwrap_or(f64::NAN).to_bits())
+        .collect();
+    let truth: Vec<u64> = sim.recorded.x_m.iter().map(|v| v.to_bits()).collect();
+    assert!(x == truth, "x_m is the solver's");
     let rec = &done["recording"];
     assert_eq!(rec["n_samples"].as_u64(), Some(n as u64), "{rec}");
     assert_eq!(rec["sample_rate_hz"].as_f64(), Some(fs));
