@@ -232,6 +232,14 @@ async fn a_batch_of_fifty_releases_its_reduce_job_exactly_once_despite_retries()
         .await
         .expect("batch");
     tx.commit().await.expect("commit");
+    // The members are inserted in one statement: each id is its own member's.
+    for (id, m) in ids.member_ids.iter().zip(&members) {
+        let job = queue::get(&t.pool, *id)
+            .await
+            .expect("get")
+            .expect("member");
+        assert_eq!(job.args, m.args, "job {id}");
+    }
     let r = queue::get(&t.pool, ids.reduce_job_id)
         .await
         .expect("get")

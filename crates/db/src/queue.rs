@@ -170,18 +170,17 @@ fn interval(d: Duration) -> sqlx::postgres::types::PgInterval {
 /// rolled-back transaction never becomes visible). With a unique key that an
 /// unfinished job already holds, returns that job's id instead of inserting.
 pub async fn enqueue(conn: &mut PgConnection, job: &NewJob) -> Result<i64, DbError> {
-    insert_job(conn, job, "available", None).await
+    insert_job(conn, job, "available").await
 }
 
 async fn insert_job(
     conn: &mut PgConnection,
     job: &NewJob,
     state: &'static str,
-    batch_id: Option<i64>,
 ) -> Result<i64, DbError> {
     let inserted: Option<(i64,)> = sqlx::query_as(
-        "INSERT INTO job (kind, queue, state, priority, args, max_attempts, scheduled_at, unique_key, batch_id)
-         VALUES ($1, $2, $3::job_state, $4, $5, $6, coalesce($7, now()), $8, $9)
+        "INSERT INTO job (kind, queue, state, priority, args, max_attempts, scheduled_at, unique_key)
+         VALUES ($1, $2, $3::job_state, $4, $5, $6, coalesce($7, now()), $8)
          ON CONFLICT (unique_key) WHERE unique_key IS NOT NULL AND state IN ('available', 'running', 'blocked')
          DO NOTHING
          RETURNING id",
@@ -194,7 +193,6 @@ async fn insert_job(
     .bind(job.max_attempts)
     .bind(job.scheduled_at)
     .bind(&job.unique_key)
-    .bind(batch_id)
     .fetch_optional(&mut *conn)
     .await?;
     if let Some((id,)) = inserted {
@@ -217,38 +215,54 @@ pub async fn enqueue_unique_many(
     conn: &mut PgConnection,
     jobs: &[NewJob],
 ) -> Result<Vec<i64>, DbError> {
-    let mut keys = Vec::with_capacity(jobs.len());
-    for (i, j) in jobs.iter().enumerate() {
-        keys.push(j.unique_key.clone().ok_or_else(|| {
-            DbError::Invalid(format!("enqueue_unique_many: job {i} has no unique key"))
-        })?);
+    if let Some(i) = jobs.iter().position(|j| j.unique_key.is_none()) {
+        return Err(DbError::Invalid(format!(
+            "enqueue_unique_many: job {i} has no unique key"
+        )));
     }
+    insert_available(conn, jobs, None).await
+}
+
+/// Inserts `jobs` as available, members of `batch_id` if given, in one statement: the
+/// ids in `jobs`' order. A job whose unique key is already queued (or running, or
+/// blocked) is not inserted and gives that job's id.
+async fn insert_available(
+    conn: &mut PgConnection,
+    jobs: &[NewJob],
+    batch_id: Option<i64>,
+) -> Result<Vec<i64>, DbError> {
     let column = |f: fn(&NewJob) -> String| jobs.iter().map(f).collect::<Vec<String>>();
     let (kinds, queues) = (column(|j| j.kind.clone()), column(|j| j.queue.clone()));
     let priorities: Vec<i16> = jobs.iter().map(|j| j.priority).collect();
     let args: Vec<&Value> = jobs.iter().map(|j| &j.args).collect();
     let attempts: Vec<i32> = jobs.iter().map(|j| j.max_attempts).collect();
     let scheduled: Vec<Option<DateTime<Utc>>> = jobs.iter().map(|j| j.scheduled_at).collect();
-    // The insert's own rows are not in the statement's snapshot of `job`: a key is
-    // either inserted now (`ins`) or was queued before (`job`), never both.
+    let keys: Vec<Option<String>> = jobs.iter().map(|j| j.unique_key.clone()).collect();
+    // Each row draws its id before the insert, so an inserted row is found by it (a
+    // keyless job has nothing else to be found by). The insert's own rows are not in
+    // the statement's snapshot of `job`: a key is either inserted now (`ins`) or was
+    // queued before (`old`), never both.
     let ids: Vec<(Option<i64>,)> = sqlx::query_as(
-        "WITH input AS (
-             SELECT * FROM unnest($1::text[], $2::text[], $3::smallint[], $4::jsonb[],
-                                  $5::int[], $6::timestamptz[], $7::text[])
-                      WITH ORDINALITY
-                      AS i(kind, queue, priority, args, max_attempts, scheduled_at, unique_key, ord)
+        "WITH input AS MATERIALIZED (
+             SELECT i.*, nextval(pg_get_serial_sequence('job', 'id')) AS new_id
+               FROM unnest($1::text[], $2::text[], $3::smallint[], $4::jsonb[],
+                           $5::int[], $6::timestamptz[], $7::text[])
+                    WITH ORDINALITY
+                    AS i(kind, queue, priority, args, max_attempts, scheduled_at, unique_key, ord)
          ), ins AS (
-             INSERT INTO job (kind, queue, state, priority, args, max_attempts, scheduled_at, unique_key)
-             SELECT kind, queue, 'available', priority, args, max_attempts,
-                    coalesce(scheduled_at, now()), unique_key
+             INSERT INTO job (id, kind, queue, state, priority, args, max_attempts,
+                              scheduled_at, unique_key, batch_id)
+             OVERRIDING SYSTEM VALUE
+             SELECT new_id, kind, queue, 'available', priority, args, max_attempts,
+                    coalesce(scheduled_at, now()), unique_key, $8
                FROM input ORDER BY ord
              ON CONFLICT (unique_key) WHERE unique_key IS NOT NULL AND state IN ('available', 'running', 'blocked')
              DO NOTHING
-             RETURNING id, unique_key
+             RETURNING id
          )
          SELECT coalesce(ins.id, old.id)
            FROM input
-           LEFT JOIN ins ON ins.unique_key = input.unique_key
+           LEFT JOIN ins ON ins.id = input.new_id
            LEFT JOIN job old ON old.unique_key = input.unique_key
                             AND old.state IN ('available', 'running', 'blocked')
           ORDER BY input.ord",
@@ -260,6 +274,7 @@ pub async fn enqueue_unique_many(
     .bind(&attempts)
     .bind(&scheduled)
     .bind(&keys)
+    .bind(batch_id)
     .fetch_all(&mut *conn)
     .await?;
     // A key another transaction queued and committed while this insert waited on it is
@@ -267,7 +282,7 @@ pub async fn enqueue_unique_many(
     let missing: Vec<&String> = ids
         .iter()
         .zip(&keys)
-        .filter_map(|((id,), key)| id.is_none().then_some(key))
+        .filter_map(|((id,), key)| if id.is_none() { key.as_ref() } else { None })
         .collect();
     let mut late = std::collections::HashMap::new();
     if !missing.is_empty() {
@@ -283,9 +298,10 @@ pub async fn enqueue_unique_many(
     ids.into_iter()
         .zip(&keys)
         .map(|((id,), key)| {
-            id.or_else(|| late.get(key).copied()).ok_or_else(|| {
-                DbError::Invalid(format!("job {key:?} was neither queued nor found"))
-            })
+            id.or_else(|| key.as_ref().and_then(|k| late.get(k).copied()))
+                .ok_or_else(|| {
+                    DbError::Invalid(format!("job {key:?} was neither queued nor found"))
+                })
         })
         .collect()
 }
@@ -329,7 +345,7 @@ pub async fn enqueue_batch(
     }
     let total = i32::try_from(members.len())
         .map_err(|_| DbError::Invalid("a batch has at most 2^31 members".into()))?;
-    let reduce_job_id = insert_job(conn, reduce, "blocked", None).await?;
+    let reduce_job_id = insert_job(conn, reduce, "blocked").await?;
     let (batch_id,): (i64,) = sqlx::query_as(
         "INSERT INTO job_batch (reduce_job_id, total, remaining) VALUES ($1, $2, $2) RETURNING id",
     )
@@ -344,10 +360,8 @@ pub async fn enqueue_batch(
     .bind(batch_id)
     .execute(&mut *conn)
     .await?;
-    let mut member_ids = Vec::with_capacity(members.len());
-    for m in members {
-        member_ids.push(insert_job(conn, m, "available", Some(batch_id)).await?);
-    }
+    // One statement for every member: a thousand-case study is one round trip.
+    let member_ids = insert_available(conn, members, Some(batch_id)).await?;
     Ok(BatchIds {
         batch_id,
         reduce_job_id,
