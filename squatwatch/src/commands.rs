@@ -58,12 +58,16 @@ pub async fn resolve_database(
     Ok((url, pg.started_here.then_some(pg)))
 }
 
+/// The server's pool: a few connections kept open for the requests of a quiet spell,
+/// more opened under load.
+pub const SERVER_POOL: db::PoolSize = db::PoolSize { max: 20, min: 4 };
+
 pub async fn open_stores(
     url: &str,
     store: &StoreArgs,
-    max_connections: u32,
+    size: db::PoolSize,
 ) -> anyhow::Result<(db::PgPool, blob::BlobStore)> {
-    let pool = db::connect(url, max_connections)
+    let pool = db::connect_sized(url, size)
         .await
         .context("cannot open the database")?;
     let blobs =
@@ -113,7 +117,7 @@ async fn serve(a: ServeArgs) -> anyhow::Result<()> {
     let limits = a.upload_limits()?;
     let access = a.access.policy()?;
     let (url, pg) = resolve_database(&a.store).await?;
-    let (pool, blobs) = open_stores(&url, &a.store, 20).await?;
+    let (pool, blobs) = open_stores(&url, &a.store, SERVER_POOL).await?;
     let listener = tokio::net::TcpListener::bind(&a.bind)
         .await
         .with_context(|| format!("cannot listen on {}", a.bind))?;
@@ -131,10 +135,16 @@ const GREEN_MEMORY_BYTES: usize = 64 << 20;
 async fn work(a: WorkArgs) -> anyhow::Result<()> {
     let config = a.work.to_config()?;
     let (url, pg) = resolve_database(&a.store).await?;
+    // Every connection kept open: a job slot can hold two at once (its queries, and
+    // the advisory lock of a Green's function it waits for), beside the claims'.
     let conns = u32::try_from(config.concurrency)
         .unwrap_or(64)
         .saturating_add(4);
-    let (pool, blobs) = open_stores(&url, &a.store, conns).await?;
+    let size = db::PoolSize {
+        max: conns,
+        min: conns,
+    };
+    let (pool, blobs) = open_stores(&url, &a.store, size).await?;
     let green = a
         .green_cache
         .clone()

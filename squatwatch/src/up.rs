@@ -29,7 +29,7 @@ use tokio::sync::watch;
 
 use db::tokens::Role;
 
-use crate::commands::{open_stores, resolve_database, shutdown_signal};
+use crate::commands::{SERVER_POOL, open_stores, resolve_database, shutdown_signal};
 use crate::config::UpArgs;
 
 pub async fn up(a: UpArgs) -> anyhow::Result<()> {
@@ -37,7 +37,7 @@ pub async fn up(a: UpArgs) -> anyhow::Result<()> {
     a.work.to_config()?;
     let access = a.access.policy()?;
     let (url, pg) = resolve_database(&a.store).await?;
-    let (pool, blobs) = open_stores(&url, &a.store, 20).await?;
+    let (pool, blobs) = open_stores(&url, &a.store, SERVER_POOL).await?;
     let listener = tokio::net::TcpListener::bind(&a.bind)
         .await
         .with_context(|| format!("cannot listen on {}", a.bind))?;

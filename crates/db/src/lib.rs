@@ -108,13 +108,36 @@ pub fn storable_json(v: &serde_json::Value) -> std::borrow::Cow<'_, serde_json::
     }
 }
 
+/// How many connections a pool may open, and how many it keeps open even when idle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PoolSize {
+    pub max: u32,
+    /// Opened at start and kept: a worker keeps one per job slot, so the first jobs
+    /// after a quiet spell do not each wait for a new backend (a few ms of PostgreSQL
+    /// start-up and catalogue reads each).
+    pub min: u32,
+}
+
+impl PoolSize {
+    /// Up to `max`, opened as needed.
+    pub fn up_to(max: u32) -> Self {
+        Self { max, min: 0 }
+    }
+}
+
 /// Opens a pool on `url` (without applying migrations).
 pub async fn open(url: &str, max_connections: u32) -> Result<PgPool, DbError> {
+    open_sized(url, PoolSize::up_to(max_connections)).await
+}
+
+/// Opens a pool of `size` on `url` (without applying migrations).
+pub async fn open_sized(url: &str, size: PoolSize) -> Result<PgPool, DbError> {
     let options: PgConnectOptions = url
         .parse()
         .map_err(|e: sqlx::Error| DbError::BadUrl(e.to_string()))?;
     let pool = PgPoolOptions::new()
-        .max_connections(max_connections)
+        .max_connections(size.max)
+        .min_connections(size.min.min(size.max))
         .acquire_timeout(Duration::from_secs(10))
         .connect_with(options)
         .await?;
@@ -123,7 +146,12 @@ pub async fn open(url: &str, max_connections: u32) -> Result<PgPool, DbError> {
 
 /// Opens a pool on `url` and applies pending migrations.
 pub async fn connect(url: &str, max_connections: u32) -> Result<PgPool, DbError> {
-    let pool = open(url, max_connections).await?;
+    connect_sized(url, PoolSize::up_to(max_connections)).await
+}
+
+/// Opens a pool of `size` on `url` and applies pending migrations.
+pub async fn connect_sized(url: &str, size: PoolSize) -> Result<PgPool, DbError> {
+    let pool = open_sized(url, size).await?;
     MIGRATOR.run(&pool).await?;
     Ok(pool)
 }
