@@ -1,14 +1,15 @@
 #!/usr/bin/env python3
 """Submits a study and probes the API while it runs (bench/study/run).
-Usage: probe.py BASE_URL TOKEN STUDY.json
+Usage: probe.py BASE_URL TOKEN STUDY.json [POLL_S]
 Prints: the wall time from submission to the table (as the client saw it, and by the
 server's clock from the study's creation to its table), the latency of GET
-/api/v1/studies/{id} and of GET /api/v1/simulations/{first case} polled every 100 ms
-while the cases run (p50, p95), and the reduce job's own run time."""
+/api/v1/studies/{id} and of GET /api/v1/simulations/{first case} polled every POLL_S
+(default 0.1 s) while the cases run (p50, p95), and the reduce job's own run time."""
 import json, sys, time, urllib.request
 from datetime import datetime
 
 base, token, path = sys.argv[1], sys.argv[2], sys.argv[3]
+poll_s = float(sys.argv[4]) if len(sys.argv) > 4 else 0.1
 H = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
 
 def call(method, url, body=None):
@@ -39,7 +40,7 @@ while True:
             first_sim = 1
         _, dt2 = call("GET", f"/api/v1/simulations/{first_sim}")
         lat_sim.append(dt2)
-    time.sleep(0.1)
+    time.sleep(poll_s)
 wall = time.perf_counter() - t0
 job, _ = call("GET", f"/api/v1/jobs/{v['reduce_job_id']}")
 reduce_s = (datetime.fromisoformat(job["finalized_at"].replace("Z", "+00:00"))
