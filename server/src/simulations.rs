@@ -281,9 +281,9 @@ pub async fn get_series(
     if layout == ResultsLayout::Columns {
         let results = results_blob(&state, &prefix).await?;
         return match (csv, q.max_points) {
-            (true, _) => results.series_csv(),
-            (false, None) => results.series_json(),
-            (false, Some(max)) => results.series_json_decimated(max),
+            (true, _) => Ok(results.series_csv()),
+            (false, None) => Ok(results.series_json()),
+            (false, Some(max)) => results.series_json_decimated(max).await,
         };
     }
     if csv {
@@ -311,11 +311,9 @@ pub async fn get_series(
     Ok(Json(Value::Object(series)).into_response())
 }
 
-/// The checked results blob under `prefix` ([`ResultsLayout::Columns`]).
+/// The results blob under `prefix` ([`ResultsLayout::Columns`]), its header checked.
 async fn results_blob(state: &AppState, prefix: &str) -> Result<columns::Results, ApiError> {
-    let key = format!("{prefix}/{RESULTS_COLUMNS}");
-    let bytes = state.blobs.get(&key).await?;
-    columns::Results::check(bytes, key)
+    columns::Results::open(&state.blobs, format!("{prefix}/{RESULTS_COLUMNS}")).await
 }
 
 /// Indices of at most `max` samples of `y`, in order: `y` cut into runs of
@@ -354,7 +352,7 @@ pub async fn get_spectrum(
     let csv = wants_csv(q.format.as_deref())?;
     let (prefix, layout) = results_of(&state, &raw).await?;
     if layout == ResultsLayout::Columns {
-        return results_blob(&state, &prefix).await?.spectrum(csv);
+        return results_blob(&state, &prefix).await?.spectrum(csv).await;
     }
     Ok(if csv {
         let b = state.blobs.get(&format!("{prefix}/{SPECTRUM_CSV}")).await?;

@@ -1,8 +1,8 @@
 //! A passage's results as one blob: the recorded series and the ABA spectrum as
 //! little-endian f64 columns behind a fixed header. The service stores this instead of
-//! text, and writes the CSV (the same text as [`Simulation::write_series_csv`] and
-//! [`Simulation::write_spectrum_csv`]) or JSON when asked: half the bytes of the CSV
-//! alone, one file instead of four.
+//! text, reads it by ranges ([`Layout`]) and writes the CSV (with
+//! [`write_series_csv_row`], the same text as [`Simulation::write_series_csv`]) or JSON
+//! when asked.
 //!
 //! ```text
 //! offset  size          field
@@ -22,7 +22,8 @@ use crate::sim::Simulation;
 
 const MAGIC: &[u8; 8] = b"WERANCOL";
 const VERSION: u32 = 1;
-const HEADER_BYTES: usize = 40;
+/// Bytes of a results blob's header.
+pub const HEADER_BYTES: usize = 40;
 const F64_BYTES: usize = 8;
 
 /// A column of the recorded series, SI.
@@ -143,13 +144,78 @@ pub enum StoredError {
     Field { field: &'static str, why: String },
 }
 
-/// A results blob read in place: values are decoded as they are asked for.
-#[derive(Debug, Clone, Copy)]
-pub struct StoredResults<'a> {
-    sample_rate_hz: f64,
-    n_rows: usize,
-    n_bins: usize,
-    body: &'a [u8],
+/// A results blob's header: what its columns are and where.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Layout {
+    pub sample_rate_hz: f64,
+    /// Samples of each series column.
+    pub n_rows: usize,
+    /// Bins of the spectrum.
+    pub n_bins: usize,
+}
+
+impl Layout {
+    /// Checks the first [`HEADER_BYTES`] of a blob of `blob_len` bytes, and that its
+    /// length is exactly what they say.
+    pub fn parse(header: &[u8], blob_len: u64) -> Result<Self, StoredError> {
+        let field = |field, why: String| StoredError::Field { field, why };
+        if header.len() < HEADER_BYTES || &header[..8] != MAGIC {
+            return Err(StoredError::Magic);
+        }
+        let version = u32_at(header, 8);
+        if version != VERSION {
+            return Err(StoredError::Version(version));
+        }
+        let sample_rate_hz = f64_at(header, 16);
+        if !(sample_rate_hz.is_finite() && sample_rate_hz > 0.0) {
+            return Err(field("sample_rate_hz", format!("{sample_rate_hz}")));
+        }
+        let count = |at: usize, name| {
+            usize::try_from(u64_at(header, at)).map_err(|_| field(name, "too large".into()))
+        };
+        let n_rows = count(24, "n_rows")?;
+        let n_bins = count(32, "n_bins")?;
+        let expected = n_rows
+            .checked_mul(6)
+            .and_then(|s| n_bins.checked_mul(2).and_then(|p| s.checked_add(p)))
+            .and_then(|n| n.checked_mul(F64_BYTES))
+            .and_then(|n| n.checked_add(HEADER_BYTES));
+        if expected.and_then(|n| u64::try_from(n).ok()) != Some(blob_len) {
+            return Err(field(
+                "length",
+                format!("{blob_len} bytes for {n_rows} rows and {n_bins} bins"),
+            ));
+        }
+        Ok(Self {
+            sample_rate_hz,
+            n_rows,
+            n_bins,
+        })
+    }
+
+    /// The bytes of samples `rows` (within `0..n_rows`) of `column` in the blob.
+    pub fn series_bytes(
+        &self,
+        column: SeriesColumn,
+        rows: std::ops::Range<usize>,
+    ) -> std::ops::Range<u64> {
+        let at = |i: usize| (HEADER_BYTES + F64_BYTES * (column.index() * self.n_rows + i)) as u64;
+        at(rows.start)..at(rows.end)
+    }
+
+    /// The bytes of the spectrum (its frequencies, then its PSD) in the blob.
+    pub fn spectrum_bytes(&self) -> std::ops::Range<u64> {
+        let start = (HEADER_BYTES + F64_BYTES * 6 * self.n_rows) as u64;
+        start..start + (F64_BYTES * 2 * self.n_bins) as u64
+    }
+}
+
+/// Little-endian f64s, as a range of a results blob holds them (a trailing partial
+/// value is ignored).
+pub fn f64s(bytes: &[u8]) -> impl Iterator<Item = f64> + '_ {
+    bytes
+        .chunks_exact(F64_BYTES)
+        .map(|b| f64::from_bits(u64_at(b, 0)))
 }
 
 fn u32_at(b: &[u8], at: usize) -> u32 {
@@ -166,110 +232,4 @@ fn u64_at(b: &[u8], at: usize) -> u64 {
 
 fn f64_at(b: &[u8], at: usize) -> f64 {
     f64::from_bits(u64_at(b, at))
-}
-
-impl<'a> StoredResults<'a> {
-    /// Checks the header and that the length is exactly what it says.
-    pub fn parse(bytes: &'a [u8]) -> Result<Self, StoredError> {
-        let field = |field, why: String| StoredError::Field { field, why };
-        if bytes.len() < HEADER_BYTES || &bytes[..8] != MAGIC {
-            return Err(StoredError::Magic);
-        }
-        let version = u32_at(bytes, 8);
-        if version != VERSION {
-            return Err(StoredError::Version(version));
-        }
-        let sample_rate_hz = f64_at(bytes, 16);
-        if !(sample_rate_hz.is_finite() && sample_rate_hz > 0.0) {
-            return Err(field("sample_rate_hz", format!("{sample_rate_hz}")));
-        }
-        let count = |at: usize, name| {
-            usize::try_from(u64_at(bytes, at)).map_err(|_| field(name, "too large".into()))
-        };
-        let n_rows = count(24, "n_rows")?;
-        let n_bins = count(32, "n_bins")?;
-        let expected = n_rows
-            .checked_mul(6)
-            .and_then(|s| n_bins.checked_mul(2).and_then(|p| s.checked_add(p)))
-            .and_then(|n| n.checked_mul(F64_BYTES))
-            .and_then(|n| n.checked_add(HEADER_BYTES));
-        if expected != Some(bytes.len()) {
-            return Err(field(
-                "length",
-                format!("{} bytes for {n_rows} rows and {n_bins} bins", bytes.len()),
-            ));
-        }
-        Ok(Self {
-            sample_rate_hz,
-            n_rows,
-            n_bins,
-            body: &bytes[HEADER_BYTES..],
-        })
-    }
-
-    pub fn sample_rate_hz(&self) -> f64 {
-        self.sample_rate_hz
-    }
-
-    /// Samples of each series column.
-    pub fn n_rows(&self) -> usize {
-        self.n_rows
-    }
-
-    /// Bins of the spectrum.
-    pub fn n_bins(&self) -> usize {
-        self.n_bins
-    }
-
-    /// Sample `i` (< `n_rows`) of `column`, SI.
-    pub fn value(&self, column: SeriesColumn, i: usize) -> f64 {
-        f64_at(self.body, F64_BYTES * (column.index() * self.n_rows + i))
-    }
-
-    /// Row `i` in [`SeriesColumn::ALL`] order.
-    pub fn row(&self, i: usize) -> [f64; 6] {
-        SeriesColumn::ALL.map(|c| self.value(c, i))
-    }
-
-    /// Samples `rows` of `column`.
-    pub fn column(
-        &self,
-        column: SeriesColumn,
-        rows: std::ops::Range<usize>,
-    ) -> impl Iterator<Item = f64> + 'a {
-        let body = self.body;
-        let base = column.index() * self.n_rows;
-        rows.map(move |i| f64_at(body, F64_BYTES * (base + i)))
-    }
-
-    /// Bin `k` (< `n_bins`): its frequency, Hz, and PSD, (m/s²)²/Hz.
-    pub fn bin(&self, k: usize) -> (f64, f64) {
-        let at = F64_BYTES * (6 * self.n_rows);
-        (
-            f64_at(self.body, at + F64_BYTES * k),
-            f64_at(self.body, at + F64_BYTES * (self.n_bins + k)),
-        )
-    }
-
-    /// Writes the series CSV's rows `rows` (the header is [`SERIES_CSV_HEADER`]).
-    pub fn write_series_csv_rows(
-        &self,
-        w: &mut impl Write,
-        rows: std::ops::Range<usize>,
-    ) -> io::Result<()> {
-        for i in rows {
-            write_series_csv_row(w, self.row(i))?;
-        }
-        Ok(())
-    }
-
-    /// Writes the whole spectrum CSV, header included.
-    pub fn write_spectrum_csv(&self, w: &mut impl Write) -> io::Result<()> {
-        w.write_all(SPECTRUM_CSV_HEADER.as_bytes())?;
-        for k in 0..self.n_bins {
-            let (f, p) = self.bin(k);
-            write_spectrum_csv_row(w, f, p)?;
-        }
-        Ok(())
-    }
 }

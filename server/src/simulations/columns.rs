@@ -1,81 +1,130 @@
 //! A simulation's series and spectrum written from its results blob
 //! (`weran::stored`, `ResultsLayout::Columns`) when they are asked for: the CSV is
-//! `squatwatch simulate`'s text, the JSON its columns. Whole series are streamed a
-//! chunk of rows at a time, so a 2-million-step run is never held as text.
+//! `squatwatch simulate`'s text, the JSON its columns. The blob is read by ranges: a
+//! whole series streams a chunk of rows at a time, so neither a 2-million-step run's
+//! text nor its blob is ever held whole; a decimation holds one column at a time.
 
 use axum::body::{Body, Bytes};
 use axum::response::{IntoResponse, Response};
 use futures_util::{StreamExt, stream};
-use weran::stored::{SERIES_CSV_HEADER, SeriesColumn, StoredError, StoredResults};
+use weran::stored::{self, HEADER_BYTES, Layout, SERIES_CSV_HEADER, SeriesColumn};
 
-use super::{peak_preserving, stored};
+use super::{peak_preserving, stored as stored_response};
 use crate::ApiError;
 
-/// Rows (CSV) or values (JSON) written per chunk of a streamed body: about 0.5 ms of
-/// formatting, so one chunk never holds the runtime thread for long.
-const CHUNK: usize = 4096;
+/// Rows (CSV) or values (JSON) per chunk of a streamed body: six reads of 64 KiB, and
+/// about 1.5 ms of formatting, so one chunk never holds the runtime thread for long.
+const CHUNK: usize = 8192;
 
-/// The results blob of a simulation, checked.
+/// A simulation's results blob, its header checked.
+#[derive(Clone)]
 pub(super) struct Results {
-    bytes: Bytes,
-    what: String,
+    blobs: blob::BlobStore,
+    key: String,
+    layout: Layout,
+}
+
+fn damaged(what: &str, e: &dyn std::fmt::Display) -> ApiError {
+    ApiError::Db(db::DbError::Invalid(format!("{what}: {e}")))
 }
 
 impl Results {
-    /// `what` names the blob in the error of a damaged one.
-    pub(super) fn check(bytes: Bytes, what: String) -> Result<Self, ApiError> {
-        StoredResults::parse(&bytes).map_err(|e| damaged(&what, &e))?;
-        Ok(Self { bytes, what })
+    /// The blob at `key`: its header read and checked against its length.
+    pub(super) async fn open(blobs: &blob::BlobStore, key: String) -> Result<Self, ApiError> {
+        let len = blobs
+            .size(&key)
+            .await?
+            .ok_or_else(|| damaged(&key, &"missing"))?;
+        let header = blobs
+            .get_range(&key, 0..len.min(HEADER_BYTES as u64))
+            .await?;
+        let layout = Layout::parse(&header, len).map_err(|e| damaged(&key, &e))?;
+        Ok(Self {
+            blobs: blobs.clone(),
+            key,
+            layout,
+        })
     }
 
-    /// The blob read in place (checked in [`Results::check`], so this is cheap and
-    /// does not fail on the same bytes).
-    fn view(&self) -> Result<StoredResults<'_>, StoredError> {
-        StoredResults::parse(&self.bytes)
+    /// Samples `rows` of `column`.
+    async fn column(
+        &self,
+        column: SeriesColumn,
+        rows: std::ops::Range<usize>,
+    ) -> Result<Vec<f64>, blob::BlobError> {
+        if rows.is_empty() {
+            return Ok(Vec::new());
+        }
+        let b = self
+            .blobs
+            .get_range(&self.key, self.layout.series_bytes(column, rows))
+            .await?;
+        Ok(stored::f64s(&b).collect())
+    }
+
+    /// Rows `rows` of the series CSV.
+    async fn csv_rows(&self, rows: std::ops::Range<usize>) -> std::io::Result<Bytes> {
+        let mut columns = Vec::with_capacity(6);
+        for c in SeriesColumn::ALL {
+            columns.push(
+                self.column(c, rows.clone())
+                    .await
+                    .map_err(std::io::Error::other)?,
+            );
+        }
+        let mut buf = Vec::with_capacity(rows.len() * 64);
+        for i in 0..rows.len() {
+            let row = std::array::from_fn(|k| columns[k].get(i).copied().unwrap_or(f64::NAN));
+            stored::write_series_csv_row(&mut buf, row)?;
+        }
+        Ok(Bytes::from(buf))
     }
 
     /// The whole series as CSV, streamed.
-    pub(super) fn series_csv(self) -> Result<Response, ApiError> {
-        let n = self.view().map_err(|e| damaged(&self.what, &e))?.n_rows();
+    pub(super) fn series_csv(self) -> Response {
+        let n = self.layout.n_rows;
         let head = stream::once(async { Ok(Bytes::from_static(SERIES_CSV_HEADER.as_bytes())) });
-        let rows = stream::iter((0..n).step_by(CHUNK)).map(move |start| {
-            let mut buf = Vec::with_capacity(CHUNK * 64);
-            self.view()
-                .map_err(std::io::Error::other)?
-                .write_series_csv_rows(&mut buf, start..(start + CHUNK).min(n))
-                .map(|()| Bytes::from(buf))
+        let rows = stream::iter((0..n).step_by(CHUNK)).then(move |start| {
+            let r = self.clone();
+            async move { r.csv_rows(start..(start + CHUNK).min(n)).await }
         });
-        Ok(streamed("text/csv; charset=utf-8", head.chain(rows)))
+        streamed("text/csv; charset=utf-8", head.chain(rows))
     }
 
     /// The whole series as JSON columns, streamed:
     /// `{"sample_rate_hz": …, "t_s": […], …, "aba_m_per_s2": […]}`.
-    pub(super) fn series_json(self) -> Result<Response, ApiError> {
-        let v = self.view().map_err(|e| damaged(&self.what, &e))?;
-        let n = v.n_rows();
-        let head = format!("{{\"sample_rate_hz\":{}", json_number(v.sample_rate_hz()));
+    pub(super) fn series_json(self) -> Response {
+        let n = self.layout.n_rows;
+        let head = format!(
+            "{{\"sample_rate_hz\":{}",
+            json_number(self.layout.sample_rate_hz)
+        );
         let pieces = SeriesColumn::ALL.into_iter().flat_map(move |c| {
-            let open = std::iter::once(Piece::Open(c));
             let values = (0..n)
                 .step_by(CHUNK)
                 .map(move |s| Piece::Values(c, s..(s + CHUNK).min(n)));
-            open.chain(values).chain(std::iter::once(Piece::Close))
+            std::iter::once(Piece::Open(c))
+                .chain(values)
+                .chain(std::iter::once(Piece::Close))
         });
         let body = stream::once(async move { Ok(Bytes::from(head)) })
-            .chain(stream::iter(pieces).map(move |p| self.piece(p)))
+            .chain(stream::iter(pieces).then(move |p| {
+                let r = self.clone();
+                async move { r.piece(p).await }
+            }))
             .chain(stream::once(async { Ok(Bytes::from_static(b"}")) }));
-        Ok(streamed("application/json", body))
+        streamed("application/json", body)
     }
 
-    fn piece(&self, p: Piece) -> std::io::Result<Bytes> {
+    async fn piece(&self, p: Piece) -> std::io::Result<Bytes> {
         Ok(match p {
             Piece::Open(c) => Bytes::from(format!(",\"{}\":[", c.json_name())),
             Piece::Close => Bytes::from_static(b"]"),
             Piece::Values(c, rows) => {
-                let mut buf = Vec::with_capacity(rows.len() * 24);
                 let first = rows.start == 0;
-                let view = self.view().map_err(std::io::Error::other)?;
-                for (k, v) in view.column(c, rows).enumerate() {
+                let values = self.column(c, rows).await.map_err(std::io::Error::other)?;
+                let mut buf = Vec::with_capacity(values.len() * 24);
+                for (k, v) in values.into_iter().enumerate() {
                     if k > 0 || !first {
                         buf.push(b',');
                     }
@@ -87,35 +136,46 @@ impl Results {
     }
 
     /// At most `max` samples of every column, the peaks of |ABA| kept.
-    pub(super) fn series_json_decimated(&self, max: usize) -> Result<Response, ApiError> {
-        let v = self.view().map_err(|e| damaged(&self.what, &e))?;
-        let aba: Vec<f64> = v.column(SeriesColumn::Aba, 0..v.n_rows()).collect();
-        let keep = peak_preserving(&aba, max);
+    pub(super) async fn series_json_decimated(&self, max: usize) -> Result<Response, ApiError> {
+        let all = 0..self.layout.n_rows;
+        let keep = peak_preserving(&self.column(SeriesColumn::Aba, all.clone()).await?, max);
         let mut out = serde_json::Map::new();
-        out.insert("sample_rate_hz".into(), v.sample_rate_hz().into());
+        out.insert("sample_rate_hz".into(), self.layout.sample_rate_hz.into());
         for c in SeriesColumn::ALL {
-            let kept: Vec<f64> = keep.iter().map(|&i| v.value(c, i)).collect();
+            let values = self.column(c, all.clone()).await?;
+            let kept: Vec<f64> = keep
+                .iter()
+                .filter_map(|&i| values.get(i).copied())
+                .collect();
             out.insert(c.json_name().into(), kept.into());
         }
         Ok(axum::Json(serde_json::Value::Object(out)).into_response())
     }
 
     /// The spectrum as CSV or JSON columns `{frequency_hz, psd_m2_per_s4_per_hz}`.
-    pub(super) fn spectrum(&self, csv: bool) -> Result<Response, ApiError> {
-        let v = self.view().map_err(|e| damaged(&self.what, &e))?;
+    pub(super) async fn spectrum(&self, csv: bool) -> Result<Response, ApiError> {
+        let range = self.layout.spectrum_bytes();
+        let bytes = if range.is_empty() {
+            Bytes::new()
+        } else {
+            self.blobs.get_range(&self.key, range).await?
+        };
+        let values: Vec<f64> = stored::f64s(&bytes).collect();
+        let (frequency_hz, psd) = values.split_at(values.len() / 2);
         if csv {
-            let mut buf = Vec::new();
-            v.write_spectrum_csv(&mut buf)
-                .map_err(|e| damaged(&self.what, &e))?;
-            return Ok(stored("text/csv; charset=utf-8", buf.into()));
+            let mut buf = stored::SPECTRUM_CSV_HEADER.as_bytes().to_vec();
+            for (&f, &p) in frequency_hz.iter().zip(psd) {
+                stored::write_spectrum_csv_row(&mut buf, f, p)
+                    .map_err(|e| damaged(&self.key, &e))?;
+            }
+            return Ok(stored_response("text/csv; charset=utf-8", buf.into()));
         }
-        let (frequency_hz, psd): (Vec<f64>, Vec<f64>) = (0..v.n_bins()).map(|k| v.bin(k)).unzip();
         let body = serde_json::to_vec(&serde_json::json!({
             "frequency_hz": frequency_hz,
             "psd_m2_per_s4_per_hz": psd,
         }))
-        .map_err(|e| damaged(&self.what, &e))?;
-        Ok(stored("application/json", body.into()))
+        .map_err(|e| damaged(&self.key, &e))?;
+        Ok(stored_response("application/json", body.into()))
     }
 }
 
@@ -126,13 +186,9 @@ enum Piece {
     Close,
 }
 
-/// `v` as `serde_json` writes a number (`null` when not finite, as before).
+/// `v` as `serde_json` writes a number (`null` when not finite).
 fn json_number(v: f64) -> String {
     serde_json::to_string(&v).unwrap_or_else(|_| "null".into())
-}
-
-fn damaged(what: &str, e: &dyn std::fmt::Display) -> ApiError {
-    ApiError::Db(db::DbError::Invalid(format!("{what}: {e}")))
 }
 
 fn streamed(
