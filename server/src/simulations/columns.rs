@@ -46,37 +46,42 @@ impl Results {
         })
     }
 
-    /// Samples `rows` of `column`.
+    /// Samples `rows` of `column`; a read short of them (a blob changed under the
+    /// answer) is an error, never a row of gaps.
     async fn column(
         &self,
         column: SeriesColumn,
         rows: std::ops::Range<usize>,
-    ) -> Result<Vec<f64>, blob::BlobError> {
+    ) -> Result<Vec<f64>, ApiError> {
         if rows.is_empty() {
             return Ok(Vec::new());
         }
+        let want = rows.len();
         let b = self
             .blobs
             .get_range(&self.key, self.layout.series_bytes(column, rows))
             .await?;
-        Ok(stored::f64s(&b).collect())
+        let values: Vec<f64> = stored::f64s(&b).collect();
+        if values.len() != want {
+            return Err(damaged(
+                &self.key,
+                &format!("{} values read of {want}", values.len()),
+            ));
+        }
+        Ok(values)
     }
 
     /// Rows `rows` of the series CSV.
     async fn csv_rows(&self, rows: std::ops::Range<usize>) -> std::io::Result<Bytes> {
         let mut columns = Vec::with_capacity(6);
         for c in SeriesColumn::ALL {
-            columns.push(
-                self.column(c, rows.clone())
-                    .await
-                    .map_err(std::io::Error::other)?,
-            );
+            columns.push(self.column(c, rows.clone()).await.map_err(io_error)?);
         }
         let mut buf = Vec::with_capacity(rows.len() * 64);
-        for i in 0..rows.len() {
-            let row = std::array::from_fn(|k| columns[k].get(i).copied().unwrap_or(f64::NAN));
-            stored::write_series_csv_row(&mut buf, row)?;
-        }
+        // Every column holds rows.len() values (`column` checks).
+        (0..rows.len())
+            .map(|i| std::array::from_fn(|k| columns[k][i]))
+            .try_for_each(|row| stored::write_series_csv_row(&mut buf, row))?;
         Ok(Bytes::from(buf))
     }
 
@@ -122,7 +127,7 @@ impl Results {
             Piece::Close => Bytes::from_static(b"]"),
             Piece::Values(c, rows) => {
                 let first = rows.start == 0;
-                let values = self.column(c, rows).await.map_err(std::io::Error::other)?;
+                let values = self.column(c, rows).await.map_err(io_error)?;
                 let mut buf = Vec::with_capacity(values.len() * 24);
                 for (k, v) in values.into_iter().enumerate() {
                     if k > 0 || !first {
@@ -184,6 +189,11 @@ enum Piece {
     Open(SeriesColumn),
     Values(SeriesColumn, std::ops::Range<usize>),
     Close,
+}
+
+/// A failure in the middle of a streamed body: the transfer stops short.
+fn io_error(e: ApiError) -> std::io::Error {
+    std::io::Error::other(e.to_string())
 }
 
 /// `v` as `serde_json` writes a number (`null` when not finite).
