@@ -135,14 +135,15 @@ const GREEN_MEMORY_BYTES: usize = 64 << 20;
 async fn work(a: WorkArgs) -> anyhow::Result<()> {
     let config = a.work.to_config()?;
     let (url, pg) = resolve_database(&a.store).await?;
-    // Every connection kept open: a job slot can hold two at once (its queries, and
-    // the advisory lock of a Green's function it waits for), beside the claims'.
+    // Connections kept open: one per job slot (its queries, or the advisory lock of a
+    // Green's function it waits for) and the claims' and heartbeats', up to 16 (they
+    // are opened one after another at start).
     let conns = u32::try_from(config.concurrency)
         .unwrap_or(64)
         .saturating_add(4);
     let size = db::PoolSize {
         max: conns,
-        min: conns,
+        min: conns.min(16),
     };
     let (pool, blobs) = open_stores(&url, &a.store, size).await?;
     let green = a

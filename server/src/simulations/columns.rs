@@ -35,9 +35,13 @@ impl Results {
             .size(&key)
             .await?
             .ok_or_else(|| damaged(&key, &"missing"))?;
-        let header = blobs
-            .get_range(&key, 0..len.min(HEADER_BYTES as u64))
-            .await?;
+        if len < HEADER_BYTES as u64 {
+            return Err(damaged(
+                &key,
+                &format!("{len} bytes: shorter than its header"),
+            ));
+        }
+        let header = blobs.get_range(&key, 0..HEADER_BYTES as u64).await?;
         let layout = Layout::parse(&header, len).map_err(|e| damaged(&key, &e))?;
         Ok(Self {
             blobs: blobs.clone(),
@@ -140,14 +144,22 @@ impl Results {
         })
     }
 
-    /// At most `max` samples of every column, the peaks of |ABA| kept.
-    pub(super) async fn series_json_decimated(&self, max: usize) -> Result<Response, ApiError> {
+    /// At most `max` samples of every column, the peaks of |ABA| kept: the whole
+    /// series, streamed, when it has no more than `max`.
+    pub(super) async fn series_json_decimated(self, max: usize) -> Result<Response, ApiError> {
         let all = 0..self.layout.n_rows;
-        let keep = peak_preserving(&self.column(SeriesColumn::Aba, all.clone()).await?, max);
+        if all.len() <= max {
+            return Ok(self.series_json());
+        }
+        let aba = self.column(SeriesColumn::Aba, all.clone()).await?;
+        let keep = peak_preserving(&aba, max);
         let mut out = serde_json::Map::new();
         out.insert("sample_rate_hz".into(), self.layout.sample_rate_hz.into());
         for c in SeriesColumn::ALL {
-            let values = self.column(c, all.clone()).await?;
+            let values = match c {
+                SeriesColumn::Aba => aba.clone(),
+                _ => self.column(c, all.clone()).await?,
+            };
             let kept: Vec<f64> = keep
                 .iter()
                 .filter_map(|&i| values.get(i).copied())
@@ -166,7 +178,17 @@ impl Results {
             self.blobs.get_range(&self.key, range).await?
         };
         let values: Vec<f64> = stored::f64s(&bytes).collect();
-        let (frequency_hz, psd) = values.split_at(values.len() / 2);
+        if values.len() != 2 * self.layout.n_bins {
+            return Err(damaged(
+                &self.key,
+                &format!(
+                    "{} spectrum values read of {}",
+                    values.len(),
+                    2 * self.layout.n_bins
+                ),
+            ));
+        }
+        let (frequency_hz, psd) = values.split_at(self.layout.n_bins);
         if csv {
             let mut buf = stored::SPECTRUM_CSV_HEADER.as_bytes().to_vec();
             for (&f, &p) in frequency_hz.iter().zip(psd) {

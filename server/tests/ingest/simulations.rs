@@ -137,6 +137,14 @@ async fn a_scenario_runs_on_a_worker_and_its_results_are_the_solvers() {
     assert!(bits(&column(&spectrum, "frequency_hz")) == bits(&frequency));
     assert!(bits(&column(&spectrum, "psd_m2_per_s4_per_hz")) == bits(&sim.spectrum.values));
     assert_eq!(series["sample_rate_hz"], sim.recorded.sample_rate_hz);
+    // A bound above the length gives the whole series.
+    let (_, _, b) = fetch(
+        &app,
+        &format!("/api/v1/simulations/{id}/series?max_points=10000000"),
+    )
+    .await;
+    let whole: Value = serde_json::from_slice(&b).expect("json");
+    assert_eq!(whole, series, "max_points above the length");
     let peak = aba.iter().fold(0.0f64, |m, v| m.max(v.abs()));
     // Decimated: at most 100 samples in every column, time ascending, the peak kept.
     let (_, _, b) = fetch(
