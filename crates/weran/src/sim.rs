@@ -535,15 +535,9 @@ impl Simulation {
         let r = &self.recorded;
         w.write_all(crate::stored::SERIES_CSV_HEADER.as_bytes())
             .map_err(io)?;
+        let columns = crate::stored::SeriesColumn::ALL.map(|c| c.of(r));
         for i in 0..r.t_s.len() {
-            let si = [
-                r.t_s[i],
-                r.x_m[i],
-                r.force_n[i],
-                r.wheel_displacement_m[i],
-                r.rail_displacement_m[i],
-                r.aba_m_per_s2[i],
-            ];
+            let si = columns.map(|c| c[i]);
             crate::stored::write_series_csv_row(&mut w, si).map_err(io)?;
         }
         Ok(())

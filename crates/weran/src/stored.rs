@@ -18,7 +18,7 @@
 
 use std::io::{self, Write};
 
-use crate::sim::Simulation;
+use crate::sim::{Recorded, Simulation};
 
 const MAGIC: &[u8; 8] = b"WERANCOL";
 const VERSION: u32 = 1;
@@ -71,6 +71,18 @@ impl SeriesColumn {
         }
     }
 
+    /// Its samples in `r`.
+    pub fn of(self, r: &Recorded) -> &[f64] {
+        match self {
+            Self::Time => &r.t_s,
+            Self::Position => &r.x_m,
+            Self::ContactForce => &r.force_n,
+            Self::WheelDisplacement => &r.wheel_displacement_m,
+            Self::RailDisplacement => &r.rail_displacement_m,
+            Self::Aba => &r.aba_m_per_s2,
+        }
+    }
+
     fn index(self) -> usize {
         self as usize
     }
@@ -112,18 +124,11 @@ pub fn encode(sim: &Simulation) -> Vec<u8> {
     b.extend_from_slice(&r.sample_rate_hz.to_le_bytes());
     b.extend_from_slice(&(n_rows as u64).to_le_bytes());
     b.extend_from_slice(&(n_bins as u64).to_le_bytes());
-    let series = [
-        &r.t_s,
-        &r.x_m,
-        &r.force_n,
-        &r.wheel_displacement_m,
-        &r.rail_displacement_m,
-        &r.aba_m_per_s2,
-    ];
     let frequency_hz: Vec<f64> = (0..n_bins).map(|k| sim.spectrum.bin_hz(k)).collect();
+    let series = SeriesColumn::ALL.map(|c| c.of(r));
     for column in series
         .into_iter()
-        .chain([&frequency_hz, &sim.spectrum.values])
+        .chain([frequency_hz.as_slice(), &sim.spectrum.values])
     {
         // Every series column has n_rows values (`Recorded` is built so).
         for v in column {

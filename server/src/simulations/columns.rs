@@ -50,21 +50,13 @@ impl Results {
         })
     }
 
-    /// Samples `rows` of `column`; a read short of them (a blob changed under the
-    /// answer) is an error, never a row of gaps.
-    async fn column(
-        &self,
-        column: SeriesColumn,
-        rows: std::ops::Range<usize>,
-    ) -> Result<Vec<f64>, ApiError> {
-        if rows.is_empty() {
+    /// The `want` f64s of `range` of the blob; a read short of them (a blob changed
+    /// under the answer) is an error, never values of gaps.
+    async fn values(&self, range: std::ops::Range<u64>, want: usize) -> Result<Vec<f64>, ApiError> {
+        if want == 0 {
             return Ok(Vec::new());
         }
-        let want = rows.len();
-        let b = self
-            .blobs
-            .get_range(&self.key, self.layout.series_bytes(column, rows))
-            .await?;
+        let b = self.blobs.get_range(&self.key, range).await?;
         let values: Vec<f64> = stored::f64s(&b).collect();
         if values.len() != want {
             return Err(damaged(
@@ -73,6 +65,17 @@ impl Results {
             ));
         }
         Ok(values)
+    }
+
+    /// Samples `rows` of `column`.
+    async fn column(
+        &self,
+        column: SeriesColumn,
+        rows: std::ops::Range<usize>,
+    ) -> Result<Vec<f64>, ApiError> {
+        let want = rows.len();
+        self.values(self.layout.series_bytes(column, rows), want)
+            .await
     }
 
     /// Rows `rows` of the series CSV.
@@ -104,10 +107,8 @@ impl Results {
     /// `{"sample_rate_hz": …, "t_s": […], …, "aba_m_per_s2": […]}`.
     pub(super) fn series_json(self) -> Response {
         let n = self.layout.n_rows;
-        let head = format!(
-            "{{\"sample_rate_hz\":{}",
-            json_number(self.layout.sample_rate_hz)
-        );
+        let mut head = b"{\"sample_rate_hz\":".to_vec();
+        write_json_number(&mut head, self.layout.sample_rate_hz);
         let pieces = SeriesColumn::ALL.into_iter().flat_map(move |c| {
             let values = (0..n)
                 .step_by(CHUNK)
@@ -137,7 +138,7 @@ impl Results {
                     if k > 0 || !first {
                         buf.push(b',');
                     }
-                    buf.extend_from_slice(json_number(v).as_bytes());
+                    write_json_number(&mut buf, v);
                 }
                 Bytes::from(buf)
             }
@@ -156,9 +157,12 @@ impl Results {
         let mut out = serde_json::Map::new();
         out.insert("sample_rate_hz".into(), self.layout.sample_rate_hz.into());
         for c in SeriesColumn::ALL {
-            let values = match c {
-                SeriesColumn::Aba => aba.clone(),
-                _ => self.column(c, all.clone()).await?,
+            let read;
+            let values = if c == SeriesColumn::Aba {
+                &aba
+            } else {
+                read = self.column(c, all.clone()).await?;
+                &read
             };
             let kept: Vec<f64> = keep
                 .iter()
@@ -171,24 +175,9 @@ impl Results {
 
     /// The spectrum as CSV or JSON columns `{frequency_hz, psd_m2_per_s4_per_hz}`.
     pub(super) async fn spectrum(&self, csv: bool) -> Result<Response, ApiError> {
-        let range = self.layout.spectrum_bytes();
-        let bytes = if range.is_empty() {
-            Bytes::new()
-        } else {
-            self.blobs.get_range(&self.key, range).await?
-        };
-        let values: Vec<f64> = stored::f64s(&bytes).collect();
-        if values.len() != 2 * self.layout.n_bins {
-            return Err(damaged(
-                &self.key,
-                &format!(
-                    "{} spectrum values read of {}",
-                    values.len(),
-                    2 * self.layout.n_bins
-                ),
-            ));
-        }
-        let (frequency_hz, psd) = values.split_at(self.layout.n_bins);
+        let n = self.layout.n_bins;
+        let values = self.values(self.layout.spectrum_bytes(), 2 * n).await?;
+        let (frequency_hz, psd) = values.split_at(n);
         if csv {
             let mut buf = stored::SPECTRUM_CSV_HEADER.as_bytes().to_vec();
             for (&f, &p) in frequency_hz.iter().zip(psd) {
@@ -218,9 +207,10 @@ fn io_error(e: ApiError) -> std::io::Error {
     std::io::Error::other(e.to_string())
 }
 
-/// `v` as `serde_json` writes a number (`null` when not finite).
-fn json_number(v: f64) -> String {
-    serde_json::to_string(&v).unwrap_or_else(|_| "null".into())
+/// `v` as `serde_json` writes a number (`null` when not finite), appended to `buf`.
+fn write_json_number(buf: &mut Vec<u8>, v: f64) {
+    // Writing a number into a Vec cannot fail.
+    let _ = serde_json::to_writer(&mut *buf, &v);
 }
 
 fn streamed(
